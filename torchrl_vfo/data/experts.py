@@ -1,0 +1,78 @@
+"""Expert policy checkpoints shipped with the package (and written by ``recipes/train_expert.py``).
+
+A checkpoint is two files in one directory: ``<task>.pt`` (the actor's ``state_dict``, loaded
+with ``weights_only=True``) and ``<task>.json`` (its card: settings, evaluated return, command).
+"""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+from torchrl.data import Bounded
+
+from torchrl_vfo.envs.gym import task_spec
+from torchrl_vfo.modules import make_tanh_normal_actor
+
+EXPERTS_DIR = Path(__file__).parent / "experts"
+
+
+def _atomic_write_bytes(path: Path, write) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
+def save_expert(directory: str | Path, actor, card: dict) -> Path:
+    """Writes ``<task>.pt`` and ``<task>.json`` atomically; returns the checkpoint path."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    task = card["task"]
+    ckpt = directory / f"{task}.pt"
+    _atomic_write_bytes(ckpt, lambda p: torch.save(actor.state_dict(), p))
+    _atomic_write_bytes(
+        directory / f"{task}.json", lambda p: p.write_text(json.dumps(card, indent=2) + "\n")
+    )
+    return ckpt
+
+
+def load_expert(task: str, directory: str | Path | None = None):
+    """Loads an expert actor and its card.
+
+    Args:
+        task (str): task name, e.g. ``"HalfCheetah-v5"``.
+        directory (path, optional): where ``<task>.pt``/``<task>.json`` live. Defaults to the
+            experts shipped with the package.
+
+    Returns:
+        ``(actor, card)``.
+
+    Examples:
+        >>> from torchrl_vfo.data import load_expert
+        >>> actor, card = load_expert("HalfCheetah-v5")
+        >>> card["task"]
+        'HalfCheetah-v5'
+    """
+    directory = Path(directory) if directory is not None else EXPERTS_DIR
+    ckpt, card_path = directory / f"{task}.pt", directory / f"{task}.json"
+    for path in (ckpt, card_path):
+        if not path.exists():
+            raise FileNotFoundError(
+                f"No expert for {task!r}: {path} is missing. Train one with "
+                f"`python recipes/train_expert.py env.task={task} output.export_to={directory}`."
+            )
+    try:
+        card = json.loads(card_path.read_text())
+    except json.JSONDecodeError as err:
+        raise RuntimeError(f"Expert card {card_path} is corrupt: {err}") from err
+    spec = task_spec(task)
+    action_spec = Bounded(-torch.ones(spec.action_dim), torch.ones(spec.action_dim), (spec.action_dim,))
+    actor = make_tanh_normal_actor(spec.obs_dim, action_spec, card["num_cells"])
+    try:
+        state = torch.load(ckpt, weights_only=True)
+        actor.load_state_dict(state)
+    except Exception as err:  # noqa: BLE001 - any failure here means an unusable checkpoint
+        raise RuntimeError(f"Expert checkpoint {ckpt} is corrupt or incompatible: {err}") from err
+    actor.eval()
+    return actor, card

@@ -1,0 +1,219 @@
+"""Batched policy rollouts into TorchRL tensordicts (TED layout).
+
+One policy call serves ``num_envs`` gymnasium environments stepped in lockstep, which is what
+makes dataset generation and evaluation fast on a CPU: the per-call overhead of a TorchRL
+module is paid once per ``num_envs`` transitions instead of once per transition.
+"""
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from tensordict import TensorDict
+from torchrl.envs import ExplorationType, set_exploration_type
+
+from torchrl_vfo.envs.gym import make_gym_factory
+
+_EXPLORATION = {
+    "deterministic": ExplorationType.DETERMINISTIC,
+    "random": ExplorationType.RANDOM,
+}
+
+
+def _exploration(mode: str) -> ExplorationType:
+    if mode not in _EXPLORATION:
+        raise ValueError(f"Unknown exploration mode {mode!r}: expected one of {tuple(_EXPLORATION)}.")
+    return _EXPLORATION[mode]
+
+
+def _as_action_fn(policy, obs_key: str = "observation") -> Callable[[torch.Tensor], torch.Tensor]:
+    if policy is None or callable(policy) and not isinstance(policy, torch.nn.Module):
+        return policy
+
+    def act(obs: torch.Tensor) -> torch.Tensor:
+        td = TensorDict({obs_key: obs}, batch_size=obs.shape[:1])
+        return policy(td)["action"]
+
+    return act
+
+
+@torch.no_grad()
+def rollout_episodes(
+    task: str,
+    policy,
+    num_episodes: int,
+    *,
+    num_envs: int = 16,
+    seed: int = 0,
+    exploration: str = "random",
+    action_noise: float = 0.0,
+    store: bool = True,
+    progress: bool = False,
+    desc: str = "rollout",
+) -> tuple[TensorDict | None, np.ndarray]:
+    """Rolls out ``num_episodes`` episodes of ``policy`` on ``task``.
+
+    Episode ``i`` is reset with seed ``seed + i`` whichever env runs it, so the result depends on
+    ``seed`` and not on ``num_envs``.
+
+    Args:
+        task (str): gymnasium task name.
+        policy: a TorchRL policy module (reads ``"observation"``, writes ``"action"``), a callable
+            ``obs [B, O] -> action [B, A]``, or ``None`` for uniform random actions.
+        num_episodes (int): episodes to collect.
+
+    Keyword Args:
+        num_envs (int): environments stepped in lockstep (one batched policy call per step).
+        seed (int): base seed.
+        exploration (str): ``"random"`` (sample the policy) or ``"deterministic"``.
+        action_noise (float): std of Gaussian noise added to the actions (clipped to the box).
+        store (bool): keep the transitions; with ``False`` only the returns are computed.
+        progress (bool): show a tqdm bar over episodes.
+
+    Returns:
+        ``(transitions, returns)``: a flat ``TensorDict`` of transitions (``observation``,
+        ``action``, ``episode``, ``("next", "observation" | "reward" | "done" | "terminated" |
+        "truncated")``) or ``None`` when ``store=False``, and the ``[num_episodes]`` array of
+        undiscounted episode returns.
+
+    Examples:
+        >>> from torchrl_vfo.data import rollout_episodes
+        >>> data, returns = rollout_episodes("HalfCheetah-v5", None, 2, num_envs=2)
+        >>> data.batch_size, returns.shape
+        (torch.Size([2000]), (2,))
+    """
+    if num_episodes <= 0:
+        raise ValueError(f"num_episodes must be positive, got {num_episodes}.")
+    num_envs = max(1, min(num_envs, num_episodes))
+    factory = make_gym_factory(task)
+    envs = [factory() for _ in range(num_envs)]
+    low, high = envs[0].action_space.low, envs[0].action_space.high
+    rng = np.random.default_rng(seed)
+    act_fn = _as_action_fn(policy)
+    returns = np.zeros(num_episodes)
+    episodes: list[dict | None] = [None] * num_episodes
+    obs = np.zeros((num_envs, envs[0].observation_space.shape[-1]), dtype=np.float32)
+    ep_of_env = [-1] * num_envs
+    buffers: list[dict[str, list]] = [{} for _ in range(num_envs)]
+    next_episode = 0
+
+    def start(k: int) -> None:
+        nonlocal next_episode
+        if next_episode >= num_episodes:
+            ep_of_env[k] = -1
+            return
+        ep_of_env[k] = next_episode
+        o, _ = envs[k].reset(seed=seed + next_episode)
+        obs[k] = o
+        buffers[k] = {n: [] for n in ("obs", "act", "rew", "nobs", "term", "trunc")}
+        next_episode += 1
+
+    for k in range(num_envs):
+        start(k)
+    pbar = None
+    if progress:
+        import tqdm
+
+        pbar = tqdm.tqdm(total=num_episodes, desc=desc, leave=False)
+    with set_exploration_type(_exploration(exploration)):
+        while any(e >= 0 for e in ep_of_env):
+            active = [k for k in range(num_envs) if ep_of_env[k] >= 0]
+            if act_fn is None:
+                actions = rng.uniform(low, high, size=(len(active), low.shape[0]))
+            else:
+                actions = act_fn(torch.from_numpy(obs[active])).numpy().astype(np.float64)
+            if action_noise > 0:
+                actions = actions + rng.normal(0.0, action_noise, size=actions.shape)
+            actions = np.clip(actions, low, high)
+            for a, k in zip(actions, active):
+                o2, r, term, trunc, _ = envs[k].step(a)
+                ep = ep_of_env[k]
+                returns[ep] += r
+                if store:
+                    b = buffers[k]
+                    b["obs"].append(obs[k].copy())
+                    b["act"].append(a.astype(np.float32))
+                    b["rew"].append(r)
+                    b["nobs"].append(o2.astype(np.float32))
+                    b["term"].append(term)
+                    b["trunc"].append(trunc)
+                obs[k] = o2
+                if term or trunc:
+                    if store:
+                        episodes[ep] = buffers[k]
+                    if pbar is not None:
+                        pbar.update(1)
+                    start(k)
+    if pbar is not None:
+        pbar.close()
+    for env in envs:
+        env.close()
+    if not store:
+        return None, returns
+    return _episodes_to_td(episodes), returns
+
+
+def _episodes_to_td(episodes: list[dict]) -> TensorDict:
+    def cat(name, dtype):
+        return torch.from_numpy(np.concatenate([np.asarray(e[name], dtype=dtype) for e in episodes]))
+
+    lengths = [len(e["rew"]) for e in episodes]
+    n = sum(lengths)
+    term = cat("term", bool).unsqueeze(-1)
+    trunc = cat("trunc", bool).unsqueeze(-1)
+    episode = torch.repeat_interleave(torch.arange(len(episodes)), torch.tensor(lengths))
+    step = torch.cat([torch.arange(length) for length in lengths])
+    return TensorDict(
+        {
+            "observation": cat("obs", np.float32),
+            "action": cat("act", np.float32),
+            "episode": episode,
+            "step": step,
+            "next": {
+                "observation": cat("nobs", np.float32),
+                "reward": cat("rew", np.float32).unsqueeze(-1),
+                "terminated": term,
+                "truncated": trunc,
+                "done": term | trunc,
+            },
+        },
+        batch_size=[n],
+    )
+
+
+def evaluate_policy(
+    task: str,
+    policy,
+    num_episodes: int,
+    *,
+    seed: int = 1_000_000,
+    num_envs: int = 16,
+    exploration: str = "random",
+) -> dict:
+    """Mean, std, min and max undiscounted return of ``policy`` over ``num_episodes``.
+
+    Examples:
+        >>> from torchrl_vfo.data import evaluate_policy
+        >>> sorted(evaluate_policy("HalfCheetah-v5", None, 2, num_envs=2))
+        ['num_episodes', 'return_max', 'return_mean', 'return_min', 'return_std', 'returns']
+    """
+    _, returns = rollout_episodes(
+        task, policy, num_episodes, num_envs=num_envs, seed=seed, exploration=exploration, store=False
+    )
+    return summarize_returns(returns)
+
+
+def summarize_returns(returns) -> dict:
+    """Summary statistics of a set of episode returns."""
+    returns = np.asarray(returns, dtype=np.float64)
+    if returns.size == 0:
+        raise ValueError("Cannot summarise an empty set of returns.")
+    return {
+        "return_mean": float(returns.mean()),
+        "return_std": float(returns.std()),
+        "return_min": float(returns.min()),
+        "return_max": float(returns.max()),
+        "num_episodes": int(returns.size),
+        "returns": [float(r) for r in returns],
+    }

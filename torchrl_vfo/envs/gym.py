@@ -1,0 +1,99 @@
+"""Gymnasium MuJoCo (v5) environments as TorchRL envs.
+
+Observations are cast to ``float32`` (gymnasium MuJoCo returns ``float64``) so that the
+networks, the datasets on disk and the environments agree on one dtype.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import gymnasium as gym
+from torchrl.envs import Compose, DoubleToFloat, GymEnv, RewardSum, TransformedEnv
+
+# Tasks of the paper's D4RL experiments, in their gymnasium v5 form.
+LOCOMOTION_TASKS = ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "Ant-v5")
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    """Static facts about a task: dimensions, horizon and whether it terminates."""
+
+    name: str
+    obs_dim: int
+    action_dim: int
+    max_episode_steps: int
+    terminates: bool
+
+
+def _check_task(task: str) -> None:
+    if task not in LOCOMOTION_TASKS:
+        raise ValueError(
+            f"Unknown task {task!r}: expected one of {', '.join(LOCOMOTION_TASKS)}."
+        )
+
+
+def task_spec(task: str) -> TaskSpec:
+    """Returns the :class:`TaskSpec` of a locomotion task.
+
+    Examples:
+        >>> from torchrl_vfo.envs import task_spec
+        >>> task_spec("HalfCheetah-v5").obs_dim
+        17
+    """
+    _check_task(task)
+    env = gym.make(task)
+    try:
+        return TaskSpec(
+            name=task,
+            obs_dim=int(env.observation_space.shape[-1]),
+            action_dim=int(env.action_space.shape[-1]),
+            max_episode_steps=int(env.spec.max_episode_steps),
+            terminates=task != "HalfCheetah-v5",
+        )
+    finally:
+        env.close()
+
+
+def make_gym_factory(task: str, **gym_kwargs) -> Callable[[], gym.Env]:
+    """Returns a picklable-free factory of plain gymnasium environments for ``task``.
+
+    Used by the batched rollout engine (:mod:`torchrl_vfo.data.rollout`), which steps
+    gymnasium envs directly and writes TorchRL tensordicts.
+    """
+    _check_task(task)
+
+    def factory() -> gym.Env:
+        return gym.make(task, **gym_kwargs)
+
+    return factory
+
+
+def make_env(task: str, *, seed: int | None = None, device: str = "cpu", **gym_kwargs):
+    """Builds a TorchRL :class:`~torchrl.envs.GymEnv` for a locomotion task.
+
+    The env is a :class:`~torchrl.envs.TransformedEnv` with :class:`~torchrl.envs.DoubleToFloat`
+    (float32 observations) and :class:`~torchrl.envs.RewardSum` (``"episode_reward"``).
+
+    Args:
+        task (str): one of :data:`LOCOMOTION_TASKS`.
+
+    Keyword Args:
+        seed (int, optional): seed of the environment.
+        device (str): device of the env. Defaults to ``"cpu"``.
+        **gym_kwargs: forwarded to ``gymnasium.make``.
+
+    Examples:
+        >>> from torchrl_vfo.envs import make_env
+        >>> env = make_env("HalfCheetah-v5", seed=0)
+        >>> env.rollout(3)["next", "observation"].dtype
+        torch.float32
+    """
+    _check_task(task)
+    env = TransformedEnv(
+        GymEnv(task, device=device, **gym_kwargs),
+        Compose(DoubleToFloat(), RewardSum()),
+    )
+    if seed is not None:
+        env.set_seed(seed)
+    return env

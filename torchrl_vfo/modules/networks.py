@@ -1,0 +1,264 @@
+"""Networks of VfO: value, discriminator, and the two policy heads.
+
+Paper: Bloesch et al. (2025), "Value from Observations", Appendix A,
+https://arxiv.org/abs/2507.06701. Defaults follow its Table 3: two 512-unit hidden layers.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from tensordict.nn import NormalParamExtractor, TensorDictModule
+from torch import nn
+from torchrl.data import Bounded
+from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
+
+from torchrl_vfo.modules.distributions import DiscretizedActionDistribution
+from torchrl_vfo.modules.encoders import MultiScaleEncoder
+
+ENCODERS = ("none", "multiscale")
+
+
+def make_encoder(in_features: int, encoder: str = "none", **kwargs) -> tuple[nn.Module, int]:
+    """Returns ``(module, out_features)`` for an encoder name: ``"none"`` or ``"multiscale"``."""
+    if encoder == "none":
+        return nn.Identity(), in_features
+    if encoder == "multiscale":
+        enc = MultiScaleEncoder(in_features, **kwargs)
+        return enc, enc.out_features
+    raise ValueError(f"Unknown encoder {encoder!r}: expected one of {ENCODERS}.")
+
+
+def make_mlp(
+    in_features: int,
+    out_features: int,
+    num_cells: Sequence[int] = (512, 512),
+    *,
+    encoder: str = "none",
+    activation_class: type[nn.Module] = nn.ReLU,
+) -> nn.Module:
+    """An (optionally encoded) MLP: ``encoder -> Linear/ReLU x len(num_cells) -> Linear``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_vfo.modules import make_mlp
+        >>> make_mlp(3, 1, (8, 8), encoder="multiscale")(torch.randn(2, 3)).shape
+        torch.Size([2, 1])
+    """
+    enc, width = make_encoder(in_features, encoder)
+    mlp = MLP(
+        in_features=width,
+        out_features=out_features,
+        num_cells=list(num_cells),
+        activation_class=activation_class,
+    )
+    return nn.Sequential(enc, mlp)
+
+
+class GaussianKernelHead(nn.Module):
+    r"""Last layer of the discretised policy: a linear layer smoothed along the bin axis.
+
+    Interpretation of Appendix A's "we apply a Gaussian kernel on the last layer to provide
+    sufficient inductive bias in the low data regime": the linear layer produces raw logits
+    ``z[..., d, j]`` for each action dimension ``d`` and bin ``j``; the output logits are
+    ``sum_j K[i, j] z[..., d, j]`` with a fixed row-normalised kernel
+    ``K[i, j] ∝ exp(-(i - j)^2 / (2 sigma^2))`` (``sigma`` in bins). Neighbouring bins therefore
+    share evidence: a demonstrated action raises the log-probability of the bins around it, and
+    the distribution over a few hundred samples is smooth rather than a set of spikes.
+    ``kernel_width=0`` disables the kernel (a plain linear head).
+
+    Args:
+        in_features (int): input width.
+        action_dim (int): number of action dimensions.
+        num_bins (int): bins per dimension.
+
+    Keyword Args:
+        kernel_width (float): kernel standard deviation in bins. Defaults to ``2.0``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_vfo.modules import GaussianKernelHead
+        >>> GaussianKernelHead(8, 2, 101)(torch.randn(4, 8)).shape
+        torch.Size([4, 2, 101])
+    """
+
+    def __init__(
+        self, in_features: int, action_dim: int, num_bins: int, *, kernel_width: float = 2.0
+    ) -> None:
+        super().__init__()
+        if num_bins < 2:
+            raise ValueError(f"num_bins must be >= 2, got {num_bins}.")
+        if kernel_width < 0:
+            raise ValueError(f"kernel_width must be >= 0, got {kernel_width}.")
+        self.action_dim = action_dim
+        self.num_bins = num_bins
+        self.linear = nn.Linear(in_features, action_dim * num_bins)
+        if kernel_width > 0:
+            pos = torch.arange(num_bins, dtype=torch.float32)
+            kernel = torch.exp(-((pos[:, None] - pos[None, :]) ** 2) / (2 * kernel_width**2))
+            kernel = kernel / kernel.sum(-1, keepdim=True)
+        else:
+            kernel = torch.eye(num_bins)
+        # stored transposed, so that the forward pass is a single matmul
+        self.register_buffer("kernel_t", kernel.T.contiguous())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        raw = self.linear(x).unflatten(-1, (self.action_dim, self.num_bins))
+        return raw @ self.kernel_t
+
+
+def _check_action_spec(action_spec: Bounded) -> None:
+    if not isinstance(action_spec, Bounded):
+        raise TypeError(
+            f"action_spec must be a torchrl.data.Bounded spec, got {type(action_spec).__name__}."
+        )
+
+
+def make_value_network(
+    obs_dim: int,
+    num_cells: Sequence[int] = (512, 512),
+    *,
+    encoder: str = "none",
+    in_keys: Sequence = ("observation",),
+    out_key: str = "state_value",
+) -> ValueOperator:
+    """State-value network ``v(s)`` as a :class:`~torchrl.modules.ValueOperator`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_vfo.modules import make_value_network
+        >>> v = make_value_network(3, (16, 16))
+        >>> v(TensorDict(observation=torch.randn(5, 3), batch_size=[5]))["state_value"].shape
+        torch.Size([5, 1])
+    """
+    return ValueOperator(
+        make_mlp(obs_dim, 1, num_cells, encoder=encoder),
+        in_keys=list(in_keys),
+        out_keys=[out_key],
+    )
+
+
+def make_discriminator(
+    obs_dim: int,
+    num_cells: Sequence[int] = (512, 512),
+    *,
+    encoder: str = "none",
+    in_keys: Sequence = ("observation",),
+    out_key: str = "logits",
+) -> TensorDictModule:
+    """State discriminator writing the logit of ``d(s)`` (probability of "expert") at ``out_key``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_vfo.modules import make_discriminator
+        >>> d = make_discriminator(3, (16,))
+        >>> d(TensorDict(observation=torch.randn(5, 3), batch_size=[5]))["logits"].shape
+        torch.Size([5, 1])
+    """
+    return TensorDictModule(
+        make_mlp(obs_dim, 1, num_cells, encoder=encoder), in_keys=list(in_keys), out_keys=[out_key]
+    )
+
+
+def make_discretized_actor(
+    obs_dim: int,
+    action_spec: Bounded,
+    num_cells: Sequence[int] = (512, 512),
+    *,
+    num_bins: int = 101,
+    kernel_width: float = 2.0,
+    encoder: str = "none",
+    in_keys: Sequence = ("observation",),
+) -> ProbabilisticActor:
+    """The paper's policy: 101 bins per action dimension with a Gaussian-kernel last layer.
+
+    Returns a :class:`~torchrl.modules.ProbabilisticActor` over
+    :class:`DiscretizedActionDistribution`; its deterministic action is the centre of the most
+    likely bin in each dimension.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_vfo.modules import make_discretized_actor
+        >>> spec = Bounded(-torch.ones(2), torch.ones(2), (2,))
+        >>> actor = make_discretized_actor(3, spec, (16,))
+        >>> td = actor(TensorDict(observation=torch.randn(5, 3), batch_size=[5]))
+        >>> td["action"].shape, bool((td["action"].abs() <= 1).all())
+        (torch.Size([5, 2]), True)
+    """
+    _check_action_spec(action_spec)
+    action_dim = action_spec.shape[-1]
+    enc, width = make_encoder(obs_dim, encoder)
+    trunk = MLP(
+        in_features=width,
+        out_features=num_cells[-1],
+        num_cells=list(num_cells[:-1]),
+        activation_class=nn.ReLU,
+        activate_last_layer=True,
+    )
+    net = nn.Sequential(
+        enc, trunk, GaussianKernelHead(num_cells[-1], action_dim, num_bins, kernel_width=kernel_width)
+    )
+    module = TensorDictModule(net, in_keys=list(in_keys), out_keys=["logits"])
+    return ProbabilisticActor(
+        module,
+        in_keys=["logits"],
+        spec=action_spec,
+        distribution_class=DiscretizedActionDistribution,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        return_log_prob=False,
+    )
+
+
+def make_tanh_normal_actor(
+    obs_dim: int,
+    action_spec: Bounded,
+    num_cells: Sequence[int] = (512, 512),
+    *,
+    encoder: str = "none",
+    in_keys: Sequence = ("observation",),
+) -> ProbabilisticActor:
+    """A continuous :class:`~torchrl.modules.TanhNormal` actor (used by SAC experts, and as an
+    alternative VfO head).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_vfo.modules import make_tanh_normal_actor
+        >>> spec = Bounded(-torch.ones(2), torch.ones(2), (2,))
+        >>> actor = make_tanh_normal_actor(3, spec, (16,))
+        >>> actor(TensorDict(observation=torch.randn(5, 3), batch_size=[5]))["action"].shape
+        torch.Size([5, 2])
+    """
+    _check_action_spec(action_spec)
+    action_dim = action_spec.shape[-1]
+    net = nn.Sequential(
+        make_mlp(obs_dim, 2 * action_dim, num_cells, encoder=encoder),
+        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
+    )
+    module = TensorDictModule(net, in_keys=list(in_keys), out_keys=["loc", "scale"])
+    return ProbabilisticActor(
+        module,
+        in_keys=["loc", "scale"],
+        spec=action_spec,
+        distribution_class=TanhNormal,
+        distribution_kwargs={"low": action_spec.space.low, "high": action_spec.space.high},
+        return_log_prob=False,
+    )
+
+
+POLICY_HEADS = {"discrete": make_discretized_actor, "tanh_normal": make_tanh_normal_actor}
+
+
+def make_actor(head: str, obs_dim: int, action_spec: Bounded, num_cells=(512, 512), **kwargs):
+    """Builds a policy by head name: ``"discrete"`` (101 bins) or ``"tanh_normal"``."""
+    if head not in POLICY_HEADS:
+        raise ValueError(f"Unknown policy head {head!r}: expected one of {tuple(POLICY_HEADS)}.")
+    if head == "tanh_normal":
+        kwargs.pop("num_bins", None)
+        kwargs.pop("kernel_width", None)
+    return POLICY_HEADS[head](obs_dim, action_spec, num_cells, **kwargs)
