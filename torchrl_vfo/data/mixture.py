@@ -1,0 +1,221 @@
+"""A replay buffer that draws every batch as an exact expert/background mixture."""
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.data import (
+    LazyMemmapStorage,
+    LazyTensorStorage,
+    RandomSampler,
+    ReplayBuffer,
+    TensorDictReplayBuffer,
+    TensorStorage,
+)
+
+STORAGES = ("tensor", "memmap", "inplace")
+REQUIRED_KEYS = ("observation", ("next", "observation"), ("next", "terminated"))
+
+
+def _fill_value(dtype: torch.dtype):
+    if dtype.is_floating_point or dtype.is_complex:
+        return float("nan")
+    if dtype == torch.bool:
+        return False
+    return -1
+
+
+class MixtureReplayBuffer:
+    r"""Samples batches of exactly ``round((1 - alpha) * B)`` expert rows and ``B - that`` background rows.
+
+    The sampling scheme of VfO, Algorithm 1 of "Value from Observations" (Bloesch et al., ICML
+    2025, https://arxiv.org/abs/2507.06701): ``(1 - alpha) D_E + alpha D_B`` with ``alpha`` the
+    background share (paper: ``0.5``). It composes two TorchRL
+    :class:`~torchrl.data.TensorDictReplayBuffer` (one per dataset, each with its own storage
+    and :class:`~torchrl.data.RandomSampler`), unlike
+    :class:`~torchrl.data.ReplayBufferEnsemble`, whose ``p`` picks whole member buffers at
+    random per batch.
+
+    Every batch holds the keys the two datasets share, plus the keys only the background has
+    (``"action"``, the true reward...), plus ``"is_expert"`` (bool ``[B, 1]``). Expert rows of a
+    background-only key hold ``NaN`` (``-1`` / ``False`` for integer / bool keys): never a
+    plausible action, so a policy loss that forgot to drop expert rows fails loudly instead of
+    learning from fake actions. :class:`~torchrl_vfo.objectives.AWRPolicyLoss` drops them. Keys
+    only the expert has are not returned. Expert rows come first, then background rows.
+
+    Args:
+        expert: expert transitions (observation-only is fine): a flat :class:`TensorDict` in the
+            TED layout, or a filled TorchRL replay buffer. May be ``None`` when ``alpha == 1``.
+        background: background transitions with actions, same forms. May be ``None`` when
+            ``alpha == 0``.
+
+    Keyword Args:
+        alpha (float): background share in ``[0, 1]``. Defaults to ``0.5``.
+        batch_size (int): rows per batch. Defaults to ``256``.
+        storage (str): for tensordict inputs: ``"tensor"`` (copy into RAM,
+            :class:`~torchrl.data.LazyTensorStorage`), ``"memmap"`` (copy to disk,
+            :class:`~torchrl.data.LazyMemmapStorage` in ``scratch_dir``) or ``"inplace"``
+            (:class:`~torchrl.data.TensorStorage` over the given tensordict itself: no copy, so a
+            memory-mapped dataset larger than RAM is read from disk row by row).
+        scratch_dir (str, optional): directory of ``"memmap"`` storages.
+        transform (callable, optional): applied to every merged batch, e.g.
+            :class:`~torchrl_vfo.transforms.ObservationRewardTransform`.
+        is_expert_key (NestedKey): the flag written. Defaults to ``"is_expert"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_vfo.data import MixtureReplayBuffer
+        >>> def data(n, with_action):
+        ...     td = TensorDict({"observation": torch.randn(n, 3),
+        ...                      ("next", "observation"): torch.randn(n, 3),
+        ...                      ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool)}, [n])
+        ...     if with_action:
+        ...         td["action"] = torch.rand(n, 2)
+        ...     return td
+        >>> rb = MixtureReplayBuffer(data(100, False), data(200, True), alpha=0.25, batch_size=8)
+        >>> batch = rb.sample()
+        >>> int(batch["is_expert"].sum()), bool(batch["action"][batch["is_expert"].squeeze(-1)].isnan().all())
+        (6, True)
+    """
+
+    def __init__(
+        self,
+        expert: TensorDictBase | ReplayBuffer | None,
+        background: TensorDictBase | ReplayBuffer | None,
+        *,
+        alpha: float = 0.5,
+        batch_size: int = 256,
+        storage: str = "tensor",
+        scratch_dir: str | None = None,
+        transform: Callable[[TensorDictBase], TensorDictBase] | None = None,
+        is_expert_key: NestedKey = "is_expert",
+    ) -> None:
+        alpha = float(alpha)
+        if not 0.0 <= alpha <= 1.0:
+            raise ValueError(f"alpha (the background share) must be in [0, 1], got {alpha}.")
+        if int(batch_size) != batch_size or batch_size <= 0:
+            raise ValueError(f"batch_size must be a positive integer, got {batch_size}.")
+        if storage not in STORAGES:
+            raise ValueError(f"Unknown storage {storage!r}: expected one of {STORAGES}.")
+        self.alpha = alpha
+        self.batch_size = int(batch_size)
+        self.transform = transform
+        self.is_expert_key = is_expert_key
+        self._storage_kind = storage
+        self._scratch_dir = scratch_dir
+        self.expert = self._as_buffer(expert, "expert", needed=alpha < 1.0)
+        self.background = self._as_buffer(background, "background", needed=alpha > 0.0)
+        self._check_and_plan(needs_action=alpha > 0.0)
+
+    def _as_buffer(self, data, name: str, needed: bool) -> ReplayBuffer | None:
+        if data is None:
+            if needed:
+                raise ValueError(f"The {name} dataset is None but its share of each batch is > 0.")
+            return None
+        if isinstance(data, ReplayBuffer):
+            buffer = data
+        elif isinstance(data, TensorDictBase):
+            if data.batch_dims != 1:
+                raise ValueError(
+                    f"The {name} dataset must be a flat tensordict of transitions (batch_dims=1), "
+                    f"got batch_size {tuple(data.batch_size)}."
+                )
+            buffer = TensorDictReplayBuffer(
+                storage=self._make_storage(data, name), sampler=RandomSampler(), batch_size=None
+            )
+            if self._storage_kind != "inplace" and data.numel():
+                buffer.extend(data)
+        else:
+            raise TypeError(
+                f"The {name} dataset must be a TensorDict or a TorchRL ReplayBuffer, "
+                f"got {type(data).__name__}."
+            )
+        if len(buffer) == 0 and needed:
+            raise ValueError(f"The {name} dataset is empty but its share of each batch is > 0.")
+        return buffer
+
+    def _make_storage(self, data: TensorDictBase, name: str):
+        n = max(data.shape[0], 1)
+        if self._storage_kind == "tensor":
+            return LazyTensorStorage(n)
+        if self._storage_kind == "memmap":
+            scratch = None if self._scratch_dir is None else f"{self._scratch_dir}/{name}"
+            return LazyMemmapStorage(n, scratch_dir=scratch)
+        return TensorStorage(data, max_size=data.shape[0])
+
+    @staticmethod
+    def _template(buffer: ReplayBuffer | None) -> TensorDictBase | None:
+        if buffer is None or len(buffer) == 0:
+            return None
+        return buffer[:1]
+
+    def _check_and_plan(self, needs_action: bool) -> None:
+        exp, bg = self._template(self.expert), self._template(self.background)
+        for name, td in (("expert", exp), ("background", bg)):
+            if td is None:
+                continue
+            missing = [k for k in REQUIRED_KEYS if k not in td.keys(include_nested=True)]
+            if missing:
+                raise KeyError(f"The {name} dataset lacks the TED entries {missing}.")
+        if needs_action and bg is not None and "action" not in bg.keys():
+            raise KeyError("The background dataset has no 'action' entry.")
+        leaves = lambda td: set() if td is None else set(td.keys(True, True))  # noqa: E731
+        exp_keys, bg_keys = leaves(exp), leaves(bg)
+        if exp is not None and bg is not None:
+            common = exp_keys & bg_keys
+            for key in sorted(common, key=str):
+                a, b = exp.get(key), bg.get(key)
+                if a.shape[1:] != b.shape[1:] or a.dtype != b.dtype:
+                    raise ValueError(
+                        f"Entry {key!r} differs between the expert ({a.dtype}, {tuple(a.shape[1:])}) "
+                        f"and background ({b.dtype}, {tuple(b.shape[1:])}) datasets."
+                    )
+            self._common = sorted(common, key=str)
+            self._background_only = {k: bg.get(k) for k in sorted(bg_keys - exp_keys, key=str)}
+        else:
+            self._common = sorted(exp_keys or bg_keys, key=str)
+            self._background_only = {}
+
+    def split(self, batch_size: int | None = None) -> tuple[int, int]:
+        """``(n_expert, n_background)`` rows of a batch of ``batch_size`` rows."""
+        batch_size = self.batch_size if batch_size is None else int(batch_size)
+        n_expert = round((1.0 - self.alpha) * batch_size)
+        return n_expert, batch_size - n_expert
+
+    def sample(self, batch_size: int | None = None) -> TensorDictBase:
+        """Draws one mixed batch (with replacement within each dataset)."""
+        n_expert, n_background = self.split(batch_size)
+        parts = []
+        if n_expert:
+            exp = self.expert.sample(batch_size=n_expert).select(*self._common)
+            for key, proto in self._background_only.items():
+                exp.set(key, torch.full((n_expert, *proto.shape[1:]), _fill_value(proto.dtype), dtype=proto.dtype))
+            parts.append(exp)
+        if n_background:
+            bg = self.background.sample(batch_size=n_background)
+            parts.append(bg.select(*self._common, *self._background_only))
+        batch = parts[0] if len(parts) == 1 else torch.cat(parts, 0)
+        flag = torch.zeros(n_expert + n_background, 1, dtype=torch.bool)
+        flag[:n_expert] = True
+        batch.set(self.is_expert_key, flag)
+        if self.transform is not None:
+            batch = self.transform(batch)
+        return batch
+
+    def __iter__(self):
+        while True:
+            yield self.sample()
+
+    def __len__(self) -> int:
+        return sum(len(b) for b in (self.expert, self.background) if b is not None)
+
+    def __repr__(self) -> str:
+        n_e = 0 if self.expert is None else len(self.expert)
+        n_b = 0 if self.background is None else len(self.background)
+        return (
+            f"{type(self).__name__}(expert={n_e}, background={n_b}, alpha={self.alpha}, "
+            f"batch_size={self.batch_size}, split={self.split()})"
+        )

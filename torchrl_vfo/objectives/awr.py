@@ -1,0 +1,292 @@
+"""Exponentiated advantage-weighted regression on background rows, the policy loss of VfO."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, dispatch
+from tensordict.utils import NestedKey
+from torchrl.objectives.common import LossModule
+from torchrl.objectives.utils import (
+    _GAMMA_LMBDA_DEPREC_ERROR,
+    ValueEstimators,
+    dispatch_value_estimator,
+)
+
+from torchrl_vfo.objectives.common import (
+    WEIGHT_NORMALIZATIONS,
+    advantage_weights,
+    check_finite,
+    check_positive,
+    require_keys,
+    run_value,
+    td_target,
+)
+
+
+class AWRPolicyLoss(LossModule):
+    r"""Exponentiated advantage-weighted regression, the policy loss of VfO.
+
+    Presented in "Value from Observations: Towards Large-Scale Imitation Learning via
+    Self-Improvement" (Bloesch et al., ICML 2025), https://arxiv.org/abs/2507.06701,
+    Algorithm 1 (after AWR, Peng et al. 2019):
+
+    .. math::
+
+        L_\pi = -E_{(s, a, s') \in D_B}\left[w \log \pi(a|s)\right], \quad
+        w = \min\left(\exp(A / \lambda), w_{max}\right), \quad
+        A = r + \gamma\, v(s') - v(s)
+
+    The advantage uses the same TD target (and terminal convention) as
+    :class:`~torchrl_vfo.objectives.StateValueTDLoss` and is computed without gradient from the
+    current value parameters, so ``loss_actor`` sends gradients to the actor only. The value
+    network may be the very module given to a ``StateValueTDLoss``: both losses then read one
+    set of parameters. Rows whose ``"is_expert"`` flag is true are excluded (they need no
+    ``"action"``: the loss only reads the actions of background rows); without the flag every
+    row counts. ``gamma`` is set with ``make_value_estimator(gamma=...)`` (default ``0.99``).
+
+    Args:
+        actor_network (ProbabilisticTensorDictSequential): any TorchRL probabilistic actor
+            (``get_dist``), e.g. a ``TanhNormal`` actor or
+            :func:`~torchrl_vfo.modules.make_discretized_actor`.
+        value_network (TensorDictModule): ``v(s)``, writing ``"state_value"``.
+
+    Keyword Args:
+        temperature (float): ``lambda``; the paper uses ``1.0`` on D4RL tasks.
+        max_weight (float): clip of the weights. Defaults to ``100.0``.
+        weight_normalization (str): ``"none"`` (paper) or ``"batch_mean"`` (divide the clipped
+            weights by their batch mean).
+        terminal_bootstrap (bool): terminal convention of the advantage. Defaults to ``True``.
+        reduction (str, optional): ``"mean"`` (default; mean over background rows), ``"sum"`` or
+            ``"none"`` (one entry per input row, ``0`` on expert rows).
+
+    The output holds the differentiable ``loss_actor`` and the detached diagnostics
+    ``weight_mean``, ``weight_max``, ``clip_fraction``, ``advantage`` (mean) and ``log_prob``
+    (mean), all over background rows.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_vfo.modules import make_discretized_actor, make_value_network
+        >>> from torchrl_vfo.objectives import AWRPolicyLoss
+        >>> spec = Bounded(-torch.ones(2), torch.ones(2), (2,))
+        >>> loss = AWRPolicyLoss(make_discretized_actor(3, spec, (16,)), make_value_network(3, (16,)))
+        >>> loss.make_value_estimator(gamma=0.99)
+        >>> data = TensorDict({
+        ...     "observation": torch.randn(8, 3),
+        ...     "action": spec.rand((8,)),
+        ...     "is_expert": torch.arange(8).unsqueeze(-1) < 4,
+        ...     ("next", "observation"): torch.randn(8, 3),
+        ...     ("next", "reward"): torch.zeros(8, 1),
+        ...     ("next", "done"): torch.zeros(8, 1, dtype=torch.bool),
+        ...     ("next", "terminated"): torch.zeros(8, 1, dtype=torch.bool),
+        ... }, batch_size=[8])
+        >>> out = loss(data)
+        >>> out["loss_actor"].backward()
+        >>> sorted(out.keys())
+        ['advantage', 'clip_fraction', 'log_prob', 'loss_actor', 'weight_max', 'weight_mean']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Maintains default values for all configurable tensordict keys.
+
+        Attributes:
+            action (NestedKey): the background action. Defaults to ``"action"``.
+            value (NestedKey): where the value network writes ``v(s)``. Defaults to
+                ``"state_value"``.
+            reward (NestedKey): reward key, read under ``"next"``. Defaults to ``"reward"``.
+            done (NestedKey): done key, read under ``"next"``. Defaults to ``"done"``.
+            terminated (NestedKey): terminated key, read under ``"next"``. Defaults to
+                ``"terminated"``.
+            is_expert (NestedKey): bool ``[..., 1]`` flag of expert rows (excluded). Defaults to
+                ``"is_expert"``.
+        """
+
+        action: NestedKey = "action"
+        value: NestedKey = "state_value"
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+        is_expert: NestedKey = "is_expert"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    default_value_estimator = ValueEstimators.TD0
+    SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0,)
+    out_keys = ["loss_actor", "weight_mean", "weight_max", "clip_fraction", "advantage", "log_prob"]
+
+    actor_network: ProbabilisticTensorDictSequential
+    actor_network_params: TensorDictParams
+    target_actor_network_params: TensorDictParams
+    value_network: TensorDictModule
+    value_network_params: TensorDictParams
+    target_value_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        actor_network: ProbabilisticTensorDictSequential,
+        value_network: TensorDictModule,
+        *,
+        temperature: float = 1.0,
+        max_weight: float = 100.0,
+        weight_normalization: str = "none",
+        terminal_bootstrap: bool = True,
+        reduction: str | None = None,
+        gamma: float | None = None,
+    ) -> None:
+        if gamma is not None:
+            raise TypeError(_GAMMA_LMBDA_DEPREC_ERROR)
+        if reduction is None:
+            reduction = "mean"
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
+        if weight_normalization not in WEIGHT_NORMALIZATIONS:
+            raise ValueError(
+                f"Unknown weight_normalization {weight_normalization!r}: expected one of "
+                f"{WEIGHT_NORMALIZATIONS}."
+            )
+        super().__init__()
+        self._in_keys = None
+        self.temperature = check_positive("temperature", temperature)
+        self.max_weight = check_positive("max_weight", max_weight)
+        self.weight_normalization = weight_normalization
+        self.terminal_bootstrap = terminal_bootstrap
+        self.reduction = reduction
+        self.convert_to_functional(actor_network, "actor_network")
+        self.convert_to_functional(value_network, "value_network", create_target_params=False)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if self._value_estimator is not None:
+            self._value_estimator.set_keys(
+                value=self.tensor_keys.value,
+                reward=self.tensor_keys.reward,
+                done=self.tensor_keys.done,
+                terminated=self.tensor_keys.terminated,
+            )
+        self._set_in_keys()
+
+    def _set_in_keys(self) -> None:
+        obs = list(self.value_network.in_keys)
+        keys = [
+            self.tensor_keys.action,
+            *self.actor_network.in_keys,
+            *obs,
+            *[("next", k) for k in obs],
+            ("next", self.tensor_keys.reward),
+            ("next", self.tensor_keys.done),
+            ("next", self.tensor_keys.terminated),
+        ]
+        self._in_keys = list(dict.fromkeys(keys))
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values) -> None:
+        self._in_keys = values
+
+    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
+        """Builds the TD(0) estimator that owns ``gamma`` (``make_value_estimator(gamma=0.99)``)."""
+        if value_type is None:
+            value_type = self.default_value_estimator
+        gamma = hyperparams.get("gamma", 0.99)
+        if not 0 <= gamma < 1:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma}.")
+        dispatch_value_estimator(
+            self,
+            value_type,
+            supported=self.SUPPORTED_VALUE_ESTIMATORS,
+            tensor_keys={
+                "value": self.tensor_keys.value,
+                "reward": self.tensor_keys.reward,
+                "done": self.tensor_keys.done,
+                "terminated": self.tensor_keys.terminated,
+            },
+            **hyperparams,
+        )
+
+    def _background(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor | None]:
+        """The background rows (all rows when there is no expert flag) and the row mask."""
+        flag = tensordict.get(self.tensor_keys.is_expert, None)
+        if flag is None:
+            require_keys(tensordict, self.in_keys, type(self).__name__)
+            return tensordict.select(*self.in_keys), None
+        if flag.dtype != torch.bool or flag.shape != (*tensordict.batch_size, 1):
+            raise ValueError(
+                f"{self.tensor_keys.is_expert!r} must be a bool tensor of shape "
+                f"{(*tensordict.batch_size, 1)}, got {flag.dtype} {tuple(flag.shape)}."
+            )
+        mask = ~flag.squeeze(-1)
+        keys = [k for k in self.in_keys if k != self.tensor_keys.action]
+        require_keys(tensordict, keys, type(self).__name__)
+        background = tensordict.select(*keys)[mask]
+        if bool(mask.any()):
+            require_keys(tensordict, [self.tensor_keys.action], type(self).__name__)
+            background.set(self.tensor_keys.action, tensordict.get(self.tensor_keys.action)[mask])
+        return background, mask
+
+    def advantage(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``A = r + gamma * v(s') - v(s)`` (no gradient), shape ``[..., 1]``."""
+        with torch.no_grad():
+            params = self.value_network_params.detach()
+            value = run_value(self.value_network, params, tensordict, self.tensor_keys.value)
+            next_value = run_value(
+                self.value_network, params, tensordict.get("next"), self.tensor_keys.value
+            )
+            target = td_target(
+                self.value_estimator, tensordict, next_value, terminal_bootstrap=self.terminal_bootstrap
+            )
+            advantage = target - value
+            check_finite(advantage, "The advantage")
+        return advantage
+
+    def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """Returns the (reduced) weighted log-likelihood loss and detached metadata."""
+        background, mask = self._background(tensordict)
+        advantage = self.advantage(background).squeeze(-1)
+        weights, clipped = advantage_weights(
+            advantage, self.temperature, self.max_weight, self.weight_normalization
+        )
+        action = background.get(self.tensor_keys.action)
+        check_finite(action, "The background actions")
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            dist = self.actor_network.get_dist(background.select(*self.actor_network.in_keys))
+        log_prob = dist.log_prob(action)
+        if log_prob.shape != weights.shape:
+            raise RuntimeError(
+                f"log_prob of shape {tuple(log_prob.shape)} does not match the batch "
+                f"{tuple(weights.shape)}: the actor's distribution must have the action as event."
+            )
+        loss = -(weights * log_prob)
+        if self.reduction == "none":
+            if mask is not None:
+                loss = torch.zeros(mask.shape, dtype=loss.dtype, device=loss.device).masked_scatter(mask, loss)
+        elif self.reduction == "sum" or loss.numel() == 0:
+            loss = loss.sum()
+        else:
+            loss = loss.mean()
+        n = max(weights.numel(), 1)
+        metadata = {
+            "weight_mean": weights.sum() / n,
+            "weight_max": weights.max() if weights.numel() else weights.sum(),
+            "clip_fraction": clipped.float().sum() / n,
+            "advantage": advantage.sum() / n,
+            "log_prob": log_prob.detach().sum() / n,
+        }
+        self._clear_weakrefs(tensordict, "actor_network_params", "value_network_params")
+        return loss, metadata
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        loss, metadata = self.actor_loss(tensordict)
+        batch_size = tensordict.batch_size if self.reduction == "none" else []
+        out = TensorDict({"loss_actor": loss}, batch_size=batch_size)
+        for key, value in metadata.items():
+            out.set(key, value.expand(batch_size))
+        return out

@@ -1,0 +1,217 @@
+"""TD(0) state-value loss of VfO."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule, dispatch
+from tensordict.utils import NestedKey
+from torchrl.objectives.common import LossModule
+from torchrl.objectives.utils import (
+    _GAMMA_LMBDA_DEPREC_ERROR,
+    ValueEstimators,
+    dispatch_value_estimator,
+    distance_loss,
+)
+
+from torchrl_vfo.objectives.common import check_finite, require_keys, run_value, td_target
+
+LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
+
+
+class StateValueTDLoss(LossModule):
+    r"""TD(0) loss of a state-value function ``v(s)``, the value loss of VfO.
+
+    Presented in "Value from Observations: Towards Large-Scale Imitation Learning via
+    Self-Improvement" (Bloesch et al., ICML 2025), https://arxiv.org/abs/2507.06701,
+    Algorithm 1:
+
+    .. math::
+
+        L_v = E_{(s, s') \sim (1-\alpha) D_E + \alpha D_B}
+              \left[\left(r + \gamma\, v_{\bar\theta}(s') - v_\theta(s)\right)^2\right]
+
+    ``v_{\bar\theta}`` uses the target parameters ``target_value_network_params``, refreshed by
+    ``torchrl.objectives.HardUpdate(loss, value_network_update_interval=200)`` (the paper's
+    period). Because it needs no action, the loss runs on expert (observation-only) and
+    background rows alike. For a transition whose ``("next", "terminated")`` is true the value
+    of ``s'`` is ``r / (1 - gamma)`` when ``terminal_bootstrap=True`` (Appendix A), else ``0``;
+    truncation is not termination. ``gamma`` is set with ``make_value_estimator(gamma=...)``
+    (TD(0), default ``0.99``).
+
+    Args:
+        value_network (TensorDictModule): ``v(s)``, writing ``"state_value"`` (shape ``[..., 1]``).
+
+    Keyword Args:
+        loss_function (str): ``"l2"`` (the paper's squared error), ``"l1"`` or ``"smooth_l1"``.
+        terminal_bootstrap (bool): value of a terminal ``s'`` is ``r / (1 - gamma)``. Defaults to
+            ``True``.
+        reduction (str, optional): ``"mean"`` (default), ``"sum"`` or ``"none"``.
+
+    The output holds the differentiable ``loss_value`` and the detached diagnostics ``value``
+    (mean ``v(s)``), ``target_value`` (mean target) and ``td_error`` (mean absolute TD error),
+    per row when ``reduction="none"``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.objectives import HardUpdate
+        >>> from torchrl_vfo.modules import make_value_network
+        >>> from torchrl_vfo.objectives import StateValueTDLoss
+        >>> loss = StateValueTDLoss(make_value_network(3, (16, 16)))
+        >>> loss.make_value_estimator(gamma=0.99)
+        >>> updater = HardUpdate(loss, value_network_update_interval=200)
+        >>> data = TensorDict({
+        ...     "observation": torch.randn(8, 3),
+        ...     ("next", "observation"): torch.randn(8, 3),
+        ...     ("next", "reward"): torch.ones(8, 1),
+        ...     ("next", "done"): torch.zeros(8, 1, dtype=torch.bool),
+        ...     ("next", "terminated"): torch.zeros(8, 1, dtype=torch.bool),
+        ... }, batch_size=[8])
+        >>> out = loss(data)
+        >>> out["loss_value"].backward()
+        >>> sorted(out.keys())
+        ['loss_value', 'target_value', 'td_error', 'value']
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Maintains default values for all configurable tensordict keys.
+
+        Attributes:
+            value (NestedKey): where the value network writes ``v(s)``. Defaults to
+                ``"state_value"``.
+            reward (NestedKey): reward key, read under ``"next"``. Defaults to ``"reward"``.
+            done (NestedKey): done key, read under ``"next"``. Defaults to ``"done"``.
+            terminated (NestedKey): terminated key, read under ``"next"``. Defaults to
+                ``"terminated"``.
+        """
+
+        value: NestedKey = "state_value"
+        reward: NestedKey = "reward"
+        done: NestedKey = "done"
+        terminated: NestedKey = "terminated"
+
+    tensor_keys: _AcceptedKeys
+    default_keys = _AcceptedKeys
+    default_value_estimator = ValueEstimators.TD0
+    SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0,)
+    out_keys = ["loss_value", "value", "target_value", "td_error"]
+
+    value_network: TensorDictModule
+    value_network_params: TensorDictParams
+    target_value_network_params: TensorDictParams
+
+    def __init__(
+        self,
+        value_network: TensorDictModule,
+        *,
+        loss_function: str = "l2",
+        terminal_bootstrap: bool = True,
+        reduction: str | None = None,
+        gamma: float | None = None,
+    ) -> None:
+        if gamma is not None:
+            raise TypeError(_GAMMA_LMBDA_DEPREC_ERROR)
+        if loss_function not in LOSS_FUNCTIONS:
+            raise ValueError(
+                f"Unknown loss_function {loss_function!r}: expected one of {LOSS_FUNCTIONS}."
+            )
+        if reduction is None:
+            reduction = "mean"
+        if reduction not in ("mean", "sum", "none"):
+            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
+        super().__init__()
+        self._in_keys = None
+        self.loss_function = loss_function
+        self.terminal_bootstrap = terminal_bootstrap
+        self.reduction = reduction
+        self.convert_to_functional(value_network, "value_network", create_target_params=True)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if self._value_estimator is not None:
+            self._value_estimator.set_keys(
+                value=self.tensor_keys.value,
+                reward=self.tensor_keys.reward,
+                done=self.tensor_keys.done,
+                terminated=self.tensor_keys.terminated,
+            )
+        self._set_in_keys()
+
+    def _set_in_keys(self) -> None:
+        obs = list(self.value_network.in_keys)
+        self._in_keys = [
+            *obs,
+            *[("next", k) for k in obs],
+            ("next", self.tensor_keys.reward),
+            ("next", self.tensor_keys.done),
+            ("next", self.tensor_keys.terminated),
+        ]
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values) -> None:
+        self._in_keys = values
+
+    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
+        """Builds the TD(0) estimator that owns ``gamma`` (``make_value_estimator(gamma=0.99)``)."""
+        if value_type is None:
+            value_type = self.default_value_estimator
+        gamma = hyperparams.get("gamma", 0.99)
+        if not 0 <= gamma < 1:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma}.")
+        dispatch_value_estimator(
+            self,
+            value_type,
+            supported=self.SUPPORTED_VALUE_ESTIMATORS,
+            tensor_keys={
+                "value": self.tensor_keys.value,
+                "reward": self.tensor_keys.reward,
+                "done": self.tensor_keys.done,
+                "terminated": self.tensor_keys.terminated,
+            },
+            **hyperparams,
+        )
+
+    def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """Returns the (reduced) TD loss and detached per-row metadata."""
+        require_keys(tensordict, self.in_keys, type(self).__name__)
+        value = run_value(
+            self.value_network, self.value_network_params, tensordict, self.tensor_keys.value
+        )
+        with torch.no_grad():
+            next_value = run_value(
+                self.value_network,
+                self.target_value_network_params,
+                tensordict.get("next"),
+                self.tensor_keys.value,
+            )
+            target = td_target(
+                self.value_estimator,
+                tensordict,
+                next_value,
+                terminal_bootstrap=self.terminal_bootstrap,
+            )
+            check_finite(target, "The TD target")
+        loss = distance_loss(value, target, self.loss_function).squeeze(-1)
+        loss = self._reduce_loss(loss, tensordict=tensordict)
+        metadata = {
+            "value": value.detach().squeeze(-1),
+            "target_value": target.squeeze(-1),
+            "td_error": (target - value.detach()).abs().squeeze(-1),
+        }
+        self._clear_weakrefs(tensordict, "value_network_params", "target_value_network_params")
+        return loss, metadata
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        loss, metadata = self.value_loss(tensordict)
+        if self.reduction == "none":
+            return TensorDict({"loss_value": loss, **metadata}, batch_size=tensordict.batch_size)
+        return TensorDict({"loss_value": loss, **{k: v.mean() for k, v in metadata.items()}})
