@@ -95,7 +95,10 @@ class GaussianKernelHead(nn.Module):
         self.linear = nn.Linear(in_features, action_dim * num_bins)
         if kernel_width > 0:
             pos = torch.arange(num_bins, dtype=torch.float32)
-            kernel = torch.exp(-((pos[:, None] - pos[None, :]) ** 2) / (2 * kernel_width**2))
+            dist = pos[:, None] - pos[None, :]
+            kernel = torch.exp(-(dist**2) / (2 * kernel_width**2))
+            # truncated at 4 sigma: the far tails are denormal floats, which slow CPU GEMMs ~50x
+            kernel = torch.where(dist.abs() <= 4 * kernel_width, kernel, 0.0)
             kernel = kernel / kernel.sum(-1, keepdim=True)
         else:
             kernel = torch.eye(num_bins)
@@ -103,8 +106,10 @@ class GaussianKernelHead(nn.Module):
         self.register_buffer("kernel_t", kernel.T.contiguous())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        raw = self.linear(x).unflatten(-1, (self.action_dim, self.num_bins))
-        return raw @ self.kernel_t
+        raw = self.linear(x)
+        # one 2-D GEMM: a batched matmul against a broadcast kernel is ~10x slower on CPU
+        smoothed = raw.reshape(-1, self.num_bins) @ self.kernel_t
+        return smoothed.reshape(*raw.shape[:-1], self.action_dim, self.num_bins)
 
 
 def _check_action_spec(action_spec: Bounded) -> None:

@@ -1,0 +1,64 @@
+# VfO offline on one SIBench-style rung: expert demos (actions dropped) + background rolled out
+# from a BC policy trained on a few demos. Defaults are sized to finish in < 20 min on 2 CPU cores.
+env:
+  task: HalfCheetah-v5
+  seed: 0
+data:
+  root: ${oc.env:TORCHRL_VFO_DATA,data_cache}
+  expert_dir: null            # null: the expert shipped in torchrl_vfo/data/experts
+  expert_episodes: 50
+  expert_exploration: deterministic
+  bc_demos: 2                 # the background policy is BC on this many demos
+  bc_head: discrete
+  bc_steps: 5_000
+  background_episodes: 100
+  background_seed: 0
+  storage: tensor             # tensor | memmap | inplace
+  num_envs: 16
+network:
+  head: discrete              # discrete (101 bins, Gaussian kernel) | tanh_normal
+  num_cells: [512, 512]
+  num_bins: 101
+  kernel_width: 2.0
+  encoder: none               # none | multiscale
+loss:
+  reward: bin                 # bin (VfO-bin) | disc (VfO-disc) | true (AWR oracle, true reward, background only)
+  alpha: 0.5                  # background share of each batch
+  gamma: 0.99
+  temperature: 1.0
+  max_weight: 100.0
+  weight_normalization: none  # none | batch_mean
+  terminal_bootstrap: true
+  value_loss_function: l2
+  target_update_interval: 200
+discriminator:
+  num_cells: [512, 512]
+  encoder: none
+  steps: 10_000
+optim:
+  lr: 3.0e-4
+  weight_decay: 0.0
+  batch_size: 256
+  steps: 50_000
+eval:
+  every: 10_000
+  episodes: 10
+  final_episodes: 50
+  exploration: random         # random (the paper's stochastic policy) | deterministic
+  num_envs: 16
+logger:
+  backend: csv                # csv | wandb (offline, no account) | tensorboard | ""
+  project_name: torchrl_vfo
+  log_every: 500
+checkpoint:
+  every: 5_000
+resume: true
+threads: 0                    # 0: torch's default
+compile: false
+exp_name: ${env.task}_vfo-${loss.reward}_bc${data.bc_demos}_s${env.seed}
+output_dir: outputs/vfo_offline/${exp_name}
+hydra:
+  run:
+    dir: ${output_dir}
+  job:
+    chdir: false

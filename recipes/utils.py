@@ -1,0 +1,129 @@
+"""Config -> library wiring shared by the recipes (no algorithm lives here)."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import torch
+from omegaconf import DictConfig
+from torchrl.record.loggers import get_logger
+
+from torchrl_vfo.data import MixtureReplayBuffer
+from torchrl_vfo.data.generation import action_spec_for, build_bc_background, build_expert_demos
+from torchrl_vfo.data.store import load_dataset
+from torchrl_vfo.envs import task_spec
+from torchrl_vfo.modules import make_actor, make_discriminator, make_value_network
+from torchrl_vfo.trainers import VfOUpdater
+
+REWARDS = ("bin", "disc", "true")
+
+
+def check_config(cfg: DictConfig) -> None:
+    """Fails before any work with a message naming the bad setting."""
+    if cfg.loss.reward not in REWARDS:
+        raise ValueError(f"loss.reward={cfg.loss.reward!r}: expected one of {REWARDS}.")
+    if not 0.0 <= cfg.loss.alpha <= 1.0:
+        raise ValueError(f"loss.alpha={cfg.loss.alpha} must be in [0, 1] (the background share).")
+    for key in ("steps", "batch_size"):
+        if cfg.optim[key] <= 0:
+            raise ValueError(f"optim.{key}={cfg.optim[key]} must be positive.")
+    if cfg.data.bc_demos > cfg.data.expert_episodes:
+        raise ValueError(
+            f"data.bc_demos={cfg.data.bc_demos} exceeds the {cfg.data.expert_episodes} expert "
+            "demonstrations available (data.expert_episodes)."
+        )
+    task_spec(cfg.env.task)  # unknown task -> clear error
+
+
+def make_datasets(cfg: DictConfig) -> dict:
+    """Builds (or reuses from the cache) the expert demos and the background dataset."""
+    demos = build_expert_demos(
+        cfg.data.root, cfg.env.task, cfg.data.expert_episodes, seed=cfg.env.seed,
+        expert_dir=cfg.data.expert_dir, exploration=cfg.data.expert_exploration,
+        num_envs=cfg.data.num_envs,
+    )
+    background = build_bc_background(
+        cfg.data.root, cfg.env.task, demos, cfg.data.bc_demos, cfg.data.background_episodes,
+        seed=cfg.data.background_seed, head=cfg.data.bc_head, bc_steps=cfg.data.bc_steps,
+        num_envs=cfg.data.num_envs,
+    )
+    expert, expert_card = load_dataset(demos["observations"])
+    bg, bg_card = load_dataset(background, required_keys=("action",))
+    return {"expert": expert, "expert_card": expert_card, "background": bg, "background_card": bg_card}
+
+
+def make_replay_buffer(cfg: DictConfig, data: dict, transform=None, *, alpha=None) -> MixtureReplayBuffer:
+    alpha = cfg.loss.alpha if alpha is None else alpha
+    return MixtureReplayBuffer(
+        data["expert"] if alpha < 1 else None,
+        data["background"],
+        alpha=alpha,
+        batch_size=cfg.optim.batch_size,
+        storage=cfg.data.storage,
+        scratch_dir=os.path.join(cfg.output_dir, "rb_scratch"),
+        transform=transform,
+    )
+
+
+def make_models(cfg: DictConfig):
+    spec = task_spec(cfg.env.task)
+    actor = make_actor(
+        cfg.network.head, spec.obs_dim, action_spec_for(cfg.env.task), tuple(cfg.network.num_cells),
+        num_bins=cfg.network.num_bins, kernel_width=cfg.network.kernel_width,
+        encoder=cfg.network.encoder,
+    )
+    value = make_value_network(spec.obs_dim, tuple(cfg.network.num_cells), encoder=cfg.network.encoder)
+    return actor, value
+
+
+def make_discriminator_net(cfg: DictConfig):
+    spec = task_spec(cfg.env.task)
+    return make_discriminator(
+        spec.obs_dim, tuple(cfg.discriminator.num_cells), encoder=cfg.discriminator.encoder
+    )
+
+
+def make_updater(cfg: DictConfig, actor, value) -> VfOUpdater:
+    return VfOUpdater(
+        actor, value,
+        gamma=cfg.loss.gamma, temperature=cfg.loss.temperature, max_weight=cfg.loss.max_weight,
+        weight_normalization=cfg.loss.weight_normalization,
+        terminal_bootstrap=cfg.loss.terminal_bootstrap,
+        value_loss_function=cfg.loss.value_loss_function,
+        target_update_interval=cfg.loss.target_update_interval,
+        lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay,
+    )
+
+
+def make_logger(cfg: DictConfig, name: str):
+    if not cfg.logger.backend:
+        return None
+    kwargs = {}
+    if cfg.logger.backend == "wandb":
+        # offline: works with no account and no network; `wandb sync` uploads later
+        os.environ.setdefault("WANDB_MODE", "offline")
+        kwargs["wandb_kwargs"] = {"offline": True, "project": cfg.logger.project_name}
+    return get_logger(
+        cfg.logger.backend, logger_name=str(Path(cfg.output_dir) / "logs"), experiment_name=name,
+        **kwargs,
+    )
+
+
+def log_metrics(logger, metrics: dict, step: int) -> None:
+    if logger is None:
+        return
+    for key, value in metrics.items():
+        logger.log_scalar(key, float(value), step=step)
+
+
+def write_json(path: str | Path, obj: dict) -> None:
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=2) + "\n")
+    os.replace(tmp, path)
+
+
+def set_threads(cfg: DictConfig) -> None:
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))

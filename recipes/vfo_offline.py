@@ -1,0 +1,133 @@
+"""VfO offline: train on expert observations + background data, evaluate, plot.
+
+    python recipes/vfo_offline.py                       # VfO-bin on HalfCheetah-v5
+    python recipes/vfo_offline.py loss.reward=disc      # VfO-disc (pre-trained, frozen discriminator)
+    python recipes/vfo_offline.py loss.reward=true      # AWR oracle: true reward, background only
+    python recipes/vfo_offline.py logger.backend=wandb  # offline W&B run
+
+Datasets are generated on first use and cached under ``data.root`` (``$TORCHRL_VFO_DATA`` or
+``./data_cache``). Outputs go to ``output_dir``: logs, ``checkpoint.pt`` (re-running the same
+command resumes), ``results.json`` and ``learning_curve.png``.
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_vfo.data import evaluate_policy
+from torchrl_vfo.evaluation import plot_learning_curve
+from torchrl_vfo.trainers import fit, train_discriminator
+from torchrl_vfo.transforms import ObservationRewardTransform
+
+sys.path.insert(0, str(Path(__file__).parent))
+import utils  # noqa: E402
+
+
+@hydra.main(version_base="1.3", config_path="config", config_name="vfo_offline")
+def main(cfg: DictConfig) -> dict:
+    t_start = time.time()
+    utils.check_config(cfg)
+    utils.set_threads(cfg)
+    out_dir = Path(cfg.output_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+    torch.manual_seed(cfg.env.seed)
+
+    data = utils.make_datasets(cfg)
+    background_return = data["background_card"]["return_mean"]
+    expert_return = data["expert_card"]["return_mean"]
+    actor, value = utils.make_models(cfg)
+    updater = utils.make_updater(cfg, actor, value)
+    logger = utils.make_logger(cfg, cfg.exp_name)
+    ckpt_path = out_dir / "checkpoint.pt"
+
+    extra_state, transform, alpha = {}, None, cfg.loss.alpha
+    if cfg.loss.reward == "bin":
+        transform = ObservationRewardTransform()
+    elif cfg.loss.reward == "disc":
+        disc = utils.make_discriminator_net(cfg)
+        disc_path = out_dir / "discriminator.pt"
+        if disc_path.exists() and cfg.resume:
+            disc.load_state_dict(torch.load(disc_path, weights_only=True))
+            disc.eval().requires_grad_(False)
+        else:
+            rb = utils.make_replay_buffer(cfg, data)
+            stats = train_discriminator(disc, rb.sample, cfg.discriminator.steps, lr=cfg.optim.lr)
+            torch.save(disc.state_dict(), disc_path)
+            utils.log_metrics(logger, {f"discriminator/{k}": v for k, v in stats.items()}, 0)
+        transform = ObservationRewardTransform(disc)
+    else:  # the AWR oracle learns from the background data's own reward
+        alpha = 1.0
+    rb = utils.make_replay_buffer(cfg, data, transform, alpha=alpha)
+
+    def evaluate(step: int) -> dict:
+        res = evaluate_policy(
+            cfg.env.task, actor, cfg.eval.episodes, seed=10_000 + step,
+            num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration,
+        )
+        res.pop("returns")
+        return res
+
+    if cfg.compile:
+        updater.update = torch.compile(updater.update)
+    result = fit(
+        updater, rb.sample, cfg.optim.steps,
+        checkpoint_path=ckpt_path, checkpoint_every=cfg.checkpoint.every, resume=cfg.resume,
+        eval_every=cfg.eval.every, evaluate=evaluate,
+        log=lambda m, s: utils.log_metrics(logger, m, s), log_every=cfg.logger.log_every,
+        extra_state=extra_state, desc=f"VfO-{cfg.loss.reward}",
+    )
+    final = evaluate_policy(
+        cfg.env.task, actor, cfg.eval.final_episodes, seed=2_000_000,
+        num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration,
+    )
+    summary = {
+        "task": cfg.env.task,
+        "algorithm": f"vfo-{cfg.loss.reward}" if cfg.loss.reward != "true" else "awr-oracle",
+        "bc_demos": cfg.data.bc_demos,
+        "seed": cfg.env.seed,
+        "steps": result["step"],
+        "return_mean": final["return_mean"],
+        "return_std": final["return_std"],
+        "eval_episodes": final["num_episodes"],
+        "eval_exploration": cfg.eval.exploration,
+        "background_return": background_return,
+        "background_return_std": data["background_card"]["return_std"],
+        "expert_return": expert_return,
+        "improvement": final["return_mean"] - background_return,
+        "updates_per_s": result["updates_per_s"],
+        "wall_time_s": round(time.time() - t_start, 1),
+        "history": result["history"],
+    }
+    utils.write_json(out_dir / "results.json", summary)
+    utils.log_metrics(
+        logger,
+        {"final/return_mean": final["return_mean"], "final/return_std": final["return_std"],
+         "final/improvement": summary["improvement"]},
+        result["step"],
+    )
+    plot_learning_curve(
+        result["history"], out_dir / "learning_curve.png",
+        background_return=background_return, expert_return=expert_return,
+        title=f"{summary['algorithm']} on {cfg.env.task} (background: BC on {cfg.data.bc_demos} demos)",
+    )
+    print(
+        f"\n{cfg.env.task} {summary['algorithm']} after {result['step']} steps "
+        f"({summary['wall_time_s']:.0f} s):\n"
+        f"  background data return: {background_return:9.1f} ± {summary['background_return_std']:.1f}\n"
+        f"  expert return:          {expert_return:9.1f}\n"
+        f"  trained policy return:  {final['return_mean']:9.1f} ± {final['return_std']:.1f} "
+        f"({final['num_episodes']} episodes, {cfg.eval.exploration})\n"
+        f"  improvement:            {summary['improvement']:+9.1f}\n"
+        f"  outputs: {out_dir}/results.json, {out_dir}/learning_curve.png"
+    )
+    return {k: v for k, v in summary.items() if k != "history"}
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,55 @@
+"""Workarounds for TorchRL 0.15 issues hit by this project, each in one named place.
+
+1. ``torchrl.objectives.BCLoss.forward`` (0.15.0) runs the whole actor on the batch (computing
+   the distribution *and sampling an action*) and then calls ``actor.get_dist`` again to score
+   the expert action, so a stochastic actor is evaluated twice per step (about 1.6x the cost of
+   one forward+backward at paper sizes). :class:`SingleForwardBCLoss` scores the action from a
+   single ``get_dist`` call. ``tests/test_torchrl_fixes.py`` shows the double call.
+2. ``torchrl.data.MinariExperienceReplay`` returning zeros on first conversion: see the data
+   interop module (not used by the core).
+"""
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import dispatch
+from torchrl.objectives import BCLoss
+
+
+class SingleForwardBCLoss(BCLoss):
+    """:class:`torchrl.objectives.BCLoss` with one actor evaluation per step for stochastic actors.
+
+    Identical results to ``BCLoss`` (``-log pi(a|s)``, same reduction and output key
+    ``"loss_bc"``); falls back to ``BCLoss.forward`` whenever a custom ``loss_function`` or a
+    padding mask is configured, or the actions are integers.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_vfo._torchrl_fixes import SingleForwardBCLoss
+        >>> from torchrl_vfo.modules import make_discretized_actor
+        >>> spec = Bounded(-torch.ones(2), torch.ones(2), (2,))
+        >>> loss = SingleForwardBCLoss(make_discretized_actor(3, spec, (16,)))
+        >>> td = TensorDict(observation=torch.randn(4, 3), action=spec.rand((4,)), batch_size=[4])
+        >>> loss(td)["loss_bc"].shape
+        torch.Size([])
+    """
+
+    target_actor_network_params: TensorDictParams
+
+    @dispatch
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get(self.tensor_keys.action, None)
+        if (
+            self.loss_function is not None
+            or getattr(self.tensor_keys, "pad_mask", None) is not None
+            or action is None
+            or not action.is_floating_point()
+        ):
+            return super().forward(tensordict)
+        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+            dist = self.actor_network.get_dist(tensordict.select(*self.actor_network.in_keys))
+        loss = self._reduce_loss(-dist.log_prob(action), tensordict=tensordict)
+        self._clear_weakrefs(tensordict, "actor_network_params")
+        return TensorDict({"loss_bc": loss}, batch_size=tensordict.batch_size if loss.ndim else [])

@@ -1,0 +1,46 @@
+"""Atomic, ``weights_only`` checkpoints."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint file is corrupt or does not match the run."""
+
+
+def save_checkpoint(path: str | Path, state: dict) -> Path:
+    """Writes ``state`` to ``path`` through a temporary file, so a crash never leaves half a file.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_vfo.checkpoint import load_checkpoint, save_checkpoint
+        >>> p = save_checkpoint(tempfile.mkdtemp() + "/ckpt.pt", {"step": 3})
+        >>> load_checkpoint(p)["step"]
+        3
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+    return path
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    """Loads a checkpoint with ``weights_only=True``; raises :class:`CheckpointError` if unreadable."""
+    path = Path(path)
+    try:
+        state = torch.load(path, weights_only=True, map_location="cpu")
+    except FileNotFoundError:
+        raise
+    except Exception as err:  # noqa: BLE001 - any failure means an unusable file
+        raise CheckpointError(
+            f"Checkpoint {path} is corrupt or unreadable ({type(err).__name__}: {err}). It was left "
+            "in place; move it away (or run with resume=false) to start afresh."
+        ) from err
+    if not isinstance(state, dict):
+        raise CheckpointError(f"Checkpoint {path} does not hold a state dict.")
+    return state

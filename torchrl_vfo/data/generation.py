@@ -1,0 +1,160 @@
+"""Generating the datasets of an experiment: expert demonstrations and BC-policy background data.
+
+This is what makes ``python recipes/vfo_offline.py`` run with no download: the expert is a
+policy checkpoint shipped with the package; demonstrations are its rollouts with the actions
+set apart; the background data are rollouts of a BC policy trained on ``d`` of those
+demonstrations (one rung of the paper's SIBench ladder, Section 4.1 of
+https://arxiv.org/abs/2507.06701). Everything is cached on disk with a card.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+import tqdm
+from tensordict import TensorDictBase
+from torchrl._utils import logger as torchrl_logger
+from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
+from torchrl_vfo._torchrl_fixes import SingleForwardBCLoss
+
+from torchrl_vfo.data.experts import load_expert
+from torchrl_vfo.data.rollout import rollout_episodes
+from torchrl_vfo.data.store import dataset_exists, load_dataset, return_stats, save_dataset
+from torchrl_vfo.envs.gym import task_spec
+from torchrl_vfo.modules import make_actor
+
+EXPERT_KEYS = ("observation", "episode", "step", ("next", "observation"), ("next", "terminated"),
+               ("next", "truncated"), ("next", "done"))
+
+
+def action_spec_for(task: str) -> Bounded:
+    """The ``[-1, 1]^A`` action box of a locomotion task."""
+    dim = task_spec(task).action_dim
+    return Bounded(-torch.ones(dim), torch.ones(dim), (dim,))
+
+
+def select_episodes(data: TensorDictBase, num_episodes: int) -> TensorDictBase:
+    """The transitions of the first ``num_episodes`` episodes (by the ``"episode"`` index)."""
+    available = int(data["episode"].max()) + 1
+    if num_episodes > available:
+        raise ValueError(f"Asked for {num_episodes} episodes but the dataset has {available}.")
+    return data[data["episode"] < num_episodes]
+
+
+def train_bc(
+    actor,
+    data: TensorDictBase,
+    *,
+    steps: int,
+    batch_size: int = 256,
+    lr: float = 3e-4,
+    progress: bool = True,
+    desc: str = "BC",
+):
+    """Behaviour cloning of ``actor`` on ``data`` (observation, action) with TorchRL's ``BCLoss`` (single-forward fix)."""
+    if "action" not in data.keys():
+        raise KeyError("Behaviour cloning needs an 'action' entry in the data.")
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(data.numel()), batch_size=batch_size)
+    rb.extend(data.select("observation", "action"))
+    loss = SingleForwardBCLoss(actor)
+    optim = torch.optim.Adam(loss.parameters(), lr=lr)
+    for _ in tqdm.trange(steps, desc=desc, disable=not progress, leave=False):
+        out = loss(rb.sample())
+        optim.zero_grad()
+        out["loss_bc"].backward()
+        optim.step()
+    return actor
+
+
+def build_expert_demos(
+    root: str | Path,
+    task: str,
+    num_episodes: int,
+    *,
+    seed: int = 0,
+    expert_dir: str | Path | None = None,
+    exploration: str = "deterministic",
+    num_envs: int = 16,
+) -> dict:
+    """Rolls out the shipped expert into two datasets: ``observations`` (no action, no reward)
+    and ``actions`` (the same rows' actions and rewards, for privileged baselines only).
+
+    Returns the two paths. Cached: an existing complete pair is reused.
+    """
+    root = Path(root)
+    name = f"expert_n{num_episodes}_s{seed}_{exploration}"
+    obs_path, act_path = root / task / name / "observations", root / task / name / "actions"
+    if dataset_exists(obs_path) and dataset_exists(act_path):
+        return {"observations": obs_path, "actions": act_path}
+    actor, expert_card = load_expert(task, expert_dir)
+    torchrl_logger.info(f"Rolling out {num_episodes} expert episodes on {task}")
+    data, returns = rollout_episodes(
+        task, actor, num_episodes, num_envs=num_envs, seed=seed, exploration=exploration,
+        progress=True, desc="expert demos",
+    )
+    card = {
+        "kind": "expert",
+        "task": task,
+        "source_policy": f"expert ({expert_card.get('algorithm', 'unknown')})",
+        "expert_card_return_mean": expert_card.get("return_mean"),
+        "episodes": num_episodes,
+        "seed": seed,
+        "exploration": exploration,
+        **return_stats(returns),
+        "episode_returns": [float(r) for r in returns],
+    }
+    save_dataset(data.select(*EXPERT_KEYS), act_path.parent / "observations", card, overwrite=True)
+    actions = data.select("action", "episode", "step", ("next", "reward"))
+    save_dataset(actions, act_path, {**card, "kind": "expert_actions"}, overwrite=True)
+    return {"observations": obs_path, "actions": act_path}
+
+
+def build_bc_background(
+    root: str | Path,
+    task: str,
+    demos: dict,
+    num_demos: int,
+    num_episodes: int,
+    *,
+    seed: int = 0,
+    head: str = "discrete",
+    num_cells=(512, 512),
+    bc_steps: int = 5_000,
+    exploration: str = "random",
+    num_envs: int = 16,
+) -> Path:
+    """Trains BC on ``num_demos`` expert demonstrations and rolls it out into a background
+    dataset of ``num_episodes`` episodes (observations, actions, true rewards, termination).
+    Cached by its settings."""
+    root = Path(root)
+    path = root / task / f"background_bc{num_demos}_{head}_n{num_episodes}_s{seed}"
+    if dataset_exists(path):
+        return path
+    obs, _ = load_dataset(demos["observations"])
+    act, _ = load_dataset(demos["actions"])
+    merged = obs.to_tensordict()
+    merged.update(act.select("action").to_tensordict())
+    demos_td = select_episodes(merged, num_demos)
+    torch.manual_seed(seed)
+    spec = task_spec(task)
+    actor = make_actor(head, spec.obs_dim, action_spec_for(task), num_cells)
+    train_bc(actor, demos_td, steps=bc_steps, desc=f"BC on {num_demos} demos")
+    torchrl_logger.info(f"Rolling out the BC({num_demos}) policy for {num_episodes} episodes")
+    data, returns = rollout_episodes(
+        task, actor, num_episodes, num_envs=num_envs, seed=seed + 7919, exploration=exploration,
+        progress=True, desc=f"background BC({num_demos})",
+    )
+    card = {
+        "kind": "background",
+        "task": task,
+        "source_policy": f"BC ({head}, {list(num_cells)}) on {num_demos} expert demos",
+        "num_demos": num_demos,
+        "bc_steps": bc_steps,
+        "episodes": num_episodes,
+        "seed": seed,
+        "exploration": exploration,
+        **return_stats(returns),
+        "episode_returns": [float(r) for r in returns],
+    }
+    save_dataset(data, path, card, overwrite=True)
+    return path

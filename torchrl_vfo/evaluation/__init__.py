@@ -1,0 +1,5 @@
+"""Evaluation: rollouts, return statistics and figures."""
+from torchrl_vfo.data.rollout import evaluate_policy, summarize_returns
+from torchrl_vfo.evaluation.plots import plot_learning_curve
+
+__all__ = ["evaluate_policy", "plot_learning_curve", "summarize_returns"]

@@ -1,0 +1,52 @@
+"""Figures people look at: learning curves (PNG)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def plot_learning_curve(
+    history: list[dict],
+    path: str | Path,
+    *,
+    background_return: float | None = None,
+    expert_return: float | None = None,
+    title: str = "",
+) -> Path:
+    """Evaluated return (mean ± std) against gradient steps, with the background and expert
+    returns as reference lines; saved as a PNG.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_vfo.evaluation import plot_learning_curve
+        >>> h = [{"step": 1, "return_mean": 1.0, "return_std": 0.5}, {"step": 2, "return_mean": 2.0, "return_std": 0.5}]
+        >>> plot_learning_curve(h, tempfile.mkdtemp() + "/c.png", background_return=1.5).suffix
+        '.png'
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    if history:
+        steps = np.array([h["step"] for h in history])
+        mean = np.array([h["return_mean"] for h in history])
+        std = np.array([h.get("return_std", 0.0) for h in history])
+        ax.plot(steps, mean, marker="o", label="trained policy")
+        ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+    if background_return is not None:
+        ax.axhline(background_return, color="tab:gray", ls="--", label="background data")
+    if expert_return is not None:
+        ax.axhline(expert_return, color="tab:green", ls=":", label="expert")
+    ax.set_xlabel("gradient steps")
+    ax.set_ylabel("episode return")
+    ax.set_title(title)
+    ax.legend(loc="best")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,233 @@
+"""The VfO update (Algorithm 1) assembled from the loss modules, and an offline training loop."""
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+import tqdm
+from tensordict import TensorDictBase
+from torchrl.objectives import HardUpdate
+
+from torchrl_vfo.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_vfo.objectives import AWRPolicyLoss, StateValueTDLoss
+
+
+class VfOUpdater:
+    r"""One step of Algorithm 1 of https://arxiv.org/abs/2507.06701 (Bloesch et al., 2025).
+
+    Both losses are computed with the parameters of step ``k-1``, then the value and policy take
+    one Adam step each, then :class:`~torchrl.objectives.HardUpdate` counts the step (the
+    target value network is refreshed every ``target_update_interval`` steps).
+
+    Args:
+        actor: a TorchRL probabilistic actor.
+        value_network: ``v(s)`` (shared by both losses).
+
+    Keyword Args:
+        gamma, temperature, max_weight, weight_normalization, terminal_bootstrap: see
+            :class:`~torchrl_vfo.objectives.AWRPolicyLoss` and
+            :class:`~torchrl_vfo.objectives.StateValueTDLoss`.
+        value_loss_function (str): ``"l2"`` (paper).
+        target_update_interval (int): paper: ``200``.
+        lr (float): Adam learning rate of both networks (paper: ``3e-4``).
+        weight_decay (float): AdamW weight decay (paper: ``0`` on D4RL).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_vfo.modules import make_discretized_actor, make_value_network
+        >>> from torchrl_vfo.trainers import VfOUpdater
+        >>> spec = Bounded(-torch.ones(2), torch.ones(2), (2,))
+        >>> upd = VfOUpdater(make_discretized_actor(3, spec, (16,)), make_value_network(3, (16,)))
+        >>> batch = TensorDict({
+        ...     "observation": torch.randn(8, 3), "action": spec.rand((8,)),
+        ...     "is_expert": torch.arange(8).unsqueeze(-1) < 4,
+        ...     ("next", "observation"): torch.randn(8, 3),
+        ...     ("next", "reward"): (torch.arange(8).unsqueeze(-1) < 4).float(),
+        ...     ("next", "done"): torch.zeros(8, 1, dtype=torch.bool),
+        ...     ("next", "terminated"): torch.zeros(8, 1, dtype=torch.bool)}, [8])
+        >>> sorted(upd.update(batch).keys())[:3]
+        ['advantage', 'clip_fraction', 'log_prob']
+    """
+
+    def __init__(
+        self,
+        actor,
+        value_network,
+        *,
+        gamma: float = 0.99,
+        temperature: float = 1.0,
+        max_weight: float = 100.0,
+        weight_normalization: str = "none",
+        terminal_bootstrap: bool = True,
+        value_loss_function: str = "l2",
+        target_update_interval: int = 200,
+        lr: float = 3e-4,
+        weight_decay: float = 0.0,
+    ) -> None:
+        if target_update_interval < 1:
+            raise ValueError(f"target_update_interval must be >= 1, got {target_update_interval}.")
+        self.value_loss = StateValueTDLoss(
+            value_network, loss_function=value_loss_function, terminal_bootstrap=terminal_bootstrap
+        )
+        self.value_loss.make_value_estimator(gamma=gamma)
+        self.actor_loss = AWRPolicyLoss(
+            actor,
+            value_network,
+            temperature=temperature,
+            max_weight=max_weight,
+            weight_normalization=weight_normalization,
+            terminal_bootstrap=terminal_bootstrap,
+        )
+        self.actor_loss.make_value_estimator(gamma=gamma)
+        self.target_updater = HardUpdate(
+            self.value_loss, value_network_update_interval=target_update_interval
+        )
+        opt = torch.optim.AdamW if weight_decay > 0 else torch.optim.Adam
+        kwargs = {"lr": lr, "weight_decay": weight_decay}
+        self.value_optim = opt(self.value_loss.value_network_params.values(True, True), **kwargs)
+        self.actor_optim = opt(self.actor_loss.actor_network_params.values(True, True), **kwargs)
+        self.actor = actor
+        self.value_network = value_network
+
+    def update(self, batch: TensorDictBase) -> TensorDictBase:
+        """One VfO step on a mixed batch; returns the detached losses and diagnostics."""
+        value_out = self.value_loss(batch)
+        actor_out = self.actor_loss(batch)
+        self.value_optim.zero_grad(set_to_none=True)
+        self.actor_optim.zero_grad(set_to_none=True)
+        value_out["loss_value"].backward()
+        actor_out["loss_actor"].backward()
+        self.value_optim.step()
+        self.actor_optim.step()
+        self.target_updater.step()
+        return value_out.update(actor_out).detach()
+
+    def state_dict(self) -> dict:
+        return {
+            "value_loss": self.value_loss.state_dict(),
+            "actor_loss": self.actor_loss.state_dict(),
+            "value_optim": self.value_optim.state_dict(),
+            "actor_optim": self.actor_optim.state_dict(),
+            "target_counter": self.target_updater.counter,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.value_loss.load_state_dict(state["value_loss"])
+        self.actor_loss.load_state_dict(state["actor_loss"])
+        self.value_optim.load_state_dict(state["value_optim"])
+        self.actor_optim.load_state_dict(state["actor_optim"])
+        self.target_updater.counter = int(state["target_counter"])
+
+
+def fit(
+    updater,
+    sample: Callable[[], TensorDictBase],
+    num_steps: int,
+    *,
+    checkpoint_path: str | Path | None = None,
+    checkpoint_every: int = 5_000,
+    resume: bool = True,
+    eval_every: int = 10_000,
+    evaluate: Callable[[int], dict] | None = None,
+    log: Callable[[dict, int], None] | None = None,
+    log_every: int = 500,
+    extra_state: dict | None = None,
+    desc: str = "VfO",
+) -> dict:
+    """Runs ``num_steps`` updates with periodic evaluation, logging and resumable checkpoints.
+
+    ``updater`` has ``update(batch)``, ``state_dict()`` and ``load_state_dict()`` (e.g.
+    :class:`VfOUpdater`). The checkpoint holds the updater, the step, the evaluation history,
+    the torch RNG state and ``extra_state`` (e.g. a discriminator's weights); with
+    ``resume=True`` an existing checkpoint is continued. Returns ``{"history": [...], "step":
+    ..., "updates_per_s": ...}``.
+    """
+    history: list[dict] = []
+    step = 0
+    checkpoint_path = Path(checkpoint_path) if checkpoint_path is not None else None
+    if checkpoint_path is not None and checkpoint_path.exists():
+        if resume:
+            state = load_checkpoint(checkpoint_path)
+            try:
+                updater.load_state_dict(state["updater"])
+            except (KeyError, RuntimeError) as err:
+                raise CheckpointError(
+                    f"Checkpoint {checkpoint_path} does not match this run's networks: {err}. It "
+                    "was left in place; use another output directory or resume=false."
+                ) from err
+            step, history = int(state["step"]), list(state["history"])
+            torch.set_rng_state(state["rng"])
+        else:
+            backup = checkpoint_path.with_name(f"{checkpoint_path.name}.bak-{int(time.time())}")
+            checkpoint_path.rename(backup)
+
+    def checkpoint() -> None:
+        if checkpoint_path is not None:
+            save_checkpoint(
+                checkpoint_path,
+                {
+                    "updater": updater.state_dict(),
+                    "step": step,
+                    "history": history,
+                    "rng": torch.get_rng_state(),
+                    **(extra_state or {}),
+                },
+            )
+
+    pbar = tqdm.tqdm(total=num_steps, initial=step, desc=desc)
+    t0, start = time.perf_counter(), step
+    metrics = None
+    while step < num_steps:
+        metrics = updater.update(sample())
+        step += 1
+        pbar.update(1)
+        if log is not None and step % log_every == 0:
+            log({f"train/{k}": float(v) for k, v in metrics.items()}, step)
+        if evaluate is not None and (step % eval_every == 0 or step == num_steps):
+            result = {"step": step, **evaluate(step)}
+            history.append(result)
+            pbar.set_postfix(ret=f"{result.get('return_mean', float('nan')):.0f}")
+            if log is not None:
+                log({f"eval/{k}": v for k, v in result.items() if isinstance(v, (int, float))}, step)
+        if step % checkpoint_every == 0 or step == num_steps:
+            checkpoint()
+    pbar.close()
+    elapsed = time.perf_counter() - t0
+    return {
+        "history": history,
+        "step": step,
+        "updates_per_s": (step - start) / elapsed if step > start else None,
+    }
+
+
+def train_discriminator(
+    discriminator,
+    sample: Callable[[], TensorDictBase],
+    num_steps: int,
+    *,
+    lr: float = 3e-4,
+    desc: str = "discriminator",
+) -> dict:
+    """Pre-trains a state discriminator with the ORIL loss (VfO-disc) on mixed batches.
+
+    Returns the last step's diagnostics (floats). The discriminator is left in ``eval`` mode and
+    its parameters frozen (``requires_grad=False``), ready for
+    :class:`~torchrl_vfo.transforms.ObservationRewardTransform`.
+    """
+    from torchrl_vfo.objectives import DiscriminatorLoss
+
+    loss = DiscriminatorLoss(discriminator)
+    optim = torch.optim.Adam(loss.parameters(), lr=lr)
+    out = None
+    for _ in tqdm.trange(num_steps, desc=desc, leave=False):
+        out = loss(sample())
+        optim.zero_grad(set_to_none=True)
+        out["loss_discriminator"].backward()
+        optim.step()
+    discriminator.eval()
+    discriminator.requires_grad_(False)
+    return {} if out is None else {k: float(v) for k, v in out.detach().items()}
