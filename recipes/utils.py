@@ -16,7 +16,7 @@ from torchrl_vfo.envs import task_spec
 from torchrl_vfo.modules import make_actor, make_discriminator, make_value_network
 from torchrl_vfo.trainers import VfOUpdater
 
-REWARDS = ("bin", "disc", "true")
+REWARDS = ("bin", "disc", "env")
 
 
 def check_config(cfg: DictConfig) -> None:

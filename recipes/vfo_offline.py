@@ -2,7 +2,7 @@
 
     python recipes/vfo_offline.py                       # VfO-bin on HalfCheetah-v5
     python recipes/vfo_offline.py loss.reward=disc      # VfO-disc (pre-trained, frozen discriminator)
-    python recipes/vfo_offline.py loss.reward=true      # AWR oracle: true reward, background only
+    python recipes/vfo_offline.py loss.reward=env       # AWR oracle: true reward, background only
     python recipes/vfo_offline.py logger.backend=wandb  # offline W&B run
 
 Datasets are generated on first use and cached under ``data.root`` (``$TORCHRL_VFO_DATA`` or
@@ -88,7 +88,7 @@ def main(cfg: DictConfig) -> dict:
     )
     summary = {
         "task": cfg.env.task,
-        "algorithm": f"vfo-{cfg.loss.reward}" if cfg.loss.reward != "true" else "awr-oracle",
+        "algorithm": f"vfo-{cfg.loss.reward}" if cfg.loss.reward != "env" else "awr-oracle",
         "bc_demos": cfg.data.bc_demos,
         "seed": cfg.env.seed,
         "steps": result["step"],

@@ -22,7 +22,7 @@ network:
   kernel_width: 2.0
   encoder: none               # none | multiscale
 loss:
-  reward: bin                 # bin (VfO-bin) | disc (VfO-disc) | true (AWR oracle, true reward, background only)
+  reward: bin                 # bin (VfO-bin) | disc (VfO-disc) | env (AWR oracle: the env reward, background only)
   alpha: 0.5                  # background share of each batch
   gamma: 0.99
   temperature: 1.0

@@ -54,7 +54,7 @@ def train_bc(
     """Behaviour cloning of ``actor`` on ``data`` (observation, action) with TorchRL's ``BCLoss`` (single-forward fix)."""
     if "action" not in data.keys():
         raise KeyError("Behaviour cloning needs an 'action' entry in the data.")
-    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(data.numel()), batch_size=batch_size)
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(data.batch_size.numel()), batch_size=batch_size)
     rb.extend(data.select("observation", "action"))
     loss = SingleForwardBCLoss(actor)
     optim = torch.optim.Adam(loss.parameters(), lr=lr)

@@ -126,7 +126,7 @@ class MixtureReplayBuffer:
             buffer = TensorDictReplayBuffer(
                 storage=self._make_storage(data, name), sampler=RandomSampler(), batch_size=None
             )
-            if self._storage_kind != "inplace" and data.numel():
+            if self._storage_kind != "inplace" and data.batch_size.numel():
                 buffer.extend(data)
         else:
             raise TypeError(

@@ -79,7 +79,7 @@ def save_dataset(data: TensorDictBase, path: str | Path, card: dict, *, overwrit
         (torch.Size([4]), 4)
     """
     path = Path(path)
-    if data.batch_dims != 1 or data.numel() == 0:
+    if data.batch_dims != 1 or data.batch_size.numel() == 0:
         raise ValueError(
             f"A dataset must be a non-empty flat tensordict, got batch_size {tuple(data.batch_size)}."
         )
@@ -91,7 +91,7 @@ def save_dataset(data: TensorDictBase, path: str | Path, card: dict, *, overwrit
         data.memmap(tmp / DATA)
         full_card = {
             **card,
-            "num_transitions": int(data.numel()),
+            "num_transitions": int(data.batch_size.numel()),
             "keys": sorted(str(k) for k in data.keys(True, True)),
             "format_version": FORMAT_VERSION,
             "versions": versions(),
@@ -132,9 +132,9 @@ def load_dataset(
         data = TensorDict.load_memmap(path / DATA)
     except Exception as err:  # noqa: BLE001 - any failure means unreadable data
         raise DatasetError(f"Dataset {path} cannot be read ({type(err).__name__}: {err}).") from err
-    if data.numel() != card.get("num_transitions"):
+    if data.batch_size.numel() != card.get("num_transitions"):
         raise DatasetError(
-            f"Dataset {path} holds {data.numel()} transitions but its card says "
+            f"Dataset {path} holds {data.batch_size.numel()} transitions but its card says "
             f"{card.get('num_transitions')}: it is truncated or corrupt."
         )
     missing = [k for k in required_keys if k not in data.keys(include_nested=True)]

@@ -249,6 +249,8 @@ class AWRPolicyLoss(LossModule):
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """Returns the (reduced) weighted log-likelihood loss and detached metadata."""
         background, mask = self._background(tensordict)
+        if background.batch_size.numel() == 0:
+            return self._empty_loss(tensordict)
         advantage = self.advantage(background).squeeze(-1)
         weights, clipped = advantage_weights(
             advantage, self.temperature, self.max_weight, self.weight_normalization
@@ -281,6 +283,14 @@ class AWRPolicyLoss(LossModule):
         }
         self._clear_weakrefs(tensordict, "actor_network_params", "value_network_params")
         return loss, metadata
+
+    def _empty_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
+        """A batch with no background row: a zero loss still connected to the actor."""
+        zero = sum(p.sum() * 0.0 for p in self.actor_network_params.values(True, True))
+        if self.reduction == "none":
+            zero = zero.expand(tensordict.batch_size)
+        metadata = {k: torch.zeros(()) for k in self.out_keys[1:]}
+        return zero, metadata
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:

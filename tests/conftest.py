@@ -1,0 +1,58 @@
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded
+
+OBS, ACT = 3, 2
+
+
+@pytest.fixture(autouse=True)
+def _seed():
+    torch.manual_seed(0)
+
+
+@pytest.fixture
+def spec():
+    return Bounded(-torch.ones(ACT), torch.ones(ACT), (ACT,))
+
+
+def make_transitions(
+    n: int,
+    *,
+    obs_dim: int = OBS,
+    act_dim: int | None = ACT,
+    reward: bool = True,
+    n_expert: int = 0,
+    terminated_every: int = 0,
+    truncated_every: int = 0,
+) -> TensorDict:
+    """Random TED transitions; the first ``n_expert`` rows are flagged expert."""
+    td = TensorDict(
+        {
+            "observation": torch.randn(n, obs_dim),
+            ("next", "observation"): torch.randn(n, obs_dim),
+            ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool),
+            ("next", "truncated"): torch.zeros(n, 1, dtype=torch.bool),
+        },
+        batch_size=[n],
+    )
+    if terminated_every:
+        td["next", "terminated"][::terminated_every] = True
+    if truncated_every:
+        td["next", "truncated"][1::truncated_every] = True
+    td["next", "done"] = td["next", "terminated"] | td["next", "truncated"]
+    if act_dim is not None:
+        td["action"] = torch.rand(n, act_dim) * 2 - 1
+    if reward:
+        td["next", "reward"] = torch.randn(n, 1)
+    if n_expert:
+        td["is_expert"] = (torch.arange(n) < n_expert).unsqueeze(-1)
+    return td
+
+
+def assert_td_unchanged(before: TensorDict, after: TensorDict) -> None:
+    assert set(before.keys(True, True)) == set(after.keys(True, True))
+    for key in before.keys(True, True):
+        torch.testing.assert_close(before.get(key), after.get(key), equal_nan=True)

@@ -1,0 +1,38 @@
+"""Expert checkpoints: the shipped expert, round trip, corrupt files."""
+from __future__ import annotations
+
+import pytest
+import torch
+
+from torchrl_vfo.data import load_expert, save_expert
+from torchrl_vfo.data.experts import EXPERTS_DIR
+from torchrl_vfo.data.generation import action_spec_for
+from torchrl_vfo.modules import make_tanh_normal_actor
+
+
+def test_round_trip(tmp_path):
+    actor = make_tanh_normal_actor(17, action_spec_for("HalfCheetah-v5"), (8,))
+    save_expert(tmp_path, actor, {"task": "HalfCheetah-v5", "num_cells": [8]})
+    loaded, card = load_expert("HalfCheetah-v5", tmp_path)
+    for (k, a), b in zip(actor.state_dict().items(), loaded.state_dict().values()):
+        torch.testing.assert_close(a, b)
+
+
+def test_missing_and_corrupt(tmp_path):
+    with pytest.raises(FileNotFoundError, match="train_expert.py"):
+        load_expert("Hopper-v5", tmp_path)
+    actor = make_tanh_normal_actor(17, action_spec_for("HalfCheetah-v5"), (8,))
+    save_expert(tmp_path, actor, {"task": "HalfCheetah-v5", "num_cells": [8]})
+    (tmp_path / "HalfCheetah-v5.pt").write_bytes(b"garbage")
+    with pytest.raises(RuntimeError, match="corrupt"):
+        load_expert("HalfCheetah-v5", tmp_path)
+    (tmp_path / "HalfCheetah-v5.json").write_text("{")
+    with pytest.raises(RuntimeError, match="card"):
+        load_expert("HalfCheetah-v5", tmp_path)
+
+
+@pytest.mark.skipif(not (EXPERTS_DIR / "HalfCheetah-v5.pt").exists(), reason="expert not shipped")
+def test_shipped_halfcheetah_expert_card():
+    actor, card = load_expert("HalfCheetah-v5")
+    assert card["eval_episodes"] >= 20 and "command" in card
+    assert card["return_mean"] > 1000

@@ -1,0 +1,96 @@
+"""End-to-end smoke tests of recipes/vfo_offline.py on tiny settings."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from hydra import compose, initialize_config_dir
+
+from torchrl_vfo.data import save_expert
+from torchrl_vfo.data.generation import action_spec_for
+from torchrl_vfo.modules import make_tanh_normal_actor
+
+ROOT = Path(__file__).resolve().parents[2]
+RECIPE = ROOT / "recipes" / "vfo_offline.py"
+TINY = [
+    "data.expert_episodes=3", "data.background_episodes=3", "data.bc_steps=20", "data.num_envs=3",
+    "network.num_cells=[16,16]", "discriminator.num_cells=[16]", "discriminator.steps=10",
+    "optim.batch_size=32", "eval.episodes=2", "eval.final_episodes=2", "eval.num_envs=2",
+    "logger.log_every=5", "checkpoint.every=10",
+]
+
+
+@pytest.fixture(scope="module")
+def expert_dir(tmp_path_factory):
+    path = tmp_path_factory.mktemp("expert")
+    torch.manual_seed(0)
+    actor = make_tanh_normal_actor(17, action_spec_for("HalfCheetah-v5"), (16,))
+    save_expert(path, actor, {"task": "HalfCheetah-v5", "num_cells": [16], "return_mean": 0.0})
+    return path
+
+
+def run(tmp_path, expert_dir, *overrides):
+    env = {**os.environ, "TORCHRL_VFO_DATA": str(tmp_path / "data")}
+    cmd = [sys.executable, str(RECIPE), f"data.expert_dir={expert_dir}", f"output_dir={tmp_path / 'out'}",
+           *TINY, *overrides]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def test_vfo_bin_end_to_end_and_resume(tmp_path, expert_dir):
+    proc = run(tmp_path, expert_dir, "optim.steps=20", "eval.every=10")
+    out = tmp_path / "out"
+    res = json.loads((out / "results.json").read_text())
+    assert res["steps"] == 20 and res["algorithm"] == "vfo-bin"
+    for key in ("return_mean", "return_std", "background_return", "expert_return", "improvement"):
+        assert isinstance(res[key], float)
+    assert (out / "learning_curve.png").stat().st_size > 1000
+    assert list((out / "logs").rglob("*.csv")), "CSV logs written"
+    assert "trained policy return" in proc.stdout and "background data return" in proc.stdout
+    cards = list((tmp_path / "data").rglob("card.json"))
+    assert len(cards) == 3  # expert observations, expert actions, background
+    obs_card = next(c for c in cards if c.parent.name == "observations")
+    assert "action" not in json.loads(obs_card.read_text())["keys"]
+    # a longer run with the same output dir resumes from the checkpoint
+    run(tmp_path, expert_dir, "optim.steps=30", "eval.every=10")
+    res = json.loads((out / "results.json").read_text())
+    assert [h["step"] for h in res["history"]] == [10, 20, 30]
+
+
+@pytest.mark.parametrize("reward", ["disc", "env"])
+def test_other_rewards_end_to_end(tmp_path, expert_dir, reward):
+    run(tmp_path, expert_dir, f"loss.reward={reward}", "optim.steps=10", "eval.every=10",
+        "network.head=tanh_normal", "network.encoder=multiscale")
+    res = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert res["algorithm"] == ("vfo-disc" if reward == "disc" else "awr-oracle")
+    if reward == "disc":
+        assert (tmp_path / "out" / "discriminator.pt").exists()
+
+
+def cfg_with(*overrides):
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        return compose("vfo_offline", overrides=list(overrides))
+
+
+@pytest.mark.parametrize(
+    "override,match",
+    [
+        ("loss.reward=gail", "loss.reward"),
+        ("loss.alpha=1.5", "alpha"),
+        ("optim.steps=0", "optim.steps"),
+        ("data.bc_demos=100", "bc_demos"),
+        ("env.task=Pong-v5", "Unknown task"),
+    ],
+)
+def test_bad_config_fails_before_any_work(override, match):
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import utils
+
+    with pytest.raises(ValueError, match=match):
+        utils.check_config(cfg_with(override))

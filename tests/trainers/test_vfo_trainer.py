@@ -1,0 +1,84 @@
+"""VfOUpdater and the resumable fit loop."""
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import make_transitions
+
+from torchrl_vfo.checkpoint import CheckpointError
+from torchrl_vfo.data import MixtureReplayBuffer
+from torchrl_vfo.modules import make_discretized_actor, make_value_network
+from torchrl_vfo.trainers import VfOUpdater, fit
+from torchrl_vfo.transforms import ObservationRewardTransform
+
+
+def make_rb():
+    return MixtureReplayBuffer(
+        make_transitions(64, act_dim=None, reward=False), make_transitions(64), batch_size=16,
+        transform=ObservationRewardTransform(),
+    )
+
+
+def make_updater(spec, interval=5):
+    torch.manual_seed(0)
+    return VfOUpdater(make_discretized_actor(3, spec, (16,), num_bins=11), make_value_network(3, (16,)),
+                      target_update_interval=interval)
+
+
+def test_update_steps_both_networks_and_target(spec):
+    upd = make_updater(spec, interval=3)
+    rb = make_rb()
+    v0 = upd.value_loss.value_network_params.clone()
+    a0 = upd.actor_loss.actor_network_params.clone()
+    t0 = upd.value_loss.target_value_network_params.clone()
+    for _ in range(2):
+        out = upd.update(rb.sample())
+    assert {"loss_value", "loss_actor", "weight_mean"} <= set(out.keys())
+    assert not torch.allclose(v0["module", "1", "0", "weight"], upd.value_loss.value_network_params["module", "1", "0", "weight"])
+    assert (a0 != upd.actor_loss.actor_network_params).any()
+    assert (t0 == upd.value_loss.target_value_network_params).all()  # not yet refreshed
+    upd.update(rb.sample())
+    assert (upd.value_loss.target_value_network_params == upd.value_loss.value_network_params).all()
+
+
+def test_fit_resumes_exactly(tmp_path, spec):
+    rb = make_rb()
+    ckpt = tmp_path / "ckpt.pt"
+    torch.manual_seed(1)
+    full = make_updater(spec)
+    torch.manual_seed(1)
+    fit(full, rb.sample, 10, checkpoint_path=tmp_path / "full.pt", evaluate=lambda s: {"return_mean": 0.0}, eval_every=5)
+    torch.manual_seed(1)
+    part = make_updater(spec)
+    torch.manual_seed(1)
+    fit(part, rb.sample, 6, checkpoint_path=ckpt, checkpoint_every=3, evaluate=lambda s: {"return_mean": 0.0}, eval_every=5)
+    resumed = make_updater(spec)
+    res = fit(resumed, rb.sample, 10, checkpoint_path=ckpt, evaluate=lambda s: {"return_mean": 0.0}, eval_every=5)
+    # the interrupted run evaluated at its last step (6) too; the history carries over
+    assert res["step"] == 10 and [h["step"] for h in res["history"]] == [5, 6, 10]
+    torch.testing.assert_close(
+        resumed.actor_loss.actor_network_params.to_dict(), full.actor_loss.actor_network_params.to_dict()
+    )
+
+
+def test_corrupt_checkpoint_is_reported_and_kept(tmp_path, spec):
+    ckpt = tmp_path / "ckpt.pt"
+    ckpt.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="corrupt"):
+        fit(make_updater(spec), make_rb().sample, 2, checkpoint_path=ckpt)
+    assert ckpt.read_bytes() == b"not a checkpoint"  # nothing already written is lost
+
+
+def test_fresh_start_backs_up_old_checkpoint(tmp_path, spec):
+    ckpt = tmp_path / "ckpt.pt"
+    fit(make_updater(spec), make_rb().sample, 2, checkpoint_path=ckpt)
+    fit(make_updater(spec), make_rb().sample, 2, checkpoint_path=ckpt, resume=False)
+    assert len(list(tmp_path.glob("ckpt.pt.bak-*"))) == 1 and ckpt.exists()
+
+
+def test_mismatched_checkpoint(tmp_path, spec):
+    ckpt = tmp_path / "ckpt.pt"
+    fit(make_updater(spec), make_rb().sample, 2, checkpoint_path=ckpt)
+    other = VfOUpdater(make_discretized_actor(3, spec, (8,), num_bins=11), make_value_network(3, (8,)))
+    with pytest.raises(CheckpointError, match="does not match"):
+        fit(other, make_rb().sample, 4, checkpoint_path=ckpt)
