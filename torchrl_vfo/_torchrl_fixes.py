@@ -10,7 +10,6 @@
 """
 from __future__ import annotations
 
-import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import dispatch
 from torchrl.objectives import BCLoss

@@ -14,7 +14,7 @@ def test_round_trip(tmp_path):
     actor = make_tanh_normal_actor(17, action_spec_for("HalfCheetah-v5"), (8,))
     save_expert(tmp_path, actor, {"task": "HalfCheetah-v5", "num_cells": [8]})
     loaded, card = load_expert("HalfCheetah-v5", tmp_path)
-    for (k, a), b in zip(actor.state_dict().items(), loaded.state_dict().values()):
+    for a, b in zip(actor.state_dict().values(), loaded.state_dict().values()):
         torch.testing.assert_close(a, b)
 
 

@@ -15,8 +15,8 @@ import tqdm
 from tensordict import TensorDictBase
 from torchrl._utils import logger as torchrl_logger
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
-from torchrl_vfo._torchrl_fixes import SingleForwardBCLoss
 
+from torchrl_vfo._torchrl_fixes import SingleForwardBCLoss
 from torchrl_vfo.data.experts import load_expert
 from torchrl_vfo.data.rollout import rollout_episodes
 from torchrl_vfo.data.store import dataset_exists, load_dataset, return_stats, save_dataset

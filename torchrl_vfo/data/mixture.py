@@ -4,7 +4,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
-from tensordict import TensorDict, TensorDictBase
+from tensordict import TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.data import (
     LazyMemmapStorage,
@@ -106,6 +106,7 @@ class MixtureReplayBuffer:
         self.is_expert_key = is_expert_key
         self._storage_kind = storage
         self._scratch_dir = scratch_dir
+        self._owned: set[int] = set()
         self.expert = self._as_buffer(expert, "expert", needed=alpha < 1.0)
         self.background = self._as_buffer(background, "background", needed=alpha > 0.0)
         self._check_and_plan(needs_action=alpha > 0.0)
@@ -128,6 +129,7 @@ class MixtureReplayBuffer:
             )
             if self._storage_kind != "inplace" and data.batch_size.numel():
                 buffer.extend(data)
+            self._owned.add(id(buffer))
         else:
             raise TypeError(
                 f"The {name} dataset must be a TensorDict or a TorchRL ReplayBuffer, "
@@ -179,6 +181,13 @@ class MixtureReplayBuffer:
             self._common = sorted(exp_keys or bg_keys, key=str)
             self._background_only = {}
 
+    def _draw(self, buffer: ReplayBuffer, n: int) -> TensorDictBase:
+        if id(buffer) in self._owned:
+            # a buffer built here has no transform: skip the wrapper, keep its sampler and storage
+            index, _ = buffer.sampler.sample(buffer.storage, n)
+            return buffer.storage[index]
+        return buffer.sample(batch_size=n)
+
     def split(self, batch_size: int | None = None) -> tuple[int, int]:
         """``(n_expert, n_background)`` rows of a batch of ``batch_size`` rows."""
         batch_size = self.batch_size if batch_size is None else int(batch_size)
@@ -190,12 +199,12 @@ class MixtureReplayBuffer:
         n_expert, n_background = self.split(batch_size)
         parts = []
         if n_expert:
-            exp = self.expert.sample(batch_size=n_expert).select(*self._common)
+            exp = self._draw(self.expert, n_expert).select(*self._common)
             for key, proto in self._background_only.items():
                 exp.set(key, torch.full((n_expert, *proto.shape[1:]), _fill_value(proto.dtype), dtype=proto.dtype))
             parts.append(exp)
         if n_background:
-            bg = self.background.sample(batch_size=n_background)
+            bg = self._draw(self.background, n_background)
             parts.append(bg.select(*self._common, *self._background_only))
         batch = parts[0] if len(parts) == 1 else torch.cat(parts, 0)
         flag = torch.zeros(n_expert + n_background, 1, dtype=torch.bool)

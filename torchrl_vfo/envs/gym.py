@@ -5,8 +5,8 @@ networks, the datasets on disk and the environments agree on one dtype.
 """
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Callable
 
 import gymnasium as gym
 from torchrl.envs import Compose, DoubleToFloat, GymEnv, RewardSum, TransformedEnv

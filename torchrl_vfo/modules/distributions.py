@@ -72,7 +72,7 @@ class DiscretizedActionDistribution(D.Distribution):
         centres = self.centres.expand(*idx.shape, self.num_bins)
         return centres.gather(-1, idx.unsqueeze(-1)).squeeze(-1)
 
-    def sample(self, sample_shape=torch.Size()) -> torch.Tensor:
+    def sample(self, sample_shape=()) -> torch.Tensor:  # noqa: D102
         probs = self.logits.exp()
         flat = probs.reshape(-1, self.num_bins)
         n = int(torch.Size(sample_shape).numel())

@@ -19,8 +19,10 @@ from torchrl_vfo.objectives.common import (
     advantage_weights,
     check_finite,
     check_positive,
-    require_keys,
-    run_value,
+    gather,
+    holds_module_tensors,
+    next_key,
+    run_value_on,
     td_target,
 )
 
@@ -157,6 +159,8 @@ class AWRPolicyLoss(LossModule):
         self.reduction = reduction
         self.convert_to_functional(actor_network, "actor_network")
         self.convert_to_functional(value_network, "value_network", create_target_params=False)
+        self._swap_actor = not holds_module_tensors(self.actor_network, self.actor_network_params)
+        self._swap_value = not holds_module_tensors(self.value_network, self.value_network_params)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         if self._value_estimator is not None:
@@ -211,54 +215,74 @@ class AWRPolicyLoss(LossModule):
             **hyperparams,
         )
 
-    def _background(self, tensordict: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor | None]:
-        """The background rows (all rows when there is no expert flag) and the row mask."""
+    def _background_index(self, tensordict: TensorDictBase) -> torch.Tensor | None:
+        """Indices of the background rows (``None``: every row, as there is no expert flag)."""
         flag = tensordict.get(self.tensor_keys.is_expert, None)
         if flag is None:
-            require_keys(tensordict, self.in_keys, type(self).__name__)
-            return tensordict.select(*self.in_keys), None
+            return None
         if flag.dtype != torch.bool or flag.shape != (*tensordict.batch_size, 1):
             raise ValueError(
                 f"{self.tensor_keys.is_expert!r} must be a bool tensor of shape "
                 f"{(*tensordict.batch_size, 1)}, got {flag.dtype} {tuple(flag.shape)}."
             )
-        mask = ~flag.squeeze(-1)
-        keys = [k for k in self.in_keys if k != self.tensor_keys.action]
-        require_keys(tensordict, keys, type(self).__name__)
-        background = tensordict.select(*keys)[mask]
-        if bool(mask.any()):
-            require_keys(tensordict, [self.tensor_keys.action], type(self).__name__)
-            background.set(self.tensor_keys.action, tensordict.get(self.tensor_keys.action)[mask])
-        return background, mask
+        return (~flag.squeeze(-1)).nonzero().squeeze(-1)
 
-    def advantage(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """``A = r + gamma * v(s') - v(s)`` (no gradient), shape ``[..., 1]``."""
+    def _advantage(self, data: dict) -> torch.Tensor:
+        keys = self.tensor_keys
+        obs_keys = list(self.value_network.in_keys)
         with torch.no_grad():
-            params = self.value_network_params.detach()
-            value = run_value(self.value_network, params, tensordict, self.tensor_keys.value)
-            next_value = run_value(
-                self.value_network, params, tensordict.get("next"), self.tensor_keys.value
+            # v(s) and v(s') share parameters: one forward pass over both
+            both = {k: torch.cat([data[k], data[next_key(k)]], 0) for k in obs_keys}
+            values = run_value_on(
+                self.value_network, self.value_network_params, both, keys.value,
+                swap=self._swap_value,
             )
+            n = values.shape[0] // 2
             target = td_target(
-                self.value_estimator, tensordict, next_value, terminal_bootstrap=self.terminal_bootstrap
+                data[next_key(keys.reward)],
+                values[n:],
+                data[next_key(keys.terminated)],
+                self.value_estimator.gamma,
+                terminal_bootstrap=self.terminal_bootstrap,
             )
-            advantage = target - value
+            advantage = target - values[:n]
             check_finite(advantage, "The advantage")
         return advantage
 
+    def _value_keys(self) -> list:
+        obs_keys = list(self.value_network.in_keys)
+        keys = self.tensor_keys
+        return [*obs_keys, *map(next_key, obs_keys), next_key(keys.reward), next_key(keys.terminated)]
+
+    def advantage(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """``A = r + gamma * v(s') - v(s)`` of every row (no gradient), shape ``[..., 1]``."""
+        return self._advantage(gather(tensordict, self._value_keys(), type(self).__name__))
+
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """Returns the (reduced) weighted log-likelihood loss and detached metadata."""
-        background, mask = self._background(tensordict)
-        if background.batch_size.numel() == 0:
+        index = self._background_index(tensordict)
+        if index is not None and index.numel() == 0:
             return self._empty_loss(tensordict)
-        advantage = self.advantage(background).squeeze(-1)
+        name = type(self).__name__
+        actor_keys = list(self.actor_network.in_keys)
+        data = gather(
+            tensordict,
+            list(dict.fromkeys([*self._value_keys(), *actor_keys, self.tensor_keys.action])),
+            name,
+            index,
+        )
+        advantage = self._advantage(data).squeeze(-1)
         weights, clipped = advantage_weights(
             advantage, self.temperature, self.max_weight, self.weight_normalization
         )
-        action = background.get(self.tensor_keys.action)
+        action = data[self.tensor_keys.action]
         check_finite(action, "The background actions")
-        with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-            dist = self.actor_network.get_dist(background.select(*self.actor_network.in_keys))
+        actor_in = TensorDict({k: data[k] for k in actor_keys}, batch_size=action.shape[:1])
+        if self._swap_actor:
+            with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
+                dist = self.actor_network.get_dist(actor_in)
+        else:
+            dist = self.actor_network.get_dist(actor_in)
         log_prob = dist.log_prob(action)
         if log_prob.shape != weights.shape:
             raise RuntimeError(
@@ -267,19 +291,20 @@ class AWRPolicyLoss(LossModule):
             )
         loss = -(weights * log_prob)
         if self.reduction == "none":
-            if mask is not None:
-                loss = torch.zeros(mask.shape, dtype=loss.dtype, device=loss.device).masked_scatter(mask, loss)
-        elif self.reduction == "sum" or loss.numel() == 0:
+            if index is not None:
+                loss = torch.zeros(
+                    tensordict.batch_size, dtype=loss.dtype, device=loss.device
+                ).index_put((index,), loss)
+        elif self.reduction == "sum":
             loss = loss.sum()
         else:
             loss = loss.mean()
-        n = max(weights.numel(), 1)
         metadata = {
-            "weight_mean": weights.sum() / n,
-            "weight_max": weights.max() if weights.numel() else weights.sum(),
-            "clip_fraction": clipped.float().sum() / n,
-            "advantage": advantage.sum() / n,
-            "log_prob": log_prob.detach().sum() / n,
+            "weight_mean": weights.mean(),
+            "weight_max": weights.max(),
+            "clip_fraction": clipped.float().mean(),
+            "advantage": advantage.mean(),
+            "log_prob": log_prob.detach().mean(),
         }
         self._clear_weakrefs(tensordict, "actor_network_params", "value_network_params")
         return loss, metadata

@@ -8,9 +8,10 @@ Paper: Bloesch et al. (2025), "Value from Observations", https://arxiv.org/abs/2
 from __future__ import annotations
 
 import torch
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch.compiler import is_compiling
+from torchrl.objectives.value.functional import td0_return_estimate
 
 WEIGHT_NORMALIZATIONS = ("none", "batch_mean")
 
@@ -35,23 +36,78 @@ def check_finite(tensor: torch.Tensor, what: str) -> None:
         )
 
 
-def run_value(
+def next_key(key):
+    """``("next", key)`` for a string or nested key."""
+    return ("next", key) if isinstance(key, str) else ("next", *key)
+
+
+def gather(tensordict: TensorDictBase, keys, loss_name: str, index=None) -> dict:
+    """``{key: tensordict[key][index]}``; a missing key raises a ``KeyError`` naming every one."""
+    out = {k: tensordict.get(k, None) for k in keys}
+    if any(v is None for v in out.values()):
+        require_keys(tensordict, keys, loss_name)
+    if index is not None:
+        out = {k: v[index] for k, v in out.items()}
+    return out
+
+
+def holds_module_tensors(module: torch.nn.Module, params: TensorDictBase) -> bool:
+    """Whether every leaf of ``params`` *is* the module's own parameter or buffer (and vice versa).
+
+    ``LossModule.convert_to_functional`` keeps a loss's online parameters as the module's own
+    ``Parameter`` objects; swapping them in with ``to_module`` is then a no-op that still costs
+    ~0.1 ms per call on a CPU. Losses check this once, at construction, and skip that swap.
+    """
+    own = dict(module.named_parameters())
+    own.update(module.named_buffers())
+    leaves = dict(params.items(True, True))
+    if len(own) != len(leaves):
+        return False
+    for key, value in leaves.items():
+        mine = own.get(key if isinstance(key, str) else ".".join(key))
+        if mine is value:
+            continue
+        # buffers are held as other tensor objects over the same storage
+        same_view = (
+            mine is not None
+            and not isinstance(mine, torch.nn.Parameter)
+            and mine.data_ptr() == value.data_ptr()
+            and mine.shape == value.shape
+            and mine.stride() == value.stride()
+        )
+        if not same_view:
+            return False
+    return True
+
+
+def call_with_params(module, params: TensorDictBase, td: TensorDictBase, *, swap: bool = True):
+    """``module(td)`` under ``params`` (``swap=False``: ``params`` are the module's own tensors)."""
+    if not swap:
+        return module(td)
+    with params.to_module(module, preserve_module_state=False):
+        return module(td)
+
+
+def run_value_on(
     value_network: TensorDictModule,
     params: TensorDictBase,
-    tensordict: TensorDictBase,
+    inputs: dict,
     value_key,
+    *,
+    swap: bool = True,
 ) -> torch.Tensor:
-    """Evaluates a functional value network on the ``in_keys`` of ``tensordict``."""
-    td = tensordict.select(*value_network.in_keys)
-    with params.to_module(value_network, preserve_module_state=False):
-        value_network(td)
+    """Evaluates a functional value network on ``{in_key: tensor}`` inputs (no TD indexing)."""
+    batch = next(iter(inputs.values())).shape[:1]
+    td = TensorDict(inputs, batch_size=batch)
+    call_with_params(value_network, params, td, swap=swap)
     return td.get(value_key)
 
 
 def td_target(
-    value_estimator,
-    tensordict: TensorDictBase,
+    reward: torch.Tensor,
     next_value: torch.Tensor,
+    terminated: torch.Tensor,
+    gamma,
     *,
     terminal_bootstrap: bool,
 ) -> torch.Tensor:
@@ -62,15 +118,24 @@ def td_target(
     ``r / (1 - gamma)`` when ``terminal_bootstrap`` (Appendix A: "continue receiving the same
     reward"), so ``target = r / (1 - gamma)``; otherwise it is ``0`` and ``target = r``.
 
-    The TD(0) part is computed by TorchRL's :class:`~torchrl.objectives.value.TD0Estimator`
-    (``value_estimator``), which owns ``gamma`` and the reward/terminated keys.
+    The TD(0) part is TorchRL's :func:`~torchrl.objectives.value.functional.td0_return_estimate`;
+    ``gamma`` comes from the loss's :class:`~torchrl.objectives.value.TD0Estimator`
+    (``loss.make_value_estimator(gamma=...)``).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_vfo.objectives import td_target
+        >>> r, v, term = torch.ones(2, 1), torch.zeros(2, 1), torch.tensor([[False], [True]])
+        >>> td_target(r, v, term, 0.5, terminal_bootstrap=True).squeeze(-1)
+        tensor([1., 2.])
     """
-    target = value_estimator.value_estimate(tensordict, next_value=next_value)
+    if not (reward.shape == next_value.shape == terminated.shape):
+        raise ValueError(
+            f"reward {tuple(reward.shape)}, next value {tuple(next_value.shape)} and terminated "
+            f"{tuple(terminated.shape)} must have the same shape."
+        )
+    target = td0_return_estimate(gamma, next_value, reward, terminated)
     if terminal_bootstrap:
-        keys = value_estimator.tensor_keys
-        reward = tensordict.get(("next", keys.reward))
-        terminated = tensordict.get(("next", keys.terminated))
-        gamma = value_estimator.gamma
         target = target + torch.where(terminated, gamma * reward / (1 - gamma), 0.0)
     return target
 

@@ -15,7 +15,14 @@ from torchrl.objectives.utils import (
     distance_loss,
 )
 
-from torchrl_vfo.objectives.common import check_finite, require_keys, run_value, td_target
+from torchrl_vfo.objectives.common import (
+    check_finite,
+    gather,
+    holds_module_tensors,
+    next_key,
+    run_value_on,
+    td_target,
+)
 
 LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
 
@@ -128,6 +135,7 @@ class StateValueTDLoss(LossModule):
         self.terminal_bootstrap = terminal_bootstrap
         self.reduction = reduction
         self.convert_to_functional(value_network, "value_network", create_target_params=True)
+        self._swap_online = not holds_module_tensors(self.value_network, self.value_network_params)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         if self._value_estimator is not None:
@@ -181,30 +189,39 @@ class StateValueTDLoss(LossModule):
 
     def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """Returns the (reduced) TD loss and detached per-row metadata."""
-        require_keys(tensordict, self.in_keys, type(self).__name__)
-        value = run_value(
-            self.value_network, self.value_network_params, tensordict, self.tensor_keys.value
+        keys = self.tensor_keys
+        obs_keys = list(self.value_network.in_keys)
+        data = gather(
+            tensordict,
+            [*obs_keys, *map(next_key, obs_keys), next_key(keys.reward), next_key(keys.terminated)],
+            type(self).__name__,
+        )
+        value = run_value_on(
+            self.value_network, self.value_network_params, {k: data[k] for k in obs_keys},
+            keys.value, swap=self._swap_online,
         )
         with torch.no_grad():
-            next_value = run_value(
+            next_value = run_value_on(
                 self.value_network,
                 self.target_value_network_params,
-                tensordict.get("next"),
-                self.tensor_keys.value,
+                {k: data[next_key(k)] for k in obs_keys},
+                keys.value,
             )
             target = td_target(
-                self.value_estimator,
-                tensordict,
+                data[next_key(keys.reward)],
                 next_value,
+                data[next_key(keys.terminated)],
+                self.value_estimator.gamma,
                 terminal_bootstrap=self.terminal_bootstrap,
             )
             check_finite(target, "The TD target")
         loss = distance_loss(value, target, self.loss_function).squeeze(-1)
         loss = self._reduce_loss(loss, tensordict=tensordict)
+        value = value.detach()
         metadata = {
-            "value": value.detach().squeeze(-1),
+            "value": value.squeeze(-1),
             "target_value": target.squeeze(-1),
-            "td_error": (target - value.detach()).abs().squeeze(-1),
+            "td_error": (target - value).abs().squeeze(-1),
         }
         self._clear_weakrefs(tensordict, "value_network_params", "target_value_network_params")
         return loss, metadata
