@@ -19,6 +19,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_vfo.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_vfo.data import evaluate_policy
 from torchrl_vfo.evaluation import plot_learning_curve
 from torchrl_vfo.trainers import fit, train_discriminator
@@ -46,19 +47,25 @@ def main(cfg: DictConfig) -> dict:
     logger = utils.make_logger(cfg, cfg.exp_name)
     ckpt_path = out_dir / "checkpoint.pt"
 
-    extra_state, transform, alpha = {}, None, cfg.loss.alpha
+    transform, alpha = None, cfg.loss.alpha
     if cfg.loss.reward == "bin":
         transform = ObservationRewardTransform()
     elif cfg.loss.reward == "disc":
         disc = utils.make_discriminator_net(cfg)
         disc_path = out_dir / "discriminator.pt"
         if disc_path.exists() and cfg.resume:
-            disc.load_state_dict(torch.load(disc_path, weights_only=True))
+            try:
+                disc.load_state_dict(load_checkpoint(disc_path))
+            except RuntimeError as err:
+                raise CheckpointError(
+                    f"{disc_path} does not match this run's discriminator ({err}); it was left "
+                    "in place: use another output_dir or resume=false."
+                ) from err
             disc.eval().requires_grad_(False)
         else:
             rb = utils.make_replay_buffer(cfg, data)
             stats = train_discriminator(disc, rb.sample, cfg.discriminator.steps, lr=cfg.optim.lr)
-            torch.save(disc.state_dict(), disc_path)
+            save_checkpoint(disc_path, disc.state_dict())
             utils.log_metrics(logger, {f"discriminator/{k}": v for k, v in stats.items()}, 0)
         transform = ObservationRewardTransform(disc)
     else:  # the AWR oracle learns from the background data's own reward
@@ -80,7 +87,7 @@ def main(cfg: DictConfig) -> dict:
         checkpoint_path=ckpt_path, checkpoint_every=cfg.checkpoint.every, resume=cfg.resume,
         eval_every=cfg.eval.every, evaluate=evaluate,
         log=lambda m, s: utils.log_metrics(logger, m, s), log_every=cfg.logger.log_every,
-        extra_state=extra_state, desc=f"VfO-{cfg.loss.reward}",
+        desc=f"VfO-{cfg.loss.reward}",
     )
     final = evaluate_policy(
         cfg.env.task, actor, cfg.eval.final_episodes, seed=2_000_000,

@@ -8,26 +8,24 @@ from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
-from torchrl.objectives.utils import (
-    _GAMMA_LMBDA_DEPREC_ERROR,
-    ValueEstimators,
-    dispatch_value_estimator,
-)
+from torchrl.objectives.utils import _GAMMA_LMBDA_DEPREC_ERROR
 
 from torchrl_vfo.objectives.common import (
     WEIGHT_NORMALIZATIONS,
+    TD0KeysMixin,
     advantage_weights,
     check_finite,
     check_positive,
     gather,
     holds_module_tensors,
+    loss_output,
     next_key,
     run_value_on,
     td_target,
 )
 
 
-class AWRPolicyLoss(LossModule):
+class AWRPolicyLoss(TD0KeysMixin, LossModule):
     r"""Exponentiated advantage-weighted regression, the policy loss of VfO.
 
     Presented in "Value from Observations: Towards Large-Scale Imitation Learning via
@@ -116,8 +114,6 @@ class AWRPolicyLoss(LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    default_value_estimator = ValueEstimators.TD0
-    SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0,)
     out_keys = ["loss_actor", "weight_mean", "weight_max", "clip_fraction", "advantage", "log_prob"]
 
     actor_network: ProbabilisticTensorDictSequential
@@ -151,7 +147,6 @@ class AWRPolicyLoss(LossModule):
                 f"{WEIGHT_NORMALIZATIONS}."
             )
         super().__init__()
-        self._in_keys = None
         self.temperature = check_positive("temperature", temperature)
         self.max_weight = check_positive("max_weight", max_weight)
         self.weight_normalization = weight_normalization
@@ -161,16 +156,6 @@ class AWRPolicyLoss(LossModule):
         self.convert_to_functional(value_network, "value_network", create_target_params=False)
         self._swap_actor = not holds_module_tensors(self.actor_network, self.actor_network_params)
         self._swap_value = not holds_module_tensors(self.value_network, self.value_network_params)
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        if self._value_estimator is not None:
-            self._value_estimator.set_keys(
-                value=self.tensor_keys.value,
-                reward=self.tensor_keys.reward,
-                done=self.tensor_keys.done,
-                terminated=self.tensor_keys.terminated,
-            )
-        self._set_in_keys()
 
     def _set_in_keys(self) -> None:
         obs = list(self.value_network.in_keys)
@@ -184,36 +169,6 @@ class AWRPolicyLoss(LossModule):
             ("next", self.tensor_keys.terminated),
         ]
         self._in_keys = list(dict.fromkeys(keys))
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values) -> None:
-        self._in_keys = values
-
-    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
-        """Builds the TD(0) estimator that owns ``gamma`` (``make_value_estimator(gamma=0.99)``)."""
-        if value_type is None:
-            value_type = self.default_value_estimator
-        gamma = hyperparams.get("gamma", 0.99)
-        if not 0 <= gamma < 1:
-            raise ValueError(f"gamma must be in [0, 1), got {gamma}.")
-        dispatch_value_estimator(
-            self,
-            value_type,
-            supported=self.SUPPORTED_VALUE_ESTIMATORS,
-            tensor_keys={
-                "value": self.tensor_keys.value,
-                "reward": self.tensor_keys.reward,
-                "done": self.tensor_keys.done,
-                "terminated": self.tensor_keys.terminated,
-            },
-            **hyperparams,
-        )
 
     def _background_index(self, tensordict: TensorDictBase) -> torch.Tensor | None:
         """Indices of the background rows (``None``: every row, as there is no expert flag)."""
@@ -320,8 +275,4 @@ class AWRPolicyLoss(LossModule):
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         loss, metadata = self.actor_loss(tensordict)
-        batch_size = tensordict.batch_size if self.reduction == "none" else []
-        out = TensorDict({"loss_actor": loss}, batch_size=batch_size)
-        for key, value in metadata.items():
-            out.set(key, value.expand(batch_size))
-        return out
+        return loss_output({"loss_actor": loss}, metadata, tensordict.batch_size, self.reduction)

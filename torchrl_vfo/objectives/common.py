@@ -11,6 +11,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch.compiler import is_compiling
+from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 from torchrl.objectives.value.functional import td0_return_estimate
 
 WEIGHT_NORMALIZATIONS = ("none", "batch_mean")
@@ -171,3 +172,68 @@ def check_positive(name: str, value: float) -> float:
     if not (value > 0 and value < float("inf")):
         raise ValueError(f"{name} must be a positive finite number, got {value}.")
     return value
+
+
+def loss_output(loss: torch.Tensor, metadata: dict, batch_size, reduction: str) -> TensorDict:
+    """The output of a loss: ``loss_*`` entries plus detached diagnostics.
+
+    With ``reduction="none"`` it has the input's batch size and per-row (or broadcast)
+    diagnostics; otherwise it is a scalar tensordict.
+    """
+    batch_size = batch_size if reduction == "none" else []
+    out = TensorDict(loss, batch_size=batch_size)
+    for key, value in metadata.items():
+        out.set(key, value.detach().expand(batch_size) if value.ndim == 0 else value.detach())
+    return out
+
+
+class TD0KeysMixin:
+    """What the TD(0)-based VfO losses share: ``in_keys``, key forwarding to the value
+    estimator, and ``make_value_estimator`` (the only place ``gamma`` is set).
+
+    A subclass defines ``_set_in_keys`` and ``SUPPORTED_VALUE_ESTIMATORS``; its
+    ``tensor_keys`` have ``value``, ``reward``, ``done`` and ``terminated``.
+    """
+
+    _in_keys = None
+    default_value_estimator = ValueEstimators.TD0
+    SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0,)
+
+    def _estimator_keys(self) -> dict:
+        keys = self.tensor_keys
+        return {
+            "value": keys.value,
+            "reward": keys.reward,
+            "done": keys.done,
+            "terminated": keys.terminated,
+        }
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        if self._value_estimator is not None:
+            self._value_estimator.set_keys(**self._estimator_keys())
+        self._set_in_keys()
+
+    @property
+    def in_keys(self):
+        if self._in_keys is None:
+            self._set_in_keys()
+        return self._in_keys
+
+    @in_keys.setter
+    def in_keys(self, values) -> None:
+        self._in_keys = values
+
+    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
+        """Builds the TD(0) estimator that owns ``gamma`` (``make_value_estimator(gamma=0.99)``)."""
+        if value_type is None:
+            value_type = self.default_value_estimator
+        gamma = hyperparams.get("gamma", 0.99)
+        if not 0 <= gamma < 1:
+            raise ValueError(f"gamma must be in [0, 1), got {gamma}.")
+        dispatch_value_estimator(
+            self,
+            value_type,
+            supported=self.SUPPORTED_VALUE_ESTIMATORS,
+            tensor_keys=self._estimator_keys(),
+            **hyperparams,
+        )

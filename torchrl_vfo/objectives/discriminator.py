@@ -5,12 +5,12 @@ from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
-from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict import TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
 
-from torchrl_vfo.objectives.common import check_finite, require_keys
+from torchrl_vfo.objectives.common import check_finite, loss_output, require_keys
 
 
 class DiscriminatorLoss(LossModule):
@@ -130,8 +130,6 @@ class DiscriminatorLoss(LossModule):
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         loss, metadata = self.discriminator_loss(tensordict)
-        batch_size = tensordict.batch_size if self.reduction == "none" else []
-        out = TensorDict({"loss_discriminator": loss}, batch_size=batch_size)
-        for key, value in metadata.items():
-            out.set(key, value.expand(batch_size))
-        return out
+        return loss_output(
+            {"loss_discriminator": loss}, metadata, tensordict.batch_size, self.reduction
+        )

@@ -4,21 +4,18 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict import TensorDictBase, TensorDictParams
 from tensordict.nn import TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
-from torchrl.objectives.utils import (
-    _GAMMA_LMBDA_DEPREC_ERROR,
-    ValueEstimators,
-    dispatch_value_estimator,
-    distance_loss,
-)
+from torchrl.objectives.utils import _GAMMA_LMBDA_DEPREC_ERROR, distance_loss
 
 from torchrl_vfo.objectives.common import (
+    TD0KeysMixin,
     check_finite,
     gather,
     holds_module_tensors,
+    loss_output,
     next_key,
     run_value_on,
     td_target,
@@ -27,7 +24,7 @@ from torchrl_vfo.objectives.common import (
 LOSS_FUNCTIONS = ("l2", "l1", "smooth_l1")
 
 
-class StateValueTDLoss(LossModule):
+class StateValueTDLoss(TD0KeysMixin, LossModule):
     r"""TD(0) loss of a state-value function ``v(s)``, the value loss of VfO.
 
     Presented in "Value from Observations: Towards Large-Scale Imitation Learning via
@@ -102,8 +99,6 @@ class StateValueTDLoss(LossModule):
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
-    default_value_estimator = ValueEstimators.TD0
-    SUPPORTED_VALUE_ESTIMATORS = (ValueEstimators.TD0,)
     out_keys = ["loss_value", "value", "target_value", "td_error"]
 
     value_network: TensorDictModule
@@ -130,22 +125,11 @@ class StateValueTDLoss(LossModule):
         if reduction not in ("mean", "sum", "none"):
             raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
         super().__init__()
-        self._in_keys = None
         self.loss_function = loss_function
         self.terminal_bootstrap = terminal_bootstrap
         self.reduction = reduction
         self.convert_to_functional(value_network, "value_network", create_target_params=True)
         self._swap_online = not holds_module_tensors(self.value_network, self.value_network_params)
-
-    def _forward_value_estimator_keys(self, **kwargs) -> None:
-        if self._value_estimator is not None:
-            self._value_estimator.set_keys(
-                value=self.tensor_keys.value,
-                reward=self.tensor_keys.reward,
-                done=self.tensor_keys.done,
-                terminated=self.tensor_keys.terminated,
-            )
-        self._set_in_keys()
 
     def _set_in_keys(self) -> None:
         obs = list(self.value_network.in_keys)
@@ -156,36 +140,6 @@ class StateValueTDLoss(LossModule):
             ("next", self.tensor_keys.done),
             ("next", self.tensor_keys.terminated),
         ]
-
-    @property
-    def in_keys(self):
-        if self._in_keys is None:
-            self._set_in_keys()
-        return self._in_keys
-
-    @in_keys.setter
-    def in_keys(self, values) -> None:
-        self._in_keys = values
-
-    def make_value_estimator(self, value_type: ValueEstimators = None, **hyperparams):
-        """Builds the TD(0) estimator that owns ``gamma`` (``make_value_estimator(gamma=0.99)``)."""
-        if value_type is None:
-            value_type = self.default_value_estimator
-        gamma = hyperparams.get("gamma", 0.99)
-        if not 0 <= gamma < 1:
-            raise ValueError(f"gamma must be in [0, 1), got {gamma}.")
-        dispatch_value_estimator(
-            self,
-            value_type,
-            supported=self.SUPPORTED_VALUE_ESTIMATORS,
-            tensor_keys={
-                "value": self.tensor_keys.value,
-                "reward": self.tensor_keys.reward,
-                "done": self.tensor_keys.done,
-                "terminated": self.tensor_keys.terminated,
-            },
-            **hyperparams,
-        )
 
     def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """Returns the (reduced) TD loss and detached per-row metadata."""
@@ -229,6 +183,6 @@ class StateValueTDLoss(LossModule):
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         loss, metadata = self.value_loss(tensordict)
-        if self.reduction == "none":
-            return TensorDict({"loss_value": loss, **metadata}, batch_size=tensordict.batch_size)
-        return TensorDict({"loss_value": loss, **{k: v.mean() for k, v in metadata.items()}})
+        if self.reduction != "none":
+            metadata = {k: v.mean() for k, v in metadata.items()}
+        return loss_output({"loss_value": loss}, metadata, tensordict.batch_size, self.reduction)
