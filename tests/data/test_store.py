@@ -75,3 +75,20 @@ def test_refuses_empty_and_existing(tmp_path):
         save_dataset(make_transitions(4), tmp_path / "d", {})
     save_dataset(make_transitions(3), tmp_path / "d", {}, overwrite=True)
     assert load_dataset(tmp_path / "d")[1]["num_transitions"] == 3
+
+
+def test_background_cache_rejects_other_settings(tmp_path):
+    from torchrl_vfo.data.generation import EXPERT_KEYS, build_bc_background
+    from torchrl_vfo.data.rollout import rollout_episodes
+
+    data, _ = rollout_episodes("HalfCheetah-v5", None, 2, num_envs=2)
+    save_dataset(data.select(*EXPERT_KEYS), tmp_path / "demos" / "observations", {})
+    save_dataset(data.select("action", "episode", "step", ("next", "reward")), tmp_path / "demos" / "actions", {})
+    demos = {"observations": tmp_path / "demos" / "observations", "actions": tmp_path / "demos" / "actions"}
+    kwargs = {"num_cells": (8,), "num_envs": 2}
+    path = build_bc_background(tmp_path, "HalfCheetah-v5", demos, 1, 1, bc_steps=2, **kwargs)
+    assert build_bc_background(tmp_path, "HalfCheetah-v5", demos, 1, 1, bc_steps=2, **kwargs) == path
+    with pytest.raises(ValueError, match="bc_steps"):
+        build_bc_background(tmp_path, "HalfCheetah-v5", demos, 1, 1, bc_steps=3, **kwargs)
+    with pytest.raises(ValueError, match="asked for 5 episodes|5 episodes"):
+        build_bc_background(tmp_path, "HalfCheetah-v5", demos, 5, 1, bc_steps=2, **kwargs)

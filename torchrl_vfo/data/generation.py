@@ -84,9 +84,16 @@ def build_expert_demos(
     root = Path(root)
     name = f"expert_n{num_episodes}_s{seed}_{exploration}"
     obs_path, act_path = root / task / name / "observations", root / task / name / "actions"
-    if dataset_exists(obs_path) and dataset_exists(act_path):
-        return {"observations": obs_path, "actions": act_path}
     actor, expert_card = load_expert(task, expert_dir)
+    if dataset_exists(obs_path) and dataset_exists(act_path):
+        _, card = load_dataset(obs_path, check_values=False)
+        if card.get("expert_card_return_mean") != expert_card.get("return_mean"):
+            raise ValueError(
+                f"The cached expert demonstrations {obs_path.parent} come from another expert "
+                f"checkpoint (its card's return {card.get('expert_card_return_mean')}, this "
+                f"one's {expert_card.get('return_mean')}). Delete them or use another data root."
+            )
+        return {"observations": obs_path, "actions": act_path}
     torchrl_logger.info(f"Rolling out {num_episodes} expert episodes on {task}")
     data, returns = rollout_episodes(
         task, actor, num_episodes, num_envs=num_envs, seed=seed, exploration=exploration,
@@ -128,7 +135,19 @@ def build_bc_background(
     Cached by its settings."""
     root = Path(root)
     path = root / task / f"background_bc{num_demos}_{head}_n{num_episodes}_s{seed}"
+    settings = {
+        "source_policy": f"BC ({head}, {list(num_cells)}) on {num_demos} expert demos",
+        "bc_steps": bc_steps,
+        "exploration": exploration,
+    }
     if dataset_exists(path):
+        _, card = load_dataset(path, check_values=False)
+        stale = {k: (card.get(k), v) for k, v in settings.items() if card.get(k) != v}
+        if stale:
+            raise ValueError(
+                f"The cached background dataset {path} was built with other settings "
+                f"(cached, requested): {stale}. Delete it or use another data root."
+            )
         return path
     obs, _ = load_dataset(demos["observations"])
     act, _ = load_dataset(demos["actions"])
@@ -147,12 +166,10 @@ def build_bc_background(
     card = {
         "kind": "background",
         "task": task,
-        "source_policy": f"BC ({head}, {list(num_cells)}) on {num_demos} expert demos",
+        **settings,
         "num_demos": num_demos,
-        "bc_steps": bc_steps,
         "episodes": num_episodes,
         "seed": seed,
-        "exploration": exploration,
         **return_stats(returns),
         "episode_returns": [float(r) for r in returns],
     }
