@@ -1,0 +1,33 @@
+"""recipes/summarize_runs.py groups finished runs over seeds."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def fake_run(path: Path, seed: int, ret: float) -> None:
+    path.mkdir(parents=True)
+    cfg = {"loss": {"reward": "bin", "temperature": 1.0}, "optim": {"steps": 10}, "env": {"seed": seed}}
+    (path / "config.yaml").write_text(yaml.safe_dump(cfg))
+    res = {"seed": seed, "return_mean": ret, "return_std": 5.0, "background_return": 100.0,
+           "improvement": ret - 100.0}
+    (path / "results.json").write_text(json.dumps(res))
+
+
+def test_group_over_seeds(tmp_path):
+    fake_run(tmp_path / "a", 0, 110.0)
+    fake_run(tmp_path / "b", 1, 130.0)
+    (tmp_path / "unfinished").mkdir()
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / "summarize_runs.py"), "--group", *map(str, tmp_path.iterdir())],
+        capture_output=True, text=True, check=True,
+    ).stdout
+    rows = [line for line in out.splitlines() if line.startswith("| bin")]
+    assert len(rows) == 1 and "| 0,1 |" in rows[0].replace("1,0", "0,1")
+    assert "120 ± 10" in rows[0] and "+20" in rows[0]
