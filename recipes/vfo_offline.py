@@ -80,8 +80,8 @@ def main(cfg: DictConfig) -> dict:
         res.pop("returns")
         return res
 
-    if cfg.compile:
-        updater.update = torch.compile(updater.update)
+    if cfg.compile.enabled:
+        updater.update = torch.compile(updater.update, mode=cfg.compile.mode)
     result = fit(
         updater, rb.sample, cfg.optim.steps,
         checkpoint_path=ckpt_path, checkpoint_every=cfg.checkpoint.every, resume=cfg.resume,

@@ -54,7 +54,9 @@ checkpoint:
   every: 5_000
 resume: true
 threads: 0                    # 0: torch's default
-compile: false
+compile:
+  enabled: false              # torch.compile the update step
+  mode: null                  # e.g. reduce-overhead, max-autotune
 exp_name: ${env.task}_vfo-${loss.reward}_bc${data.bc_demos}_s${env.seed}
 output_dir: outputs/vfo_offline/${exp_name}
 hydra:

@@ -63,6 +63,11 @@ def test_vfo_bin_end_to_end_and_resume(tmp_path, expert_dir):
     assert [h["step"] for h in res["history"]] == [10, 20, 30]
 
 
+def test_wandb_logger_offline(tmp_path, expert_dir):
+    run(tmp_path, expert_dir, "logger.backend=wandb", "optim.steps=10", "eval.every=10")
+    assert list((tmp_path / "out" / "logs").rglob("*.wandb")), "an offline W&B run was written"
+
+
 @pytest.mark.parametrize("reward", ["disc", "env"])
 def test_other_rewards_end_to_end(tmp_path, expert_dir, reward):
     run(tmp_path, expert_dir, f"loss.reward={reward}", "optim.steps=10", "eval.every=10",
