@@ -211,3 +211,16 @@ def test_bad_inputs_have_clear_errors():
         StateValueTDLoss(linear_value()[0], loss_function="huber")
     with pytest.raises(ValueError, match="reduction"):
         StateValueTDLoss(linear_value()[0], reduction="max")
+
+
+def test_direct_and_tensordict_paths_agree():
+    """A hooked module takes the generic TensorDict path; the result must be the same."""
+    loss, _ = make_loss()
+    HardUpdate(loss, value_network_update_interval=10)
+    td = make_transitions(8)
+    fast = loss(td)["loss_value"]
+    handle = loss.value_network.register_forward_hook(lambda *args: None)
+    try:
+        torch.testing.assert_close(loss(td)["loss_value"], fast)
+    finally:
+        handle.remove()

@@ -11,6 +11,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch.compiler import is_compiling
+from torchrl.modules import ValueOperator
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 from torchrl.objectives.value.functional import td0_return_estimate
 
@@ -98,10 +99,29 @@ def run_value_on(
     swap: bool = True,
 ) -> torch.Tensor:
     """Evaluates a functional value network on ``{in_key: tensor}`` inputs (no TD indexing)."""
+    if is_plain_module(value_network) and value_network.out_keys[0] == value_key:
+        # exactly what TensorDictModule.forward computes, without building a tensordict
+        args = [inputs[k] for k in value_network.in_keys]
+        if not swap:
+            return value_network.module(*args)
+        with params.to_module(value_network, preserve_module_state=False):
+            return value_network.module(*args)
     batch = next(iter(inputs.values())).shape[:1]
     td = TensorDict(inputs, batch_size=batch)
     call_with_params(value_network, params, td, swap=swap)
     return td.get(value_key)
+
+
+def is_plain_module(module) -> bool:
+    """A bare ``TensorDictModule``/``ValueOperator``: one output, no hooks, plain ``forward``."""
+    return (
+        type(module) in (TensorDictModule, ValueOperator)
+        and len(module.out_keys) == 1
+        and not module._forward_hooks
+        and not module._forward_pre_hooks
+        and getattr(module, "method", None) in (None, "forward")
+        and not getattr(module, "out_to_in_map", None)
+    )
 
 
 def td_target(
