@@ -25,8 +25,8 @@ loss:
   reward: bin                 # bin (VfO-bin) | disc (VfO-disc) | env (AWR oracle: the env reward, background only)
   alpha: 0.5                  # background share of each batch
   gamma: 0.99
-  temperature: 1.0
-  max_weight: 100.0
+  temperature: 3.0           # paper: 1.0; 3.0 with the clip at 10 was the most stable here (README)
+  max_weight: 10.0            # paper: 100
   weight_normalization: none  # none | batch_mean
   terminal_bootstrap: true
   value_loss_function: l2
@@ -39,7 +39,7 @@ optim:
   lr: 3.0e-4
   weight_decay: 0.0
   batch_size: 256
-  steps: 50_000
+  steps: 40_000
 eval:
   every: 10_000
   episodes: 10
