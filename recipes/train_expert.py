@@ -44,6 +44,7 @@ class _QNet(nn.Module):
 @hydra.main(version_base="1.3", config_path="config", config_name="train_expert")
 def main(cfg: DictConfig) -> None:
     torch.set_num_threads(cfg.threads)
+    torch.set_flush_denormal(True)  # denormal weights/moments slow CPU training down
     torch.manual_seed(cfg.env.seed)
     spec = task_spec(cfg.env.task)
     env = make_env(cfg.env.task, seed=cfg.env.seed)

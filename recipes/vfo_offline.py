@@ -33,7 +33,7 @@ import utils  # noqa: E402
 def main(cfg: DictConfig) -> dict:
     t_start = time.time()
     utils.check_config(cfg)
-    utils.set_threads(cfg)
+    utils.set_runtime(cfg)
     out_dir = Path(cfg.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))

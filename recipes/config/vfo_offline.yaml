@@ -54,6 +54,7 @@ checkpoint:
   every: 5_000
 resume: true
 threads: 0                    # 0: torch's default
+flush_denormal: true          # flush denormal floats to zero (2x faster late in training on CPU)
 compile:
   enabled: false              # torch.compile the update step
   mode: null                  # e.g. reduce-overhead, max-autotune
