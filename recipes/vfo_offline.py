@@ -121,6 +121,7 @@ def main(cfg: DictConfig) -> dict:
     plot_learning_curve(
         result["history"], out_dir / "learning_curve.png",
         background_return=background_return, expert_return=expert_return,
+        final={"step": result["step"], **final},
         title=f"{summary['algorithm']} on {cfg.env.task} (background: BC on {cfg.data.bc_demos} demos)",
     )
     print(

@@ -10,10 +10,12 @@ def plot_learning_curve(
     *,
     background_return: float | None = None,
     expert_return: float | None = None,
+    final: dict | None = None,
     title: str = "",
 ) -> Path:
     """Evaluated return (mean ± std) against gradient steps, with the background and expert
-    returns as reference lines; saved as a PNG.
+    returns as reference lines and, optionally, the final evaluation (``final``: ``step``,
+    ``return_mean``, ``return_std``, ``num_episodes``) as an error bar; saved as a PNG.
 
     Examples:
         >>> import tempfile
@@ -37,6 +39,12 @@ def plot_learning_curve(
         std = np.array([h.get("return_std", 0.0) for h in history])
         ax.plot(steps, mean, marker="o", label="trained policy")
         ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+    if final is not None:
+        ax.errorbar(
+            [final["step"]], [final["return_mean"]], yerr=[final.get("return_std", 0.0)],
+            fmt="s", color="tab:red", capsize=4,
+            label=f"final ({final.get('num_episodes', '?')} episodes)",
+        )
     if background_return is not None:
         ax.axhline(background_return, color="tab:gray", ls="--", label="background data")
     if expert_return is not None:
