@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import get_logger
 
 from torchrl_vfo.data import MixtureReplayBuffer
@@ -130,3 +130,34 @@ def set_runtime(cfg: DictConfig) -> None:
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))
     torch.set_flush_denormal(bool(cfg.get("flush_denormal", True)))
+
+
+# settings that may change between an interrupted run and its resumption
+RESUMABLE_CHANGES = ("optim.steps", "eval", "logger", "checkpoint", "resume", "threads",
+                     "flush_denormal", "compile")
+
+
+def check_resumable(cfg: DictConfig, previous_config_path: Path) -> None:
+    """Refuses to resume a checkpoint written under other training settings (names the keys)."""
+    if not (cfg.resume and previous_config_path.exists() and (previous_config_path.parent / "checkpoint.pt").exists()):
+        return
+    previous = OmegaConf.load(previous_config_path)
+    current = OmegaConf.create(OmegaConf.to_container(cfg, resolve=True))
+
+    def flat(node, prefix=""):
+        out = {}
+        for key, value in node.items():
+            name = f"{prefix}{key}"
+            if any(name == k or name.startswith(k + ".") for k in RESUMABLE_CHANGES):
+                continue
+            out.update(flat(value, name + ".") if isinstance(value, DictConfig) else {name: value})
+        return out
+
+    old, new = flat(previous), flat(current)
+    diff = {k: (old.get(k), new.get(k)) for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)}
+    if diff:
+        raise ValueError(
+            f"{previous_config_path.parent} holds a checkpoint trained with other settings "
+            f"(previous, now): {diff}. Use another output_dir, or resume=false to start afresh "
+            "(the old checkpoint is kept as a backup)."
+        )

@@ -36,6 +36,7 @@ def main(cfg: DictConfig) -> dict:
     utils.set_runtime(cfg)
     out_dir = Path(cfg.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    utils.check_resumable(cfg, out_dir / "config.yaml")
     (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
     torch.manual_seed(cfg.env.seed)
 

@@ -61,6 +61,14 @@ def test_vfo_bin_end_to_end_and_resume(tmp_path, expert_dir):
     run(tmp_path, expert_dir, "optim.steps=30", "eval.every=10")
     res = json.loads((out / "results.json").read_text())
     assert [h["step"] for h in res["history"]] == [10, 20, 30]
+    # other training settings in the same output dir: refused, checkpoint untouched
+    before = (out / "checkpoint.pt").read_bytes()
+    env = {**os.environ, "TORCHRL_VFO_DATA": str(tmp_path / "data")}
+    cmd = [sys.executable, str(RECIPE), f"data.expert_dir={expert_dir}", f"output_dir={out}", *TINY,
+           "optim.steps=30", "loss.temperature=7"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600)
+    assert proc.returncode != 0 and "loss.temperature" in proc.stderr
+    assert (out / "checkpoint.pt").read_bytes() == before
 
 
 def test_wandb_logger_offline(tmp_path, expert_dir):
