@@ -39,7 +39,7 @@ def check_config(cfg: DictConfig) -> None:
 def make_datasets(cfg: DictConfig) -> dict:
     """Builds (or reuses from the cache) the expert demos and the background dataset."""
     demos = build_expert_demos(
-        cfg.data.root, cfg.env.task, cfg.data.expert_episodes, seed=cfg.env.seed,
+        cfg.data.root, cfg.env.task, cfg.data.expert_episodes, seed=cfg.data.expert_seed,
         expert_dir=cfg.data.expert_dir, exploration=cfg.data.expert_exploration,
         num_envs=cfg.data.num_envs,
     )

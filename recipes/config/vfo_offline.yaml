@@ -7,6 +7,7 @@ data:
   root: ${oc.env:TORCHRL_VFO_DATA,data_cache}
   expert_dir: null            # null: the expert shipped in torchrl_vfo/data/experts
   expert_episodes: 50
+  expert_seed: 0              # seeds the demo rollouts; env.seed only seeds training
   expert_exploration: deterministic
   bc_demos: 2                 # the background policy is BC on this many demos
   bc_head: discrete
