@@ -20,6 +20,7 @@ from torchrl_vfo.objectives.common import (
     holds_module_tensors,
     loss_output,
     next_key,
+    params_in,
     run_value_on,
     td_target,
 )
@@ -163,10 +164,10 @@ class AWRPolicyLoss(TD0KeysMixin, LossModule):
             self.tensor_keys.action,
             *self.actor_network.in_keys,
             *obs,
-            *[("next", k) for k in obs],
-            ("next", self.tensor_keys.reward),
-            ("next", self.tensor_keys.done),
-            ("next", self.tensor_keys.terminated),
+            *map(next_key, obs),
+            next_key(self.tensor_keys.reward),
+            next_key(self.tensor_keys.done),
+            next_key(self.tensor_keys.terminated),
         ]
         self._in_keys = list(dict.fromkeys(keys))
 
@@ -204,11 +205,6 @@ class AWRPolicyLoss(TD0KeysMixin, LossModule):
             check_finite(advantage, "The advantage")
         return advantage
 
-    def _value_keys(self) -> list:
-        obs_keys = list(self.value_network.in_keys)
-        keys = self.tensor_keys
-        return [*obs_keys, *map(next_key, obs_keys), next_key(keys.reward), next_key(keys.terminated)]
-
     def advantage(self, tensordict: TensorDictBase) -> torch.Tensor:
         """``A = r + gamma * v(s') - v(s)`` of every row (no gradient), shape ``[..., 1]``."""
         return self._advantage(gather(tensordict, self._value_keys(), type(self).__name__))
@@ -233,10 +229,7 @@ class AWRPolicyLoss(TD0KeysMixin, LossModule):
         action = data[self.tensor_keys.action]
         check_finite(action, "The background actions")
         actor_in = TensorDict({k: data[k] for k in actor_keys}, batch_size=action.shape[:1])
-        if self._swap_actor:
-            with self.actor_network_params.to_module(self.actor_network, preserve_module_state=False):
-                dist = self.actor_network.get_dist(actor_in)
-        else:
+        with params_in(self.actor_network, self.actor_network_params, swap=self._swap_actor):
             dist = self.actor_network.get_dist(actor_in)
         log_prob = dist.log_prob(action)
         if log_prob.shape != weights.shape:

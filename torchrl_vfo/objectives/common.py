@@ -7,6 +7,8 @@ Paper: Bloesch et al. (2025), "Value from Observations", https://arxiv.org/abs/2
 """
 from __future__ import annotations
 
+import contextlib
+
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
@@ -82,12 +84,11 @@ def holds_module_tensors(module: torch.nn.Module, params: TensorDictBase) -> boo
     return True
 
 
-def call_with_params(module, params: TensorDictBase, td: TensorDictBase, *, swap: bool = True):
-    """``module(td)`` under ``params`` (``swap=False``: ``params`` are the module's own tensors)."""
+def params_in(module, params: TensorDictBase, *, swap: bool = True):
+    """Context putting ``params`` into ``module`` (``swap=False``: they already are its tensors)."""
     if not swap:
-        return module(td)
-    with params.to_module(module, preserve_module_state=False):
-        return module(td)
+        return contextlib.nullcontext()
+    return params.to_module(module, preserve_module_state=False)
 
 
 def run_value_on(
@@ -102,13 +103,12 @@ def run_value_on(
     if is_plain_module(value_network) and value_network.out_keys[0] == value_key:
         # exactly what TensorDictModule.forward computes, without building a tensordict
         args = [inputs[k] for k in value_network.in_keys]
-        if not swap:
-            return value_network.module(*args)
-        with params.to_module(value_network, preserve_module_state=False):
+        with params_in(value_network, params, swap=swap):
             return value_network.module(*args)
     batch = next(iter(inputs.values())).shape[:1]
     td = TensorDict(inputs, batch_size=batch)
-    call_with_params(value_network, params, td, swap=swap)
+    with params_in(value_network, params, swap=swap):
+        value_network(td)
     return td.get(value_key)
 
 
@@ -227,6 +227,12 @@ class TD0KeysMixin:
             "done": keys.done,
             "terminated": keys.terminated,
         }
+
+    def _value_keys(self) -> list:
+        """What the TD target reads: ``s``, ``s'``, ``("next", reward)``, ``("next", terminated)``."""
+        obs_keys = list(self.value_network.in_keys)
+        keys = self.tensor_keys
+        return [*obs_keys, *map(next_key, obs_keys), next_key(keys.reward), next_key(keys.terminated)]
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         if self._value_estimator is not None:

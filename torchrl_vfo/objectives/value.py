@@ -135,21 +135,17 @@ class StateValueTDLoss(TD0KeysMixin, LossModule):
         obs = list(self.value_network.in_keys)
         self._in_keys = [
             *obs,
-            *[("next", k) for k in obs],
-            ("next", self.tensor_keys.reward),
-            ("next", self.tensor_keys.done),
-            ("next", self.tensor_keys.terminated),
+            *map(next_key, obs),
+            next_key(self.tensor_keys.reward),
+            next_key(self.tensor_keys.done),
+            next_key(self.tensor_keys.terminated),
         ]
 
     def value_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """Returns the (reduced) TD loss and detached per-row metadata."""
         keys = self.tensor_keys
         obs_keys = list(self.value_network.in_keys)
-        data = gather(
-            tensordict,
-            [*obs_keys, *map(next_key, obs_keys), next_key(keys.reward), next_key(keys.terminated)],
-            type(self).__name__,
-        )
+        data = gather(tensordict, self._value_keys(), type(self).__name__)
         value = run_value_on(
             self.value_network, self.value_network_params, {k: data[k] for k in obs_keys},
             keys.value, swap=self._swap_online,
