@@ -1,7 +1,6 @@
 """Config -> library wiring shared by the recipes (no algorithm lives here)."""
 from __future__ import annotations
 
-import json
 import os
 from pathlib import Path
 
@@ -115,13 +114,6 @@ def log_metrics(logger, metrics: dict, step: int) -> None:
         return
     for key, value in metrics.items():
         logger.log_scalar(key, float(value), step=step)
-
-
-def write_json(path: str | Path, obj: dict) -> None:
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=2) + "\n")
-    os.replace(tmp, path)
 
 
 def set_runtime(cfg: DictConfig) -> None:

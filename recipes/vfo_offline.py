@@ -19,7 +19,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_vfo.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_vfo.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, write_json
 from torchrl_vfo.data import evaluate_policy
 from torchrl_vfo.evaluation import plot_learning_curve
 from torchrl_vfo.trainers import fit, train_discriminator
@@ -48,9 +48,10 @@ def main(cfg: DictConfig) -> dict:
     logger = utils.make_logger(cfg, cfg.exp_name)
     ckpt_path = out_dir / "checkpoint.pt"
 
-    transform, alpha = None, cfg.loss.alpha
+    # the AWR oracle learns from the background data's own reward, on background rows only
+    rb = utils.make_replay_buffer(cfg, data, alpha=1.0 if cfg.loss.reward == "env" else None)
     if cfg.loss.reward == "bin":
-        transform = ObservationRewardTransform()
+        rb.transform = ObservationRewardTransform()
     elif cfg.loss.reward == "disc":
         disc = utils.make_discriminator_net(cfg)
         disc_path = out_dir / "discriminator.pt"
@@ -64,14 +65,10 @@ def main(cfg: DictConfig) -> dict:
                 ) from err
             disc.eval().requires_grad_(False)
         else:
-            rb = utils.make_replay_buffer(cfg, data)
             stats = train_discriminator(disc, rb.sample, cfg.discriminator.steps, lr=cfg.optim.lr)
             save_checkpoint(disc_path, disc.state_dict())
             utils.log_metrics(logger, {f"discriminator/{k}": v for k, v in stats.items()}, 0)
-        transform = ObservationRewardTransform(disc)
-    else:  # the AWR oracle learns from the background data's own reward
-        alpha = 1.0
-    rb = utils.make_replay_buffer(cfg, data, transform, alpha=alpha)
+        rb.transform = ObservationRewardTransform(disc)
 
     def evaluate(step: int) -> dict:
         res = evaluate_policy(
@@ -112,7 +109,7 @@ def main(cfg: DictConfig) -> dict:
         "wall_time_s": round(time.time() - t_start, 1),
         "history": result["history"],
     }
-    utils.write_json(out_dir / "results.json", summary)
+    write_json(out_dir / "results.json", summary)
     utils.log_metrics(
         logger,
         {"final/return_mean": final["return_mean"], "final/return_std": final["return_std"],

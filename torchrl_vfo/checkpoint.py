@@ -1,6 +1,7 @@
 """Atomic, ``weights_only`` checkpoints."""
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -21,12 +22,22 @@ def save_checkpoint(path: str | Path, state: dict) -> Path:
         >>> load_checkpoint(p)["step"]
         3
     """
+    return atomic_write(path, lambda tmp: torch.save(state, tmp))
+
+
+def atomic_write(path: str | Path, write) -> Path:
+    """Calls ``write(tmp)`` on a sibling temporary path, then renames it onto ``path``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
+    write(tmp)
     os.replace(tmp, path)
     return path
+
+
+def write_json(path: str | Path, obj) -> Path:
+    """Writes ``obj`` as indented JSON, atomically."""
+    return atomic_write(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=2) + "\n"))
 
 
 def load_checkpoint(path: str | Path) -> dict:

@@ -6,22 +6,16 @@ with ``weights_only=True``) and ``<task>.json`` (its card: settings, evaluated r
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import torch
 from torchrl.data import Bounded
 
+from torchrl_vfo.checkpoint import save_checkpoint, write_json
 from torchrl_vfo.envs.gym import task_spec
 from torchrl_vfo.modules import make_tanh_normal_actor
 
 EXPERTS_DIR = Path(__file__).parent / "experts"
-
-
-def _atomic_write_bytes(path: Path, write) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
 
 
 def save_expert(directory: str | Path, actor, card: dict) -> Path:
@@ -30,10 +24,8 @@ def save_expert(directory: str | Path, actor, card: dict) -> Path:
     directory.mkdir(parents=True, exist_ok=True)
     task = card["task"]
     ckpt = directory / f"{task}.pt"
-    _atomic_write_bytes(ckpt, lambda p: torch.save(actor.state_dict(), p))
-    _atomic_write_bytes(
-        directory / f"{task}.json", lambda p: p.write_text(json.dumps(card, indent=2) + "\n")
-    )
+    save_checkpoint(ckpt, actor.state_dict())
+    write_json(directory / f"{task}.json", card)
     return ckpt
 
 
