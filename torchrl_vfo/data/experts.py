@@ -29,6 +29,26 @@ def save_expert(directory: str | Path, actor, card: dict) -> Path:
     return ckpt
 
 
+def _expert_dir(directory) -> Path:
+    return Path(directory) if directory is not None else EXPERTS_DIR
+
+
+def load_expert_card(task: str, directory: str | Path | None = None) -> dict:
+    """The card of an expert (without loading its weights); errors name the missing/corrupt file."""
+    directory = _expert_dir(directory)
+    for path in (directory / f"{task}.pt", directory / f"{task}.json"):
+        if not path.exists():
+            raise FileNotFoundError(
+                f"No expert for {task!r}: {path} is missing. Train one with "
+                f"`python recipes/train_expert.py env.task={task} output.export_to={directory}`."
+            )
+    card_path = directory / f"{task}.json"
+    try:
+        return json.loads(card_path.read_text())
+    except json.JSONDecodeError as err:
+        raise RuntimeError(f"Expert card {card_path} is corrupt: {err}") from err
+
+
 def load_expert(task: str, directory: str | Path | None = None):
     """Loads an expert actor and its card.
 
@@ -46,18 +66,8 @@ def load_expert(task: str, directory: str | Path | None = None):
         >>> card["task"]
         'HalfCheetah-v5'
     """
-    directory = Path(directory) if directory is not None else EXPERTS_DIR
-    ckpt, card_path = directory / f"{task}.pt", directory / f"{task}.json"
-    for path in (ckpt, card_path):
-        if not path.exists():
-            raise FileNotFoundError(
-                f"No expert for {task!r}: {path} is missing. Train one with "
-                f"`python recipes/train_expert.py env.task={task} output.export_to={directory}`."
-            )
-    try:
-        card = json.loads(card_path.read_text())
-    except json.JSONDecodeError as err:
-        raise RuntimeError(f"Expert card {card_path} is corrupt: {err}") from err
+    card = load_expert_card(task, directory)
+    ckpt = _expert_dir(directory) / f"{task}.pt"
     spec = task_spec(task)
     action_spec = Bounded(-torch.ones(spec.action_dim), torch.ones(spec.action_dim), (spec.action_dim,))
     actor = make_tanh_normal_actor(spec.obs_dim, action_spec, card["num_cells"])

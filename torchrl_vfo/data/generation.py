@@ -17,7 +17,7 @@ from torchrl._utils import logger as torchrl_logger
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_vfo._torchrl_fixes import SingleForwardBCLoss
-from torchrl_vfo.data.experts import load_expert
+from torchrl_vfo.data.experts import load_expert, load_expert_card
 from torchrl_vfo.data.rollout import rollout_episodes
 from torchrl_vfo.data.store import dataset_exists, load_dataset, return_stats, save_dataset
 from torchrl_vfo.envs.gym import task_spec
@@ -84,7 +84,7 @@ def build_expert_demos(
     root = Path(root)
     name = f"expert_n{num_episodes}_s{seed}_{exploration}"
     obs_path, act_path = root / task / name / "observations", root / task / name / "actions"
-    actor, expert_card = load_expert(task, expert_dir)
+    expert_card = load_expert_card(task, expert_dir)
     if dataset_exists(obs_path) and dataset_exists(act_path):
         _, card = load_dataset(obs_path, check_values=False)
         if card.get("expert_card_return_mean") != expert_card.get("return_mean"):
@@ -94,6 +94,7 @@ def build_expert_demos(
                 f"one's {expert_card.get('return_mean')}). Delete them or use another data root."
             )
         return {"observations": obs_path, "actions": act_path}
+    actor, expert_card = load_expert(task, expert_dir)
     torchrl_logger.info(f"Rolling out {num_episodes} expert episodes on {task}")
     data, returns = rollout_episodes(
         task, actor, num_episodes, num_envs=num_envs, seed=seed, exploration=exploration,
