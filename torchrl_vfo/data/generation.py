@@ -17,9 +17,10 @@ from torchrl._utils import logger as torchrl_logger
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_vfo._torchrl_fixes import SingleForwardBCLoss
+from torchrl_vfo.checkpoint import save_checkpoint
 from torchrl_vfo.data.experts import load_expert, load_expert_card
 from torchrl_vfo.data.rollout import rollout_episodes
-from torchrl_vfo.data.store import dataset_exists, load_dataset, return_stats, save_dataset
+from torchrl_vfo.data.store import ShardedBuild, dataset_exists, load_dataset, return_stats
 from torchrl_vfo.envs.gym import task_spec
 from torchrl_vfo.modules import make_actor
 
@@ -39,6 +40,41 @@ def select_episodes(data: TensorDictBase, num_episodes: int) -> TensorDictBase:
     if num_episodes > available:
         raise ValueError(f"Asked for {num_episodes} episodes but the dataset has {available}.")
     return data[data["episode"] < num_episodes]
+
+
+def rollout_into(
+    build: ShardedBuild,
+    task: str,
+    policy,
+    num_episodes: int,
+    *,
+    seed: int,
+    exploration: str,
+    num_envs: int = 16,
+    chunk_episodes: int = 100,
+    desc: str = "rollout",
+) -> list[float]:
+    """Rolls ``policy`` out into the shards of ``build``, ``chunk_episodes`` episodes per shard,
+    skipping the shards already complete (resume). Episode ``i`` is seeded with ``seed + i``
+    and the torch RNG is reseeded per shard, so a resumed build equals an uninterrupted one.
+    Returns every episode's return, in order."""
+    if chunk_episodes <= 0:
+        raise ValueError(f"chunk_episodes must be positive, got {chunk_episodes}.")
+    starts = list(range(0, num_episodes, chunk_episodes))
+    pbar = tqdm.tqdm(total=num_episodes, desc=desc, leave=False)
+    for index, first in enumerate(starts):
+        count = min(chunk_episodes, num_episodes - first)
+        if not build.has_shard(index):
+            torch.manual_seed(seed + first)
+            data, returns = rollout_episodes(
+                task, policy, count, num_envs=num_envs, seed=seed + first, exploration=exploration,
+            )
+            data["episode"] += first
+            build.write_shard(index, data, {"first_episode": first, "episode_returns": returns.tolist()})
+        pbar.update(count)
+    pbar.close()
+    return [r for index in range(len(starts)) for r in build.shard_meta(index)["episode_returns"]]
+
 
 
 def train_bc(
@@ -75,46 +111,62 @@ def build_expert_demos(
     expert_dir: str | Path | None = None,
     exploration: str = "deterministic",
     num_envs: int = 16,
+    chunk_episodes: int = 100,
 ) -> dict:
     """Rolls out the shipped expert into two datasets: ``observations`` (no action, no reward)
     and ``actions`` (the same rows' actions and rewards, for privileged baselines only).
 
-    Returns the two paths. Cached: an existing complete pair is reused.
+    Returns the two paths. Cached: an existing complete pair is reused; an interrupted build
+    resumes from its last complete shard.
     """
     root = Path(root)
-    name = f"expert_n{num_episodes}_s{seed}_{exploration}"
-    obs_path, act_path = root / task / name / "observations", root / task / name / "actions"
+    group = root / task / f"expert_n{num_episodes}_s{seed}_{exploration}"
+    paths = {"observations": group / "observations", "actions": group / "actions"}
     expert_card = load_expert_card(task, expert_dir)
-    if dataset_exists(obs_path) and dataset_exists(act_path):
-        _, card = load_dataset(obs_path, check_values=False)
+    if all(dataset_exists(p) for p in paths.values()):
+        _, card = load_dataset(paths["observations"], check_values=False)
         if card.get("expert_card_return_mean") != expert_card.get("return_mean"):
             raise ValueError(
-                f"The cached expert demonstrations {obs_path.parent} come from another expert "
+                f"The cached expert demonstrations {group} come from another expert "
                 f"checkpoint (its card's return {card.get('expert_card_return_mean')}, this "
                 f"one's {expert_card.get('return_mean')}). Delete them or use another data root."
             )
-        return {"observations": obs_path, "actions": act_path}
+        return paths
+    settings = {"task": task, "episodes": num_episodes, "seed": seed, "exploration": exploration,
+                "chunk_episodes": chunk_episodes, "expert_card_return_mean": expert_card.get("return_mean")}
+    build = ShardedBuild(group, settings)
     actor, expert_card = load_expert(task, expert_dir)
     torchrl_logger.info(f"Rolling out {num_episodes} expert episodes on {task}")
-    data, returns = rollout_episodes(
-        task, actor, num_episodes, num_envs=num_envs, seed=seed, exploration=exploration,
-        progress=True, desc="expert demos",
-    )
+    returns = rollout_into(build, task, actor, num_episodes, seed=seed, exploration=exploration,
+                           num_envs=num_envs, chunk_episodes=chunk_episodes, desc="expert demos")
     card = {
         "kind": "expert",
-        "task": task,
         "source_policy": f"expert ({expert_card.get('algorithm', 'unknown')})",
-        "expert_card_return_mean": expert_card.get("return_mean"),
-        "episodes": num_episodes,
-        "seed": seed,
-        "exploration": exploration,
+        **settings,
         **return_stats(returns),
-        "episode_returns": [float(r) for r in returns],
+        "episode_returns": returns,
     }
-    save_dataset(data.select(*EXPERT_KEYS), act_path.parent / "observations", card, overwrite=True)
-    actions = data.select("action", "episode", "step", ("next", "reward"))
-    save_dataset(actions, act_path, {**card, "kind": "expert_actions"}, overwrite=True)
-    return {"observations": obs_path, "actions": act_path}
+    build.finalize(card, {
+        "observations": (EXPERT_KEYS, {}),
+        "actions": (("action", "episode", "step", ("next", "reward")), {"kind": "expert_actions"}),
+    })
+    return paths
+
+
+def load_demos(demos: dict, num_demos: int | None = None) -> TensorDictBase:
+    """The expert demonstrations with their actions joined back (for BC/privileged baselines),
+    optionally only the first ``num_demos`` episodes; errors name what is missing."""
+    obs, obs_card = load_dataset(demos["observations"])
+    act, _ = load_dataset(demos["actions"], required_keys=("action",))
+    available = int(obs_card.get("episodes", int(obs["episode"].max()) + 1))
+    if num_demos is not None and num_demos > available:
+        raise ValueError(
+            f"{num_demos} demonstrations requested but only {available} are available in "
+            f"{Path(demos['observations']).parent}."
+        )
+    merged = obs.to_tensordict()
+    merged.update(act.select("action").to_tensordict())
+    return merged if num_demos is None else select_episodes(merged, num_demos)
 
 
 def build_bc_background(
@@ -130,10 +182,13 @@ def build_bc_background(
     bc_steps: int = 5_000,
     exploration: str = "random",
     num_envs: int = 16,
+    chunk_episodes: int = 100,
 ) -> Path:
     """Trains BC on ``num_demos`` expert demonstrations and rolls it out into a background
-    dataset of ``num_episodes`` episodes (observations, actions, true rewards, termination).
-    Cached by its settings."""
+    dataset of ``num_episodes`` episodes (observations, actions, true rewards, termination):
+    one rung of the SIBench ladder. The BC policy's weights are kept beside the data
+    (``policy.pt``). Cached by its settings; an interrupted build resumes with the same policy.
+    """
     root = Path(root)
     path = root / task / f"background_bc{num_demos}_{head}_n{num_episodes}_s{seed}"
     settings = {
@@ -150,20 +205,22 @@ def build_bc_background(
                 f"(cached, requested): {stale}. Delete it or use another data root."
             )
         return path
-    obs, _ = load_dataset(demos["observations"])
-    act, _ = load_dataset(demos["actions"])
-    merged = obs.to_tensordict()
-    merged.update(act.select("action").to_tensordict())
-    demos_td = select_episodes(merged, num_demos)
-    torch.manual_seed(seed)
+    demos_td = load_demos(demos, num_demos)
+    build = ShardedBuild(path, {**settings, "demos": str(demos["observations"]), "episodes": num_episodes,
+                                "seed": seed, "chunk_episodes": chunk_episodes})
     spec = task_spec(task)
     actor = make_actor(head, spec.obs_dim, action_spec_for(task), num_cells)
-    train_bc(actor, demos_td, steps=bc_steps, desc=f"BC on {num_demos} demos")
+    policy_file = build.work / "policy.pt"
+    if policy_file.exists():
+        actor.load_state_dict(torch.load(policy_file, weights_only=True))
+    else:
+        torch.manual_seed(seed)
+        train_bc(actor, demos_td, steps=bc_steps, desc=f"BC on {num_demos} demos")
+        save_checkpoint(policy_file, actor.state_dict())
     torchrl_logger.info(f"Rolling out the BC({num_demos}) policy for {num_episodes} episodes")
-    data, returns = rollout_episodes(
-        task, actor, num_episodes, num_envs=num_envs, seed=seed + 7919, exploration=exploration,
-        progress=True, desc=f"background BC({num_demos})",
-    )
+    returns = rollout_into(build, task, actor, num_episodes, seed=seed + 7919, exploration=exploration,
+                           num_envs=num_envs, chunk_episodes=chunk_episodes,
+                           desc=f"background BC({num_demos})")
     card = {
         "kind": "background",
         "task": task,
@@ -172,7 +229,6 @@ def build_bc_background(
         "episodes": num_episodes,
         "seed": seed,
         **return_stats(returns),
-        "episode_returns": [float(r) for r in returns],
+        "episode_returns": returns,
     }
-    save_dataset(data, path, card, overwrite=True)
-    return path
+    return build.finalize(card, files={"policy.pt": policy_file})

@@ -64,6 +64,18 @@ def dataset_exists(path: str | Path) -> bool:
         return False
 
 
+def _full_card(card: dict, data: TensorDictBase) -> dict:
+    return {
+        **card,
+        "num_transitions": int(data.batch_size.numel()),
+        "keys": sorted(str(k) for k in data.keys(True, True)),
+        "format_version": FORMAT_VERSION,
+        "versions": versions(),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
+        "complete": True,
+    }
+
+
 def save_dataset(data: TensorDictBase, path: str | Path, card: dict, *, overwrite: bool = False) -> Path:
     """Writes ``data`` (flat tensordict of transitions) and its card to ``path`` atomically.
 
@@ -89,16 +101,7 @@ def save_dataset(data: TensorDictBase, path: str | Path, card: dict, *, overwrit
     tmp = path.with_name(f".{path.name}.incomplete-{uuid.uuid4().hex[:8]}")
     try:
         data.memmap(tmp / DATA)
-        full_card = {
-            **card,
-            "num_transitions": int(data.batch_size.numel()),
-            "keys": sorted(str(k) for k in data.keys(True, True)),
-            "format_version": FORMAT_VERSION,
-            "versions": versions(),
-            "created": time.strftime("%Y-%m-%dT%H:%M:%S"),
-            "complete": True,
-        }
-        (tmp / CARD).write_text(json.dumps(full_card, indent=2) + "\n")
+        (tmp / CARD).write_text(json.dumps(_full_card(card, data), indent=2) + "\n")
         if path.exists():
             shutil.rmtree(path)
         os.replace(tmp, path)
@@ -145,3 +148,125 @@ def load_dataset(
             if value.is_floating_point() and not bool(torch.isfinite(value).all()):
                 raise DatasetError(f"Dataset {path}: entry {key!r} contains NaN or inf.")
     return data, card
+
+
+BUILD = "build.json"
+SHARDS = "shards"
+
+
+class ShardedBuild:
+    """A resumable, atomic build of one or more datasets from shards of episodes.
+
+    Large datasets (the paper's 1000 episodes per level) are rolled out a chunk of episodes at a
+    time; every chunk is saved as an atomic shard under a hidden work directory
+    ``.<name>.building`` beside the target, so an interrupted build resumes from the last
+    complete shard and memory holds one chunk, not the whole dataset. :meth:`finalize` copies
+    the shards into one memory-mapped dataset per output (atomic, as :func:`save_dataset`) and
+    removes the work directory. A work directory left by a build with other ``settings`` is
+    discarded, never mixed in.
+
+    Args:
+        path (path): the target dataset directory (or, with several outputs, their parent).
+        settings (dict): JSON-serialisable settings that define the build.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_vfo.data.store import ShardedBuild, load_dataset
+        >>> root = tempfile.mkdtemp()
+        >>> build = ShardedBuild(f"{root}/ds", {"episodes": 4})
+        >>> for i in range(2):
+        ...     if not build.has_shard(i):
+        ...         build.write_shard(i, TensorDict(x=torch.full((3,), float(i)), batch_size=[3]), {"returns": [i]})
+        >>> path = build.finalize({"source": "doc"})
+        >>> data, card = load_dataset(path)
+        >>> data["x"].tolist(), [m["returns"] for m in card["shards"]]
+        ([0.0, 0.0, 0.0, 1.0, 1.0, 1.0], [[0], [1]])
+    """
+
+    def __init__(self, path: str | Path, settings: dict):
+        self.path = Path(path)
+        self.work = self.path.with_name(f".{self.path.name}.building")
+        self.settings = json.loads(json.dumps(settings))
+        build_file = self.work / BUILD
+        if self.work.exists():
+            try:
+                previous = json.loads(build_file.read_text())
+            except (OSError, json.JSONDecodeError):
+                previous = None
+            if previous != self.settings:
+                shutil.rmtree(self.work)
+        if not self.work.exists():
+            (self.work / SHARDS).mkdir(parents=True)
+            build_file.write_text(json.dumps(self.settings, indent=2) + "\n")
+
+    def _shard(self, index: int) -> Path:
+        return self.work / SHARDS / f"{index:06d}"
+
+    def has_shard(self, index: int) -> bool:
+        """Whether shard ``index`` is complete (an interrupted shard is not)."""
+        return dataset_exists(self._shard(index))
+
+    @property
+    def num_shards(self) -> int:
+        return len([p for p in (self.work / SHARDS).iterdir() if dataset_exists(p)])
+
+    def write_shard(self, index: int, data: TensorDictBase, meta: dict) -> None:
+        save_dataset(data, self._shard(index), meta, overwrite=True)
+
+    def shard_meta(self, index: int) -> dict:
+        return load_dataset(self._shard(index), check_values=False)[1]
+
+    def _shards(self) -> list[tuple[TensorDict, dict]]:
+        names = sorted(p.name for p in (self.work / SHARDS).iterdir() if not p.name.startswith("."))
+        indices = [int(n) for n in names]
+        if indices != list(range(len(indices))) or not indices:
+            raise DatasetError(f"Build {self.work} has shards {indices}: expected 0..n-1.")
+        return [load_dataset(self._shard(i), check_values=False) for i in indices]
+
+    def finalize(self, card: dict, outputs: dict | None = None, *, files: dict | None = None) -> Path:
+        """Writes the dataset(s) and removes the work directory.
+
+        Args:
+            card (dict): the card, extended with ``"shards"`` (each shard's metadata) and
+                everything :func:`save_dataset` records.
+            outputs (dict, optional): ``{subdir: (keys, extra_card)}`` to write several datasets
+                (each a selection of keys) under ``path``; default: one dataset at ``path``.
+            files (dict, optional): ``{name: source_path}`` extra files copied into each output
+                (e.g. the source policy's weights).
+        """
+        shards = self._shards()
+        metas = [m for _, m in shards]
+        outputs = outputs or {None: (None, {})}
+        for sub, (keys, extra) in outputs.items():
+            target = self.path if sub is None else self.path / sub
+            if dataset_exists(target):
+                continue
+            parts = [d if keys is None else d.select(*keys) for d, _ in shards]
+            self._concat_to(target, parts, {**card, **extra, "shards": metas}, files or {})
+        shutil.rmtree(self.work, ignore_errors=True)
+        return self.path
+
+    @staticmethod
+    def _concat_to(target: Path, parts: list, card: dict, files: dict) -> None:
+        total = sum(p.batch_size.numel() for p in parts)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.name}.incomplete-{uuid.uuid4().hex[:8]}")
+        try:
+            out = parts[0][:1].to_tensordict().expand(total).memmap_like(tmp / DATA)
+            start = 0
+            for part in parts:
+                n = part.batch_size.numel()
+                out[start : start + n] = part
+                start += n
+            for name, src in files.items():
+                shutil.copyfile(src, tmp / name)
+            full_card = _full_card(card, out)
+            del out
+            (tmp / CARD).write_text(json.dumps(full_card, indent=2) + "\n")
+            if target.exists():
+                shutil.rmtree(target)
+            os.replace(tmp, target)
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)

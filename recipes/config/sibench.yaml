@@ -1,0 +1,35 @@
+# SIBench (paper Section 4.1): expert demos + a ladder of BC policies trained on d demos, each
+# rolled out into a background dataset, + the bimodal expert/random mixtures.
+# Defaults build one task's ladder on a 2-core CPU in minutes; the paper's scale is
+# demos.episodes=1000 ladder.levels=[1,2,5,10,20,50,100,200,500,1000] ladder.episodes=1000
+# bimodal.episodes=1000 (README: measured time and disk size).
+task: HalfCheetah-v5          # a task name, or "all" (HalfCheetah, Hopper, Walker2d, Ant v5)
+root: ${oc.env:TORCHRL_VFO_DATA,data_cache}
+expert_dir: null              # null: the experts shipped in torchrl_vfo/data/experts
+demos:
+  episodes: 100               # expert demonstrations rolled out (observations-only + actions apart)
+  seed: 0
+  exploration: deterministic
+ladder:
+  levels: [1, 2, 5, 10, 20, 50, 100]   # d; levels above demos.episodes are refused
+  episodes: 50                # background episodes per level (paper: 1000)
+  seeds: [0]                  # one ladder per seed (BC training + rollouts)
+  head: discrete              # BC policy head: discrete (101 bins) | tanh_normal
+  num_cells: [512, 512]
+  bc_steps: 5_000
+  exploration: random         # the BC policy is sampled, as a stochastic behaviour policy
+bimodal:
+  enabled: true
+  points: 5                   # expert fractions linspace(0, 1, points) (paper: 11)
+  episodes: 50                # episodes per point (paper: 1000)
+  seed: 0
+  exploration: random
+num_envs: 16                  # environments stepped in lockstep per batched policy call
+chunk_episodes: 100           # episodes per shard (resume granularity, memory bound)
+threads: 0                    # 0: torch's default
+figure: ${root}/sibench_returns.png
+hydra:
+  run:
+    dir: outputs/sibench/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,262 @@
+"""SIBench: the self-improvement benchmark data of the VfO paper, built locally.
+
+Bloesch et al. (2025), "Value from Observations", Section 4.1, https://arxiv.org/abs/2507.06701:
+the background datasets are a *ladder* of behaviour-cloning policies trained on ``d`` expert
+demonstrations, ``d in {1, 2, 5, ..., 1000}``, each rolled out into its own dataset, so the
+data quality is graded rather than the usual bimodal expert/random mixture. The bimodal
+mixtures are built too, sweeping linearly from all-random to all-expert.
+
+Every dataset is a memory-mapped TensorDict in the TED layout with a card (source policy,
+``d``, episodes, seeds, return statistics, versions); builds are sharded, resumable and atomic
+(:class:`~torchrl_vfo.data.store.ShardedBuild`).
+
+Layout under ``root/<task>/``::
+
+    expert_n{N}_s{seed}_{exploration}/observations   expert demos, no action key
+    expert_n{N}_s{seed}_{exploration}/actions        their actions (privileged baselines only)
+    background_bc{d}_{head}_n{M}_s{seed}/            ladder level d (+ policy.pt)
+    rollouts_{expert|random}_n{M}_s{seed}/           sources of the bimodal mixtures
+    bimodal_e{pct}_n{M}_s{seed}/                     pct % expert episodes, the rest random
+    ladder_s{seed}.json                              index of the ladder (levels, returns)
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import torch
+from torchrl._utils import logger as torchrl_logger
+
+from torchrl_vfo.checkpoint import write_json
+from torchrl_vfo.data.experts import load_expert, load_expert_card
+from torchrl_vfo.data.generation import build_bc_background, rollout_into
+from torchrl_vfo.data.store import (
+    ShardedBuild,
+    dataset_exists,
+    load_dataset,
+    return_stats,
+    save_dataset,
+)
+from torchrl_vfo.envs.gym import LOCOMOTION_TASKS, task_spec
+
+# The paper's ladder: BC on d demonstrations.
+PAPER_LEVELS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
+
+
+def resolve_tasks(task: str | Sequence[str]) -> list[str]:
+    """``"all"`` -> the four locomotion tasks; a name or a list -> checked names."""
+    tasks = list(LOCOMOTION_TASKS) if task == "all" else [task] if isinstance(task, str) else list(task)
+    for name in tasks:
+        task_spec(name)  # unknown task -> clear error
+    return tasks
+
+
+def check_levels(levels: Sequence[int], available_demos: int) -> list[int]:
+    """Validates ladder levels: positive, distinct, and at most the demonstrations available."""
+    levels = [int(d) for d in levels]
+    if not levels:
+        raise ValueError("The ladder needs at least one level (ladder.levels is empty).")
+    bad = [d for d in levels if d <= 0]
+    if bad:
+        raise ValueError(f"Ladder levels must be positive numbers of demonstrations, got {bad}.")
+    if len(set(levels)) != len(levels):
+        raise ValueError(f"Ladder levels repeat: {levels}.")
+    too_many = [d for d in levels if d > available_demos]
+    if too_many:
+        raise ValueError(
+            f"Ladder levels {too_many} need more expert demonstrations than the "
+            f"{available_demos} available (raise demos.episodes or drop those levels)."
+        )
+    return sorted(levels)
+
+
+def build_ladder(
+    root: str | Path,
+    task: str,
+    demos: dict,
+    levels: Sequence[int],
+    num_episodes: int,
+    *,
+    seed: int = 0,
+    head: str = "discrete",
+    num_cells=(512, 512),
+    bc_steps: int = 5_000,
+    exploration: str = "random",
+    num_envs: int = 16,
+    chunk_episodes: int = 100,
+) -> list[dict]:
+    """Builds (or reuses) one background dataset per ladder level and writes the ladder index.
+
+    Args:
+        root (path): data root.
+        task (str): locomotion task.
+        demos (dict): the expert demonstrations (:func:`~torchrl_vfo.data.generation.build_expert_demos`).
+        levels (sequence of int): numbers of demonstrations ``d`` the BC policies are trained on.
+        num_episodes (int): episodes rolled out per level (paper: 1000).
+
+    Returns:
+        one dict per level: ``level``, ``path``, ``episodes``, and the return statistics.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_vfo.data.generation import build_expert_demos
+        >>> from torchrl_vfo.data.sibench import build_ladder
+        >>> root = tempfile.mkdtemp()
+        >>> demos = build_expert_demos(root, "HalfCheetah-v5", 2, num_envs=2)  # doctest: +SKIP
+        >>> rows = build_ladder(root, "HalfCheetah-v5", demos, [1, 2], 2, bc_steps=10)  # doctest: +SKIP
+    """
+    _, demo_card = load_dataset(demos["observations"], check_values=False)
+    levels = check_levels(levels, int(demo_card["episodes"]))
+    rows = []
+    for d in levels:
+        path = build_bc_background(
+            root, task, demos, d, num_episodes, seed=seed, head=head, num_cells=num_cells,
+            bc_steps=bc_steps, exploration=exploration, num_envs=num_envs,
+            chunk_episodes=chunk_episodes,
+        )
+        _, card = load_dataset(path, check_values=False)
+        rows.append(_row(d, path, card))
+    index = {
+        "task": task,
+        "seed": seed,
+        "demos": str(demos["observations"]),
+        "expert_demo_return_mean": demo_card["return_mean"],
+        "levels": rows,
+    }
+    write_json(Path(root) / task / f"ladder_s{seed}.json", index)
+    return rows
+
+
+def _row(level, path: Path, card: dict) -> dict:
+    return {
+        "level": level,
+        "path": str(path),
+        "episodes": card["episodes"],
+        "num_transitions": card["num_transitions"],
+        **{k: card[k] for k in ("return_mean", "return_std", "return_min", "return_max")},
+        "episode_returns": card["episode_returns"],
+    }
+
+
+def build_rollouts(
+    root: str | Path,
+    task: str,
+    source: str,
+    num_episodes: int,
+    *,
+    seed: int = 0,
+    expert_dir: str | Path | None = None,
+    exploration: str = "random",
+    num_envs: int = 16,
+    chunk_episodes: int = 100,
+) -> Path:
+    """Full TED rollouts (actions and rewards included) of the expert (``source="expert"``) or of
+    a uniform-random policy (``source="random"``): the two ends of the bimodal mixtures."""
+    if source not in ("expert", "random"):
+        raise ValueError(f"Unknown rollout source {source!r}: expected 'expert' or 'random'.")
+    path = Path(root) / task / f"rollouts_{source}_n{num_episodes}_s{seed}"
+    settings = {"kind": f"rollouts_{source}", "task": task, "episodes": num_episodes, "seed": seed,
+                "exploration": exploration if source == "expert" else "uniform"}
+    policy = None
+    if source == "expert":
+        settings["expert_card_return_mean"] = load_expert_card(task, expert_dir).get("return_mean")
+    if dataset_exists(path):
+        _, card = load_dataset(path, check_values=False)
+        stale = {k: (card.get(k), v) for k, v in settings.items() if card.get(k) != v}
+        if stale:
+            raise ValueError(f"The cached rollouts {path} were built with other settings (cached, requested): {stale}.")
+        return path
+    if source == "expert":
+        policy, _ = load_expert(task, expert_dir)
+    build = ShardedBuild(path, {**settings, "chunk_episodes": chunk_episodes})
+    returns = rollout_into(build, task, policy, num_episodes, seed=seed + 104_729, exploration=exploration,
+                           num_envs=num_envs, chunk_episodes=chunk_episodes, desc=f"{source} rollouts")
+    card = {**settings, "source_policy": source, **return_stats(returns), "episode_returns": returns}
+    return build.finalize(card)
+
+
+def bimodal_fractions(points: int) -> list[float]:
+    """``points`` expert fractions spaced linearly from 0 (all random) to 1 (all expert)."""
+    if points < 2:
+        raise ValueError(f"The bimodal sweep needs at least 2 points (0 and 1), got {points}.")
+    return [i / (points - 1) for i in range(points)]
+
+
+def build_bimodal(
+    root: str | Path,
+    task: str,
+    fractions: Sequence[float],
+    num_episodes: int,
+    *,
+    seed: int = 0,
+    expert_dir: str | Path | None = None,
+    exploration: str = "random",
+    num_envs: int = 16,
+    chunk_episodes: int = 100,
+) -> list[dict]:
+    """Builds the bimodal datasets: at fraction ``f``, ``round(f * num_episodes)`` expert
+    episodes and the rest uniform-random ones (paper: 1000 episodes at each point). Both sources
+    are rolled out once (:func:`build_rollouts`) and each point takes its first episodes.
+
+    Returns one dict per point: ``level`` (the expert fraction), ``path``, return statistics.
+    """
+    for f in fractions:
+        if not 0.0 <= f <= 1.0:
+            raise ValueError(f"Bimodal expert fractions must lie in [0, 1], got {f}.")
+    kw = {"seed": seed, "num_envs": num_envs, "chunk_episodes": chunk_episodes}
+    sources = {
+        "expert": build_rollouts(root, task, "expert", num_episodes, expert_dir=expert_dir,
+                                 exploration=exploration, **kw),
+        "random": build_rollouts(root, task, "random", num_episodes, **kw),
+    }
+    rows = []
+    for f in fractions:
+        n_expert = round(f * num_episodes)
+        path = Path(root) / task / f"bimodal_e{round(100 * f):03d}_n{num_episodes}_s{seed}"
+        if not dataset_exists(path):
+            parts, returns, is_expert = [], [], []
+            for name, count in (("expert", n_expert), ("random", num_episodes - n_expert)):
+                if count == 0:
+                    continue
+                data, card = load_dataset(sources[name], check_values=False)
+                part = data[data["episode"] < count].to_tensordict()
+                part["episode"] += len(returns)
+                parts.append(part)
+                returns += card["episode_returns"][:count]
+                is_expert += [name == "expert"] * count
+            card = {
+                "kind": "bimodal", "task": task, "expert_fraction": f, "expert_episodes": n_expert,
+                "random_episodes": num_episodes - n_expert, "episodes": num_episodes, "seed": seed,
+                "source_policy": f"{n_expert} expert + {num_episodes - n_expert} uniform-random episodes",
+                "sources": {k: str(v) for k, v in sources.items()},
+                **return_stats(returns), "episode_returns": returns, "episode_is_expert": is_expert,
+            }
+            torchrl_logger.info(f"Writing bimodal dataset {path.name}")
+            save_dataset(torch.cat(parts), path, card, overwrite=True)
+        _, card = load_dataset(path, check_values=False)
+        rows.append(_row(f, path, card))
+    return rows
+
+
+def format_table(rows: list[dict], *, level_name: str = "d", expert_return: float | None = None) -> str:
+    """A markdown table of a ladder or a bimodal sweep (one row per level)."""
+    lines = [f"| {level_name} | episodes | transitions | return mean ± std | min | max |",
+             "|---|---|---|---|---|---|"]
+    for r in rows:
+        level = f"{r['level']:.2f}" if isinstance(r["level"], float) else str(r["level"])
+        lines.append(
+            f"| {level} | {r['episodes']} | {r['num_transitions']} | {r['return_mean']:.0f} ± "
+            f"{r['return_std']:.0f} | {r['return_min']:.0f} | {r['return_max']:.0f} |"
+        )
+    if expert_return is not None:
+        lines.append(f"| expert demos | | | {expert_return:.0f} | | |")
+    return "\n".join(lines)
+
+
+def non_monotonic_levels(rows: list[dict]) -> list[tuple]:
+    """Pairs of consecutive levels whose mean return falls as ``d`` grows (reported, not hidden)."""
+    return [
+        (a["level"], b["level"], a["return_mean"], b["return_mean"])
+        for a, b in zip(rows, rows[1:])
+        if b["return_mean"] < a["return_mean"]
+    ]
