@@ -90,5 +90,5 @@ def test_background_cache_rejects_other_settings(tmp_path):
     assert build_bc_background(tmp_path, "HalfCheetah-v5", demos, 1, 1, bc_steps=2, **kwargs) == path
     with pytest.raises(ValueError, match="bc_steps"):
         build_bc_background(tmp_path, "HalfCheetah-v5", demos, 1, 1, bc_steps=3, **kwargs)
-    with pytest.raises(ValueError, match="asked for 5 episodes|5 episodes"):
+    with pytest.raises(ValueError, match="5 demonstrations requested but only 2 are available"):
         build_bc_background(tmp_path, "HalfCheetah-v5", demos, 5, 1, bc_steps=2, **kwargs)
