@@ -56,3 +56,20 @@ def assert_td_unchanged(before: TensorDict, after: TensorDict) -> None:
     assert set(before.keys(True, True)) == set(after.keys(True, True))
     for key in before.keys(True, True):
         torch.testing.assert_close(before.get(key), after.get(key), equal_nan=True)
+
+
+@pytest.fixture(scope="session")
+def tiny_experts(tmp_path_factory):
+    """Untrained 16-unit 'experts' for HalfCheetah-v5 and Hopper-v5 (fast stand-ins for the
+    shipped checkpoints in data-building tests)."""
+    from torchrl_vfo.data import save_expert
+    from torchrl_vfo.data.generation import action_spec_for
+    from torchrl_vfo.envs import task_spec
+    from torchrl_vfo.modules import make_tanh_normal_actor
+
+    path = tmp_path_factory.mktemp("tiny_experts")
+    for i, task in enumerate(("HalfCheetah-v5", "Hopper-v5")):
+        torch.manual_seed(i)
+        actor = make_tanh_normal_actor(task_spec(task).obs_dim, action_spec_for(task), (16,))
+        save_expert(path, actor, {"task": task, "num_cells": [16], "return_mean": float(i)})
+    return path

@@ -209,12 +209,12 @@ def build_bc_background(
     build = ShardedBuild(path, {**settings, "demos": str(demos["observations"]), "episodes": num_episodes,
                                 "seed": seed, "chunk_episodes": chunk_episodes})
     spec = task_spec(task)
+    torch.manual_seed(seed)
     actor = make_actor(head, spec.obs_dim, action_spec_for(task), num_cells)
     policy_file = build.work / "policy.pt"
     if policy_file.exists():
         actor.load_state_dict(torch.load(policy_file, weights_only=True))
     else:
-        torch.manual_seed(seed)
         train_bc(actor, demos_td, steps=bc_steps, desc=f"BC on {num_demos} demos")
         save_checkpoint(policy_file, actor.state_dict())
     torchrl_logger.info(f"Rolling out the BC({num_demos}) policy for {num_episodes} episodes")
