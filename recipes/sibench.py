@@ -19,6 +19,7 @@ import torch
 from omegaconf import DictConfig
 
 from torchrl_vfo.data.generation import build_expert_demos
+from torchrl_vfo.data.interop import expert_demos_from_source
 from torchrl_vfo.data.sibench import (
     bimodal_fractions,
     build_bimodal,
@@ -29,6 +30,7 @@ from torchrl_vfo.data.sibench import (
     resolve_tasks,
 )
 from torchrl_vfo.data.store import load_dataset
+from torchrl_vfo.envs import task_spec
 from torchrl_vfo.evaluation import plot_return_distributions
 
 
@@ -58,10 +60,16 @@ def main(cfg: DictConfig) -> None:
     ladders, bimodals, expert_returns = {}, {}, {}
     for task in tasks:
         t0 = time.time()
-        demos = build_expert_demos(
-            cfg.root, task, cfg.demos.episodes, seed=cfg.demos.seed, expert_dir=cfg.expert_dir,
-            exploration=cfg.demos.exploration, **kw,
-        )
+        if cfg.demos.source:  # an external expert dataset instead of the shipped expert
+            demos = expert_demos_from_source(
+                cfg.demos.source, cfg.root, task_spec(task).obs_dim, cfg.demos.episodes,
+                minari_root=cfg.demos.minari_root, d4rl_root=cfg.demos.d4rl_root,
+            )
+        else:
+            demos = build_expert_demos(
+                cfg.root, task, cfg.demos.episodes, seed=cfg.demos.seed, expert_dir=cfg.expert_dir,
+                exploration=cfg.demos.exploration, **kw,
+            )
         expert_returns[task] = load_dataset(demos["observations"], check_values=False)[1]["return_mean"]
         for seed in cfg.ladder.seeds:
             rows = build_ladder(

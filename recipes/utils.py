@@ -10,6 +10,7 @@ from torchrl.record.loggers import get_logger
 
 from torchrl_vfo.data import MixtureReplayBuffer
 from torchrl_vfo.data.generation import action_spec_for, build_bc_background, build_expert_demos
+from torchrl_vfo.data.interop import expert_demos_from_source
 from torchrl_vfo.data.store import load_dataset
 from torchrl_vfo.envs import task_spec
 from torchrl_vfo.modules import make_actor, make_discriminator, make_value_network
@@ -35,13 +36,24 @@ def check_config(cfg: DictConfig) -> None:
     task_spec(cfg.env.task)  # unknown task -> clear error
 
 
+def make_expert_demos(data_cfg: DictConfig, task: str, root, num_episodes: int) -> dict:
+    """Expert demos from the shipped expert (rolled out), or from ``expert_source`` (a Minari,
+    D4RL, robomimic or torchrl_vfo dataset: one config change)."""
+    if data_cfg.get("expert_source"):
+        return expert_demos_from_source(
+            data_cfg.expert_source, root, task_spec(task).obs_dim, num_episodes,
+            minari_root=data_cfg.get("minari_root"), d4rl_root=data_cfg.get("d4rl_root"),
+            obs_keys=data_cfg.get("robomimic_obs_keys"),
+        )
+    return build_expert_demos(
+        root, task, num_episodes, seed=data_cfg.expert_seed, expert_dir=data_cfg.expert_dir,
+        exploration=data_cfg.expert_exploration, num_envs=data_cfg.num_envs,
+    )
+
+
 def make_datasets(cfg: DictConfig) -> dict:
     """Builds (or reuses from the cache) the expert demos and the background dataset."""
-    demos = build_expert_demos(
-        cfg.data.root, cfg.env.task, cfg.data.expert_episodes, seed=cfg.data.expert_seed,
-        expert_dir=cfg.data.expert_dir, exploration=cfg.data.expert_exploration,
-        num_envs=cfg.data.num_envs,
-    )
+    demos = make_expert_demos(cfg.data, cfg.env.task, cfg.data.root, cfg.data.expert_episodes)
     background = build_bc_background(
         cfg.data.root, cfg.env.task, demos, cfg.data.bc_demos, cfg.data.background_episodes,
         seed=cfg.data.background_seed, head=cfg.data.bc_head, bc_steps=cfg.data.bc_steps,

@@ -32,3 +32,36 @@ def test_tensordict_numel_of_empty_batch_is_one():
 
     td = TensorDict({"a": torch.zeros(0, 3)}, [0])
     assert td.numel() == 1 and td.batch_size.numel() == 0
+
+
+def test_minari_experience_replay_returns_zeros(tmp_path):
+    """torchrl 0.15.0: MinariExperienceReplay converts a (local) Minari dataset into all-zero data,
+    because its conversion ends with ``memmap_like`` instead of ``memmap``. read_minari is right.
+    When this test fails, upstream is fixed and read_minari may delegate to TorchRL."""
+    import os
+
+    from torchrl.data.datasets import MinariExperienceReplay
+
+    from torchrl_vfo.data.interop import read_minari, write_minari
+    from torchrl_vfo.data.rollout import rollout_episodes
+
+    data, _ = rollout_episodes("Hopper-v5", None, 2, num_envs=2)
+    write_minari(data, "torchrl_vfo/hopper/bug-v0", task="Hopper-v5", minari_root=tmp_path / "minari")
+    previous = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(tmp_path / "minari")
+    try:
+        rb = MinariExperienceReplay(
+            "torchrl_vfo/hopper/bug-v0", batch_size=4, root=tmp_path / "torchrl", download=False,
+            load_from_local_minari=True,
+        )
+    finally:
+        if previous is None:
+            os.environ.pop("MINARI_DATASETS_PATH")
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = previous
+    converted = rb[:]
+    assert converted["observation"].shape == data["observation"].shape  # the specs look right
+    assert bool((converted["observation"] == 0).all()) and bool((converted["action"] == 0).all())
+    assert not bool((data["observation"] == 0).all())
+    torch.testing.assert_close(read_minari("torchrl_vfo/hopper/bug-v0", minari_root=tmp_path / "minari")["observation"],
+                               data["observation"])

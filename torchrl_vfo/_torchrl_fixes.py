@@ -5,8 +5,13 @@
    the expert action, so a stochastic actor is evaluated twice per step (about 1.6x the cost of
    one forward+backward at paper sizes). :class:`SingleForwardBCLoss` scores the action from a
    single ``get_dist`` call. ``tests/test_torchrl_fixes.py`` shows the double call.
-2. ``torchrl.data.MinariExperienceReplay`` returning zeros on first conversion: see the data
-   interop module (not used by the core).
+2. ``torchrl.data.datasets.MinariExperienceReplay`` (0.15.0) ends its conversion of a Minari
+   dataset with ``td_data = td_data.memmap_like(path)``: that allocates *empty* memmaps instead
+   of writing the tensordict it has just filled, so every value it returns, and stores for the
+   next load, is zero (the specs look right). This project therefore reads Minari datasets with
+   Minari's own API, in one place: :func:`torchrl_vfo.data.interop.read_minari`.
+   ``tests/test_torchrl_fixes.py::test_minari_experience_replay_returns_zeros`` shows the bug
+   (upstream fix: ``td_data.memmap(path)``).
 """
 from __future__ import annotations
 

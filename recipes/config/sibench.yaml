@@ -10,6 +10,9 @@ demos:
   episodes: 100               # expert demonstrations rolled out (observations-only + actions apart)
   seed: 0
   exploration: deterministic
+  source: null                # null: roll out the expert; or minari:<id> | d4rl:<id or .hdf5> | dataset:<dir>
+  minari_root: null
+  d4rl_root: null
 ladder:
   levels: [1, 2, 5, 10, 20, 50, 100]   # d; levels above demos.episodes are refused
   episodes: 50                # background episodes per level (paper: 1000)

@@ -6,6 +6,11 @@ env:
 data:
   root: ${oc.env:TORCHRL_VFO_DATA,data_cache}
   expert_dir: null            # null: the expert shipped in torchrl_vfo/data/experts
+  expert_source: null         # null: roll out the expert above; or an external expert dataset:
+                              # minari:<id> | d4rl:<id or .hdf5> | robomimic:<.hdf5> | dataset:<dir>
+  minari_root: null           # null: $MINARI_DATASETS_PATH or ~/.minari/datasets
+  d4rl_root: null             # null: TorchRL's D4RL cache (~/.cache/torchrl/d4rl)
+  robomimic_obs_keys: null    # null: every low-dimensional obs key, sorted
   expert_episodes: 50
   expert_seed: 0              # seeds the demo rollouts; env.seed only seeds training
   expert_exploration: deterministic

@@ -71,6 +71,20 @@ def test_vfo_bin_end_to_end_and_resume(tmp_path, expert_dir):
     assert (out / "checkpoint.pt").read_bytes() == before
 
 
+def test_external_minari_expert_source_is_one_config_change(tmp_path, expert_dir):
+    """A (locally created) Minari expert dataset replaces the shipped expert's rollouts."""
+    from torchrl_vfo.data.interop import write_minari
+    from torchrl_vfo.data.rollout import rollout_episodes
+
+    data, _ = rollout_episodes("HalfCheetah-v5", None, 3, num_envs=3, seed=5)
+    write_minari(data, "local/halfcheetah/expert-v0", task="HalfCheetah-v5", minari_root=tmp_path / "minari")
+    run(tmp_path, expert_dir, "data.expert_source=minari:local/halfcheetah/expert-v0",
+        f"data.minari_root={tmp_path / 'minari'}", "optim.steps=10", "eval.every=10")
+    res = json.loads((tmp_path / "out" / "results.json").read_text())
+    assert res["expert_return"] == pytest.approx(float(data["next", "reward"].sum()) / 3, rel=1e-4)
+    assert list((tmp_path / "data" / "imported").glob("minari_*_demos_n3/observations/card.json"))
+
+
 def test_wandb_logger_offline(tmp_path, expert_dir):
     run(tmp_path, expert_dir, "logger.backend=wandb", "optim.steps=10", "eval.every=10")
     assert list((tmp_path / "out" / "logs").rglob("*.wandb")), "an offline W&B run was written"

@@ -1,0 +1,172 @@
+"""Interop: Minari export/import round trips, D4RL memmaps and HDF5, robomimic HDF5, import cache."""
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from torchrl_vfo.data.interop import (
+    episode_returns,
+    import_dataset,
+    parse_source,
+    read_d4rl,
+    read_minari,
+    read_robomimic,
+    split_expert_dataset,
+    ted_from_arrays,
+    write_minari,
+)
+from torchrl_vfo.data.rollout import rollout_episodes
+from torchrl_vfo.data.store import DatasetError, load_dataset
+
+
+@pytest.fixture(scope="module")
+def hopper_data():
+    data, returns = rollout_episodes("Hopper-v5", None, 4, num_envs=2, seed=3)
+    return data, returns
+
+
+def test_ted_from_arrays_numbers_episodes_and_steps():
+    o = np.arange(10, dtype=np.float64).reshape(5, 2)
+    td = ted_from_arrays(o, np.zeros((5, 1)), np.arange(5), [0, 1, 0, 0, 0], [0, 0, 0, 1, 0], o + 1)
+    assert td["episode"].tolist() == [0, 0, 1, 1, 2] and td["step"].tolist() == [0, 1, 0, 1, 0]
+    assert td["observation"].dtype == torch.float32 and td["next", "done"].squeeze(-1).tolist() == [0, 1, 0, 1, 0]
+    assert episode_returns(td) == [1.0, 5.0, 4.0]
+    with pytest.raises(DatasetError, match="'action' has 4 rows, expected 5"):
+        ted_from_arrays(o, np.zeros((4, 1)), np.arange(5), [0] * 5, [0] * 5, o)
+    with pytest.raises(DatasetError, match="no transitions"):
+        ted_from_arrays(np.zeros((0, 2)), None, [], [], [], np.zeros((0, 2)))
+
+
+def test_minari_round_trip(tmp_path, hopper_data):
+    data, returns = hopper_data
+    write_minari(data, "torchrl_vfo/hopper/test-v0", task="Hopper-v5", minari_root=tmp_path)
+    back = read_minari("torchrl_vfo/hopper/test-v0", minari_root=tmp_path)
+    assert back.batch_size == data.batch_size
+    for key in ("observation", "action", "episode", "step", ("next", "observation"), ("next", "reward"),
+                ("next", "terminated"), ("next", "truncated"), ("next", "done")):
+        torch.testing.assert_close(back[key], data[key], msg=str(key))
+    np.testing.assert_allclose(episode_returns(back), returns, rtol=1e-5)
+    with pytest.raises(DatasetError, match="cannot be loaded locally"):
+        read_minari("torchrl_vfo/hopper/missing-v0", minari_root=tmp_path)
+    with pytest.raises(KeyError, match="Minari datasets need actions"):
+        write_minari(data.exclude("action"), "torchrl_vfo/hopper/noact-v0", task="Hopper-v5", minari_root=tmp_path)
+
+
+def _torchrl_d4rl_layout(data):
+    """What TorchRL's D4RLExperienceReplay stores: root-level and next copies, next obs zeroed on done."""
+    td = data.exclude("episode", "step").clone()
+    td["next", "observation"][td["next", "done"].squeeze(-1)] = 0
+    for key in ("reward", "done", "terminated", "truncated"):
+        td[key] = td["next", key].clone()
+    return td
+
+
+def test_d4rl_torchrl_memmap(tmp_path):
+    data, _ = rollout_episodes("HalfCheetah-v5", None, 2, num_envs=2, seed=1)  # both truncated at 1000
+    _torchrl_d4rl_layout(data).memmap(tmp_path / "halfcheetah-random-v2")
+    back = read_d4rl("halfcheetah-random-v2", root=tmp_path)
+    keep = ~data["next", "truncated"].squeeze(-1)
+    assert back.batch_size[0] == 1998  # the two truncated rows, whose next state is lost, are dropped
+    for key in ("observation", "action", ("next", "observation"), ("next", "reward")):
+        torch.testing.assert_close(back[key], data[key][keep])
+    assert back["episode"].tolist() == data["episode"][keep].tolist()
+    assert read_d4rl(tmp_path / "halfcheetah-random-v2").batch_size == back.batch_size
+    with pytest.raises(DatasetError, match="not found locally"):
+        read_d4rl("hopper-expert-v2", root=tmp_path)
+
+
+def test_d4rl_hdf5_with_and_without_next_observations(tmp_path, hopper_data):
+    data, _ = hopper_data
+    flat = {
+        "observations": data["observation"].double().numpy(),
+        "actions": data["action"].numpy(),
+        "rewards": data["next", "reward"].squeeze(-1).numpy(),
+        "terminals": data["next", "terminated"].squeeze(-1).numpy(),
+        "timeouts": data["next", "truncated"].squeeze(-1).numpy(),
+    }
+    for name, extra in (("full", {"next_observations": data["next", "observation"].numpy()}), ("old", {})):
+        with h5py.File(tmp_path / f"{name}.hdf5", "w") as f:
+            for k, v in {**flat, **extra}.items():
+                f[k] = v
+    full = read_d4rl(tmp_path / "full.hdf5")
+    for key in ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "terminated")):
+        torch.testing.assert_close(full[key], data[key])
+    old = read_d4rl(tmp_path / "old.hdf5")
+    assert old.batch_size == full.batch_size  # Hopper episodes terminate: nothing to drop
+    not_end = ~data["next", "done"].squeeze(-1)
+    torch.testing.assert_close(old["next", "observation"][not_end], data["next", "observation"][not_end])
+    with h5py.File(tmp_path / "bad.hdf5", "w") as f:
+        f["observations"] = flat["observations"]
+    with pytest.raises(DatasetError, match=r"lacks \['actions', 'rewards', 'terminals'\]"):
+        read_d4rl(tmp_path / "bad.hdf5")
+
+
+def _write_robomimic(path, episodes):
+    with h5py.File(path, "w") as f:
+        for i, (pos, vel, act, rew, dones) in enumerate(episodes):
+            g = f.create_group(f"data/demo_{i}")
+            g["obs/robot0_eef_pos"], g["obs/object"] = pos[:-1], vel[:-1]
+            g["next_obs/robot0_eef_pos"], g["next_obs/object"] = pos[1:], vel[1:]
+            g["obs/agentview_image"] = np.zeros((len(act), 4, 4, 3), np.uint8)  # not low-dim: skipped
+            g["actions"], g["rewards"], g["dones"] = act, rew, dones
+
+
+def test_robomimic_hdf5(tmp_path):
+    rng = np.random.default_rng(0)
+    eps = []
+    for t, success in ((5, True), (3, False)):
+        eps.append((rng.normal(size=(t + 1, 3)), rng.normal(size=(t + 1, 2)), rng.uniform(-1, 1, (t, 7)),
+                    np.r_[np.zeros(t - 1), float(success)], np.r_[np.zeros(t - 1), int(success)]))
+    # demo order is numeric (demo_10 after demo_2), written here as 0, 1
+    _write_robomimic(tmp_path / "demo.hdf5", eps)
+    td = read_robomimic(tmp_path / "demo.hdf5")
+    assert td.batch_size[0] == 8 and td["observation"].shape[-1] == 5  # object (2) + eef_pos (3), sorted
+    np.testing.assert_allclose(td["observation"][:5].numpy(), np.c_[eps[0][1][:-1], eps[0][0][:-1]], rtol=1e-6)
+    np.testing.assert_allclose(td["next", "observation"][5:].numpy(), np.c_[eps[1][1][1:], eps[1][0][1:]], rtol=1e-6)
+    assert td["next", "terminated"].squeeze(-1).tolist() == [0, 0, 0, 0, 1, 0, 0, 0]
+    assert td["next", "truncated"].squeeze(-1).tolist() == [0, 0, 0, 0, 0, 0, 0, 1]
+    assert episode_returns(td) == [1.0, 0.0] and td["action"].shape == (8, 7)
+    only = read_robomimic(tmp_path / "demo.hdf5", obs_keys=["robot0_eef_pos"])
+    assert only["observation"].shape[-1] == 3
+    with pytest.raises(DatasetError, match=r"lacks obs keys \['gripper'\]"):
+        read_robomimic(tmp_path / "demo.hdf5", obs_keys=["gripper"])
+    with pytest.raises(DatasetError, match="does not exist"):
+        read_robomimic(tmp_path / "none.hdf5")
+
+
+def test_import_cache_split_and_errors(tmp_path, hopper_data):
+    data, returns = hopper_data
+    write_minari(data, "torchrl_vfo/hopper/expert-v0", task="Hopper-v5", minari_root=tmp_path / "minari")
+    source = "minari:torchrl_vfo/hopper/expert-v0"
+    path = import_dataset(source, tmp_path / "root", obs_dim=11, minari_root=tmp_path / "minari")
+    imported, card = load_dataset(path)
+    assert card["source"] == source and card["episodes"] == 4 and card["dropped_rows"] == 0
+    np.testing.assert_allclose(card["episode_returns"], returns, rtol=1e-5)
+    assert import_dataset(source, tmp_path / "root", obs_dim=11, minari_root=tmp_path / "nowhere") == path  # cached
+    demos = split_expert_dataset(path, 3)
+    obs, obs_card = load_dataset(demos["observations"])
+    act, _ = load_dataset(demos["actions"])
+    assert "action" not in obs.keys() and int(obs["episode"].max()) == 2 and obs_card["episodes"] == 3
+    torch.testing.assert_close(act["action"], imported["action"][imported["episode"] < 3])
+    with pytest.raises(ValueError, match="5 expert episodes requested but .* holds 4"):
+        split_expert_dataset(path, 5)
+    with pytest.raises(DatasetError, match="observations have 11 dimensions, the task expects 17"):
+        import_dataset(source, tmp_path / "root", obs_dim=17)
+    with pytest.raises(ValueError, match="Unknown dataset source 'hf:foo'"):
+        parse_source("hf:foo")
+    assert parse_source("d4rl:/x/y.hdf5") == ("d4rl", "/x/y.hdf5")
+    own = import_dataset(f"dataset:{path}", tmp_path / "root")
+    assert load_dataset(own)[0].batch_size == imported.batch_size
+
+
+def test_torchrl_d4rl_memmap_can_be_read_through_torchrl(tmp_path):
+    """The memmap layout used in these tests is what TorchRL's reader accepts."""
+    from torchrl.data.datasets import D4RLExperienceReplay
+
+    td = TensorDict({"observation": torch.randn(4, 2), ("next", "observation"): torch.randn(4, 2)}, [4])
+    td.memmap(tmp_path / "x-v2")
+    rb = D4RLExperienceReplay("x-v2", batch_size=2, root=tmp_path, download=False)
+    assert rb.sample()["observation"].shape == (2, 2)

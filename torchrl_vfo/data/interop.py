@@ -1,0 +1,399 @@
+"""Readers and writers of public offline-RL formats, to and from this package's TED datasets.
+
+* **Minari** (``minari.load_dataset`` / ``minari.create_dataset_from_buffers``, HDF5 backend):
+  :func:`read_minari`, :func:`write_minari`. TorchRL 0.15's ``MinariExperienceReplay`` returns
+  all-zero data when it converts a dataset (see :mod:`torchrl_vfo._torchrl_fixes`), so
+  :func:`read_minari` is the one place that reads Minari, through Minari's own API.
+* **D4RL**: TorchRL's local ``D4RLExperienceReplay`` memmaps (``root/<dataset_id>``, read with
+  ``download=False``) and D4RL's own HDF5 files (``observations``, ``actions``, ``rewards``,
+  ``terminals``, ``timeouts``, ``next_observations``): :func:`read_d4rl`.
+* **robomimic** HDF5 (``data/demo_<i>/obs/<key>``, ``next_obs/<key>``, ``actions``,
+  ``rewards``, ``dones``): :func:`read_robomimic`.
+
+Every reader returns a flat TED ``TensorDict`` (``observation``, ``action``, ``episode``,
+``step``, ``("next", "observation" | "reward" | "terminated" | "truncated" | "done")``) with
+float32 observations. :func:`import_dataset` parses a source string (``minari:<id>``,
+``d4rl:<id or file>``, ``robomimic:<file>``, ``dataset:<dir>``) and caches the result as a
+dataset with a card, which is how a real D4RL or Minari expert dataset becomes the expert
+source of a recipe with one config change (``data.expert_source=...``).
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+from contextlib import contextmanager
+from pathlib import Path
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+from torchrl_vfo.data.store import (
+    DatasetError,
+    dataset_exists,
+    load_dataset,
+    return_stats,
+    save_dataset,
+)
+
+SOURCES = ("minari", "d4rl", "robomimic", "dataset")
+
+
+def ted_from_arrays(
+    observations,
+    actions,
+    rewards,
+    terminated,
+    truncated,
+    next_observations,
+) -> TensorDict:
+    """A flat TED ``TensorDict`` from per-transition arrays (numpy or torch); episodes are
+    delimited by ``terminated | truncated`` and numbered from 0, with a ``step`` counter.
+
+    Examples:
+        >>> import numpy as np
+        >>> from torchrl_vfo.data.interop import ted_from_arrays
+        >>> o = np.arange(8, dtype=np.float32).reshape(4, 2)
+        >>> td = ted_from_arrays(o, np.zeros((4, 1)), np.ones(4), [0, 0, 0, 1], [0, 1, 0, 0], o + 1)
+        >>> td["episode"].tolist(), td["step"].tolist()
+        ([0, 0, 1, 1], [0, 1, 0, 1])
+    """
+    raw = {
+        "observation": observations, "action": actions, ("next", "observation"): next_observations,
+        ("next", "reward"): rewards, ("next", "terminated"): terminated, ("next", "truncated"): truncated,
+    }
+    arrays = {k: torch.as_tensor(np.asarray(v)) for k, v in raw.items() if v is not None}
+    n = arrays["observation"].shape[0]
+    if n == 0:
+        raise DatasetError("The source holds no transitions.")
+    for key, value in arrays.items():
+        if value.ndim == 0 or value.shape[0] != n:
+            raise DatasetError(
+                f"Entry {key!r} has {value.shape[0] if value.ndim else 0} rows, expected {n} (one per transition)."
+            )
+    term = arrays["next", "terminated"].bool().reshape(n, 1)
+    trunc = arrays["next", "truncated"].bool().reshape(n, 1)
+    done = term | trunc
+    ends = done.squeeze(-1).clone()
+    ends[-1] = True  # an unfinished last episode still ends with the data
+    episode = torch.cat([torch.zeros(1, dtype=torch.long), ends[:-1].long().cumsum(0)])
+    first = torch.cat([torch.ones(1, dtype=torch.bool), ends[:-1]])
+    step = torch.arange(n) - torch.arange(n)[first][episode]
+    data = {
+        "observation": arrays["observation"].float(),
+        "episode": episode,
+        "step": step,
+        ("next", "observation"): arrays["next", "observation"].float(),
+        ("next", "reward"): arrays["next", "reward"].float().reshape(n, 1),
+        ("next", "terminated"): term,
+        ("next", "truncated"): trunc,
+        ("next", "done"): done,
+    }
+    if "action" in arrays:
+        data["action"] = arrays["action"].float().reshape(n, -1)
+    return TensorDict(data, batch_size=[n])
+
+
+def episode_returns(data: TensorDictBase) -> list[float]:
+    """Undiscounted return of every episode (by the ``"episode"`` index)."""
+    rewards = data["next", "reward"].reshape(-1).double()
+    sums = torch.zeros(int(data["episode"].max()) + 1, dtype=torch.float64)
+    sums.index_add_(0, data["episode"].reshape(-1), rewards)
+    return sums.tolist()
+
+
+# ---------------------------------------------------------------------------------------- Minari
+@contextmanager
+def _minari_root(root):
+    if root is None:
+        yield
+        return
+    previous = os.environ.get("MINARI_DATASETS_PATH")
+    os.environ["MINARI_DATASETS_PATH"] = str(root)
+    try:
+        yield
+    finally:
+        if previous is None:
+            os.environ.pop("MINARI_DATASETS_PATH", None)
+        else:
+            os.environ["MINARI_DATASETS_PATH"] = previous
+
+
+def _require(module: str, extra: str = "interop"):
+    try:
+        return __import__(module)
+    except ImportError as err:
+        raise ImportError(f"{module} is needed here: pip install 'torchrl_vfo[{extra}]'.") from err
+
+
+def write_minari(
+    data: TensorDictBase,
+    dataset_id: str,
+    *,
+    task: str,
+    minari_root: str | Path | None = None,
+    algorithm_name: str = "torchrl_vfo",
+    author: str = "torchrl_vfo",
+    author_email: str = "torchrl_vfo@users.noreply.github.com",
+    description: str = "Exported from a torchrl_vfo TED dataset.",
+) -> str:
+    """Exports a TED dataset (with actions) as a local Minari dataset (HDF5 backend).
+
+    Minari stores ``T + 1`` observations per episode: the episode's observations followed by
+    the last next-observation. Returns the dataset id; the data lands under ``minari_root``
+    (default: ``$MINARI_DATASETS_PATH`` or ``~/.minari/datasets``).
+    """
+    minari = _require("minari")
+    from minari.data_collector import EpisodeBuffer
+
+    if "action" not in data.keys():
+        raise KeyError(
+            "Minari datasets need actions: join the expert actions first "
+            "(torchrl_vfo.data.generation.load_demos)."
+        )
+    buffers = []
+    episodes = data["episode"]
+    for e in torch.unique(episodes).tolist():
+        ep = data[episodes == e]
+        obs = torch.cat([ep["observation"], ep["next", "observation"][-1:]]).numpy()
+        buffers.append(EpisodeBuffer(
+            id=len(buffers),
+            observations=obs,
+            actions=ep["action"].numpy(),
+            rewards=ep["next", "reward"].reshape(-1).double().numpy(),
+            terminations=ep["next", "terminated"].reshape(-1).numpy(),
+            truncations=ep["next", "truncated"].reshape(-1).numpy(),
+        ))
+    with _minari_root(minari_root):
+        minari.create_dataset_from_buffers(
+            dataset_id, buffers, env=task, eval_env=task, algorithm_name=algorithm_name,
+            author=author, author_email=author_email, description=description, data_format="hdf5",
+        )
+    return dataset_id
+
+
+def read_minari(dataset_id: str, *, minari_root: str | Path | None = None) -> TensorDict:
+    """Reads a local Minari dataset into a TED ``TensorDict`` (never downloads)."""
+    minari = _require("minari")
+    with _minari_root(minari_root):
+        try:
+            dataset = minari.load_dataset(dataset_id, download=False)
+        except Exception as err:  # noqa: BLE001 - minari raises several types for a missing id
+            raise DatasetError(f"Minari dataset {dataset_id!r} cannot be loaded locally: {err}") from err
+        parts = {k: [] for k in ("obs", "act", "rew", "term", "trunc", "nobs")}
+        for ep in dataset.iterate_episodes():
+            obs = np.asarray(ep.observations)
+            if obs.ndim != 2:
+                raise DatasetError(
+                    f"Minari dataset {dataset_id!r}: only flat (Box) observations are supported, "
+                    f"got an array of shape {obs.shape} per episode."
+                )
+            parts["obs"].append(obs[:-1])
+            parts["nobs"].append(obs[1:])
+            parts["act"].append(np.asarray(ep.actions))
+            parts["rew"].append(np.asarray(ep.rewards))
+            parts["term"].append(np.asarray(ep.terminations))
+            parts["trunc"].append(np.asarray(ep.truncations))
+    if not parts["obs"]:
+        raise DatasetError(f"Minari dataset {dataset_id!r} has no episodes.")
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    # each Minari episode ends with the data even when neither flag is set
+    trunc = cat["trunc"].astype(bool)
+    ends = np.cumsum([len(x) for x in parts["obs"]]) - 1
+    trunc[ends] |= ~cat["term"].astype(bool)[ends]
+    return ted_from_arrays(cat["obs"], cat["act"], cat["rew"], cat["term"], trunc, cat["nobs"])
+
+
+# ------------------------------------------------------------------------------------------ D4RL
+def read_d4rl(source: str | Path, *, root: str | Path | None = None) -> TensorDict:
+    """Reads D4RL data: a D4RL HDF5 file, or a TorchRL ``D4RLExperienceReplay`` local memmap
+    (``source`` a dataset id under ``root``, or the memmap directory itself).
+
+    Transitions whose next state is unknown are dropped: TorchRL's converter zeroes
+    ``("next", "observation")`` on done rows, and old D4RL files have no ``next_observations``
+    at episode ends. On *truncated* rows that state would be bootstrapped from, so those rows
+    go (:func:`import_dataset` records how many in the card). Terminated rows stay: the
+    terminal convention never reads their next state (a discriminator reward would, so
+    VfO-disc on such data sees ``d(0)`` there).
+    """
+    return _read_d4rl(source, root)[0]
+
+
+def _read_d4rl(source, root) -> tuple[TensorDict, int]:
+    path = Path(source)
+    if path.suffix in (".hdf5", ".h5") or (path.is_file() and not path.is_dir()):
+        return _read_d4rl_hdf5(path)
+    from torchrl.data.datasets import D4RLExperienceReplay
+
+    if path.is_dir() and root is None:
+        root, dataset_id = path.parent, path.name
+    else:
+        dataset_id = str(source)
+    try:
+        rb = D4RLExperienceReplay(dataset_id, batch_size=1, root=root, download=False)
+    except RuntimeError as err:
+        raise DatasetError(f"D4RL dataset {dataset_id!r} not found locally: {err}") from err
+    td = rb._storage._storage
+    for key in ("observation", "action", ("next", "observation"), ("next", "reward"), ("next", "terminated")):
+        if key not in td.keys(include_nested=True):
+            raise DatasetError(f"D4RL memmap {dataset_id!r} lacks the entry {key!r}.")
+    trunc = td.get(("next", "truncated"), torch.zeros_like(td["next", "terminated"]))
+    keep = ~(trunc.reshape(-1) & (td["next", "observation"] == 0).all(-1))
+    data = ted_from_arrays(
+        td["observation"], td["action"], td["next", "reward"], td["next", "terminated"], trunc,
+        td["next", "observation"],
+    )
+    return data[keep], int((~keep).sum())
+
+
+def _read_d4rl_hdf5(path: Path) -> tuple[TensorDict, int]:
+    h5py = _require("h5py")
+    if not path.exists():
+        raise DatasetError(f"D4RL file {path} does not exist.")
+    with h5py.File(path, "r") as f:
+        missing = [k for k in ("observations", "actions", "rewards", "terminals") if k not in f]
+        if missing:
+            raise DatasetError(f"D4RL file {path} lacks {missing}.")
+        obs = f["observations"][()]
+        n = obs.shape[0]
+        term = f["terminals"][()].astype(bool)
+        trunc = f["timeouts"][()].astype(bool) if "timeouts" in f else np.zeros(n, bool)
+        if "next_observations" in f:
+            nobs = f["next_observations"][()]
+            keep = np.ones(n, bool)
+        else:  # old D4RL files: the next state is the next row, unknown at episode ends
+            nobs = np.concatenate([obs[1:], obs[-1:]])
+            keep = ~trunc
+            keep[-1] = term[-1]
+        data = ted_from_arrays(obs, f["actions"][()], f["rewards"][()], term, trunc, nobs)
+    # episode and step indices were set before dropping, so they stay those of the source
+    return data[torch.from_numpy(keep)], int((~keep).sum())
+
+
+# ------------------------------------------------------------------------------------- robomimic
+def read_robomimic(path: str | Path, *, obs_keys=None) -> TensorDict:
+    """Reads a robomimic-layout HDF5 file (``data/demo_<i>/obs/<key>``, ``actions``, ``rewards``,
+    ``dones``, optional ``next_obs/<key>``); the low-dimensional ``obs_keys`` (default: every
+    1-D key, sorted) are concatenated into ``observation``. A demo ends terminated when its last
+    ``dones`` is 1, else truncated."""
+    h5py = _require("h5py")
+    path = Path(path)
+    if not path.exists():
+        raise DatasetError(f"robomimic file {path} does not exist.")
+    with h5py.File(path, "r") as f:
+        if "data" not in f or not len(f["data"]):
+            raise DatasetError(f"robomimic file {path} has no demos under 'data/'.")
+        demos = sorted(f["data"], key=lambda name: int(name.split("_")[-1]))
+        keys = list(obs_keys) if obs_keys else sorted(
+            k for k, v in f["data"][demos[0]]["obs"].items() if v.ndim == 2
+        )
+        parts = {k: [] for k in ("obs", "act", "rew", "term", "trunc", "nobs")}
+        for name in demos:
+            demo = f["data"][name]
+            missing = [k for k in keys if k not in demo["obs"]]
+            if missing:
+                raise DatasetError(f"robomimic {path}:{name} lacks obs keys {missing}.")
+            obs = np.concatenate([demo["obs"][k][()].reshape(len(demo["actions"]), -1) for k in keys], -1)
+            if "next_obs" in demo:
+                nobs = np.concatenate([demo["next_obs"][k][()].reshape(len(obs), -1) for k in keys], -1)
+            else:
+                nobs = np.concatenate([obs[1:], obs[-1:]])
+            dones = demo["dones"][()].astype(bool) if "dones" in demo else np.zeros(len(obs), bool)
+            term = np.zeros(len(obs), bool)
+            trunc = np.zeros(len(obs), bool)
+            term[-1], trunc[-1] = dones[-1], not dones[-1]
+            rewards = demo["rewards"][()] if "rewards" in demo else np.zeros(len(obs))
+            for k, v in zip(parts, (obs, demo["actions"][()], rewards, term, trunc, nobs)):
+                parts[k].append(v)
+    cat = {k: np.concatenate(v) for k, v in parts.items()}
+    return ted_from_arrays(cat["obs"], cat["act"], cat["rew"], cat["term"], cat["trunc"], cat["nobs"])
+
+
+# -------------------------------------------------------------------------------- import / export
+def parse_source(source: str) -> tuple[str, str]:
+    """``"minari:<id>"`` -> ``("minari", "<id>")``; the kind must be one of :data:`SOURCES`."""
+    kind, sep, ref = str(source).partition(":")
+    if not sep or kind not in SOURCES or not ref:
+        raise ValueError(
+            f"Unknown dataset source {source!r}: expected '<kind>:<reference>' with kind in {SOURCES}, "
+            "e.g. 'minari:mujoco/halfcheetah/expert-v0' or 'd4rl:/path/halfcheetah_expert-v2.hdf5'."
+        )
+    return kind, ref
+
+
+def read_source(source: str, **kwargs) -> tuple[TensorDict, int]:
+    """Reads any supported source string into a TED ``TensorDict``; returns it with the number
+    of source rows dropped (D4RL rows whose next state is unknown)."""
+    kind, ref = parse_source(source)
+    if kind == "minari":
+        return read_minari(ref, minari_root=kwargs.get("minari_root")), 0
+    if kind == "d4rl":
+        return _read_d4rl(ref, kwargs.get("d4rl_root"))
+    if kind == "robomimic":
+        return read_robomimic(ref, obs_keys=kwargs.get("obs_keys")), 0
+    return load_dataset(ref)[0].to_tensordict(), 0
+
+
+def import_dataset(source: str, root: str | Path, *, obs_dim: int | None = None, **kwargs) -> Path:
+    """Imports ``source`` once into ``root/imported/<name>`` (a dataset with a card: source,
+    episodes, return statistics, dropped rows) and returns its path; cached afterwards.
+
+    ``obs_dim``, when given, is checked against the source's observations (e.g. a Hopper
+    dataset offered for HalfCheetah fails here, with both sizes in the message).
+    """
+    kind, ref = parse_source(source)
+    slug = "".join(c if c.isalnum() or c in "-_." else "_" for c in ref)[-60:]
+    digest = hashlib.sha1(str(source).encode()).hexdigest()[:8]
+    path = Path(root) / "imported" / f"{kind}_{slug}_{digest}"
+    if not dataset_exists(path):
+        data, dropped = read_source(source, **kwargs)
+        returns = episode_returns(data)
+        card = {"kind": "imported", "source": str(source), "episodes": len(returns),
+                "dropped_rows": dropped, **return_stats(returns), "episode_returns": returns}
+        save_dataset(data, path, card, overwrite=True)
+    data, _ = load_dataset(path, check_values=False)
+    if obs_dim is not None and data["observation"].shape[-1] != obs_dim:
+        raise DatasetError(
+            f"{source}: observations have {data['observation'].shape[-1]} dimensions, the task "
+            f"expects {obs_dim}."
+        )
+    return path
+
+
+def split_expert_dataset(path: str | Path, num_episodes: int | None = None) -> dict:
+    """Splits a full dataset (e.g. an imported expert dataset) into this package's expert-demo
+    layout: ``observations`` (no action, no reward) and ``actions``, optionally keeping only the
+    first ``num_episodes`` episodes. Cached beside the source; returns the two paths."""
+    from torchrl_vfo.data.generation import EXPERT_KEYS, select_episodes
+
+    path = Path(path)
+    data, card = load_dataset(path, required_keys=("action",))
+    available = int(data["episode"].max()) + 1
+    n = available if num_episodes is None else num_episodes
+    if n > available:
+        raise ValueError(f"{n} expert episodes requested but {card.get('source', path)} holds {available}.")
+    group = path.parent / f"{path.name}_demos_n{n}"
+    paths = {"observations": group / "observations", "actions": group / "actions"}
+    if all(dataset_exists(p) for p in paths.values()):
+        return paths
+    demos = select_episodes(data, n).to_tensordict()
+    returns = episode_returns(demos)
+    base = {"kind": "expert", "source_policy": card.get("source", str(path)), "episodes": n,
+            **return_stats(returns), "episode_returns": returns}
+    save_dataset(demos.select(*EXPERT_KEYS), paths["observations"], base, overwrite=True)
+    save_dataset(demos.select("action", "episode", "step", ("next", "reward")), paths["actions"],
+                 {**base, "kind": "expert_actions"}, overwrite=True)
+    return paths
+
+
+def expert_demos_from_source(
+    source: str, root: str | Path, task_obs_dim: int, num_episodes: int, **kwargs
+) -> dict:
+    """An external expert dataset (``minari:...``, ``d4rl:...``, ``robomimic:...``,
+    ``dataset:...``) as expert demonstrations in this package's layout: imported once, checked
+    against the task's observation size, split into ``observations`` and ``actions``; the
+    first ``num_episodes`` episodes are used. Returns the two paths
+    (what :func:`~torchrl_vfo.data.generation.build_expert_demos` returns for the shipped expert).
+    """
+    path = import_dataset(source, root, obs_dim=task_obs_dim, **kwargs)
+    return split_expert_dataset(path, num_episodes)
