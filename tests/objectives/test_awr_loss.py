@@ -179,3 +179,23 @@ def test_bad_hyperparameters_and_inputs(spec):
     td["action"][3] = float("nan")
     with pytest.raises(ValueError, match="background actions"):
         loss(td)
+
+
+@pytest.mark.parametrize("head", ["discrete", "tanh_normal"])
+def test_direct_actor_path_matches_get_dist_and_hooks_fall_back(spec, head):
+    """Plain actors are evaluated on tensors (no tensordict round trip); the distribution must be
+    the one get_dist builds, and a hooked actor must take the generic path with the same result."""
+    from torchrl_vfo.objectives.common import plain_actor_parts
+
+    loss, actor, *_ = make(spec, head)
+    assert plain_actor_parts(loss.actor_network) is not None
+    td = make_transitions(10, n_expert=3)
+    td["action"] = td["action"].clamp(-0.9, 0.9)
+    fast = loss(td)["loss_actor"]
+    calls = []
+    handle = loss.actor_network.register_forward_pre_hook(lambda *a: calls.append(1))
+    try:
+        assert plain_actor_parts(loss.actor_network) is None
+        torch.testing.assert_close(loss(td)["loss_actor"], fast)
+    finally:
+        handle.remove()

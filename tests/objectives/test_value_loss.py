@@ -224,3 +224,30 @@ def test_direct_and_tensordict_paths_agree():
         torch.testing.assert_close(loss(td)["loss_value"], fast)
     finally:
         handle.remove()
+
+
+def test_target_copy_follows_in_place_updates_and_replaced_tensors():
+    """The target network runs from a copy holding the target parameters (ShadowModule): it must
+    see HardUpdate's in-place copies, load_state_dict, and rebuild when the tensors are replaced."""
+    loss, net = make_loss()
+    updater = HardUpdate(loss, value_network_update_interval=1)
+    td = make_transitions(8, terminated_every=3)
+
+    def check(loss, td):
+        w_t = loss.target_value_network_params["module", "weight"]
+        b_t = loss.target_value_network_params["module", "bias"]
+        want = hand_target(td, w_t, b_t).squeeze(-1).mean()
+        torch.testing.assert_close(loss(td)["target_value"], want, rtol=1e-5, atol=1e-5)
+
+    check(loss, td)
+    with torch.no_grad():
+        loss.value_network_params["module", "weight"].add_(0.5)
+    updater.step()  # in-place copy online -> target
+    check(loss, td)
+    state = loss.state_dict()
+    with torch.no_grad():
+        state["target_value_network_params.module.bias"] = state["target_value_network_params.module.bias"] + 3.0
+    loss.load_state_dict(state)
+    check(loss, td)
+    loss = loss.double()  # new tensors: the copy is rebuilt
+    check(loss, td.apply(lambda x: x.double() if x.is_floating_point() else x))

@@ -48,14 +48,20 @@ class DiscretizedActionDistribution(D.Distribution):
         action_dim = logits.shape[-2]
         self.low = low.expand(action_dim)
         self.high = high.expand(action_dim)
-        steps = torch.linspace(0, 1, self.num_bins, dtype=logits.dtype, device=logits.device)
-        # [A, K] bin centres
-        self.centres = self.low.unsqueeze(-1) + (self.high - self.low).unsqueeze(-1) * steps
+        self._centres = None
         super().__init__(
             batch_shape=logits.shape[:-2],
             event_shape=logits.shape[-2:-1],
             validate_args=False,
         )
+
+    @property
+    def centres(self) -> torch.Tensor:
+        """``[A, num_bins]`` bin centres (built on first use: a training step never needs them)."""
+        if self._centres is None:
+            steps = torch.linspace(0, 1, self.num_bins, dtype=self.logits.dtype, device=self.logits.device)
+            self._centres = self.low.unsqueeze(-1) + (self.high - self.low).unsqueeze(-1) * steps
+        return self._centres
 
     def bin_index(self, action: torch.Tensor) -> torch.Tensor:
         """Nearest bin of each action component (actions outside the box go to the edge bin)."""

@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import torch
-from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict import TensorDictBase, TensorDictParams
 from tensordict.nn import ProbabilisticTensorDictSequential, TensorDictModule, dispatch
 from tensordict.utils import NestedKey
 from torchrl.objectives.common import LossModule
@@ -13,6 +13,7 @@ from torchrl.objectives.utils import _GAMMA_LMBDA_DEPREC_ERROR
 from torchrl_vfo.objectives.common import (
     WEIGHT_NORMALIZATIONS,
     TD0KeysMixin,
+    actor_dist_on,
     advantage_weights,
     check_finite,
     check_positive,
@@ -20,7 +21,7 @@ from torchrl_vfo.objectives.common import (
     holds_module_tensors,
     loss_output,
     next_key,
-    params_in,
+    plain_actor_parts,
     run_value_on,
     td_target,
 )
@@ -228,9 +229,10 @@ class AWRPolicyLoss(TD0KeysMixin, LossModule):
         )
         action = data[self.tensor_keys.action]
         check_finite(action, "The background actions")
-        actor_in = TensorDict({k: data[k] for k in actor_keys}, batch_size=action.shape[:1])
-        with params_in(self.actor_network, self.actor_network_params, swap=self._swap_actor):
-            dist = self.actor_network.get_dist(actor_in)
+        dist = actor_dist_on(
+            self.actor_network, self.actor_network_params, {k: data[k] for k in actor_keys},
+            swap=self._swap_actor, parts=plain_actor_parts(self.actor_network),
+        )
         log_prob = dist.log_prob(action)
         if log_prob.shape != weights.shape:
             raise RuntimeError(

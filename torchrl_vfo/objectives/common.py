@@ -8,12 +8,17 @@ Paper: Bloesch et al. (2025), "Value from Observations", https://arxiv.org/abs/2
 from __future__ import annotations
 
 import contextlib
+import copy
 
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModule
+from tensordict.nn import (
+    ProbabilisticTensorDictModule,
+    ProbabilisticTensorDictSequential,
+    TensorDictModule,
+)
 from torch.compiler import is_compiling
-from torchrl.modules import ValueOperator
+from torchrl.modules import ProbabilisticActor, ValueOperator
 from torchrl.objectives.utils import ValueEstimators, dispatch_value_estimator
 from torchrl.objectives.value.functional import td0_return_estimate
 
@@ -98,11 +103,15 @@ def run_value_on(
     value_key,
     *,
     swap: bool = True,
+    shadow: ShadowModule | None = None,
 ) -> torch.Tensor:
-    """Evaluates a functional value network on ``{in_key: tensor}`` inputs (no TD indexing)."""
+    """Evaluates a functional value network on ``{in_key: tensor}`` inputs (no TD indexing);
+    with a :class:`ShadowModule`, ``params`` are evaluated in a copy that holds them."""
     if is_plain_module(value_network) and value_network.out_keys[0] == value_key:
         # exactly what TensorDictModule.forward computes, without building a tensordict
         args = [inputs[k] for k in value_network.in_keys]
+        if shadow is not None:
+            return shadow(value_network, params)(*args)
         with params_in(value_network, params, swap=swap):
             return value_network.module(*args)
     batch = next(iter(inputs.values())).shape[:1]
@@ -112,16 +121,78 @@ def run_value_on(
     return td.get(value_key)
 
 
-def is_plain_module(module) -> bool:
-    """A bare ``TensorDictModule``/``ValueOperator``: one output, no hooks, plain ``forward``."""
+def is_plain_module(module, *, single_output: bool = True) -> bool:
+    """A bare ``TensorDictModule``/``ValueOperator``: no hooks, plain ``forward`` (and, with
+    ``single_output``, one output)."""
     return (
         type(module) in (TensorDictModule, ValueOperator)
-        and len(module.out_keys) == 1
+        and (len(module.out_keys) == 1 or not single_output)
         and not module._forward_hooks
         and not module._forward_pre_hooks
         and getattr(module, "method", None) in (None, "forward")
         and not getattr(module, "out_to_in_map", None)
     )
+
+
+def plain_actor_parts(actor):
+    """``(network, probabilistic_module)`` when ``actor`` is exactly a TorchRL
+    ``ProbabilisticActor`` of one plain ``TensorDictModule`` whose outputs are the distribution's
+    parameters, followed by its ``ProbabilisticTensorDictModule`` (what ``make_actor`` builds and
+    the usual TorchRL actors are); ``None`` otherwise."""
+    if type(actor) not in (ProbabilisticActor, ProbabilisticTensorDictSequential):
+        return None
+    if actor._forward_hooks or actor._forward_pre_hooks or len(actor.module) != 2:
+        return None
+    net, prob = actor.module
+    if not is_plain_module(net, single_output=False) or not isinstance(prob, ProbabilisticTensorDictModule):
+        return None
+    if not set(prob.in_keys) <= set(net.out_keys) or prob._forward_hooks or prob._forward_pre_hooks:
+        return None
+    return net, prob
+
+
+def actor_dist_on(actor, params: TensorDictBase, inputs: dict, *, swap: bool = True, parts=None):
+    """``actor.get_dist`` on ``{in_key: tensor}`` inputs. For a plain actor
+    (:func:`plain_actor_parts`, passed as ``parts``) the network runs on tensors and the
+    distribution is built from its outputs, exactly as ``get_dist`` does, without the tensordict
+    round trip (~0.3 ms per call on a CPU); any other actor goes through ``get_dist``."""
+    if parts is None:
+        batch = next(iter(inputs.values())).shape[:1]
+        with params_in(actor, params, swap=swap):
+            return actor.get_dist(TensorDict(inputs, batch_size=batch))
+    net, prob = parts
+    with params_in(actor, params, swap=swap):
+        out = net.module(*[inputs[k] for k in net.in_keys])
+    outs = dict(zip(net.out_keys, out if isinstance(out, tuple) else (out,)))
+    kwargs = {
+        (dist_key[-1] if isinstance(dist_key, tuple) else dist_key): outs[td_key]
+        for dist_key, td_key in zip(prob.dist_keys, prob.in_keys)
+    }
+    return prob.distribution_class(**kwargs, **dict(prob.distribution_kwargs))
+
+
+class ShadowModule:
+    """A copy of a plain value network whose tensors *are* a loss's target parameters.
+
+    ``HardUpdate``/``SoftUpdate`` and ``load_state_dict`` write target parameters in place, so
+    the copy stays in sync; it is rebuilt when the parameters are replaced (``.to(device)``).
+    Evaluating it costs one plain forward, where swapping the target parameters into the online
+    module with ``to_module`` costs ~0.15 ms more per call on a CPU. Not a submodule: it adds
+    nothing to ``state_dict`` or ``parameters()``.
+    """
+
+    def __init__(self) -> None:
+        self._module = None
+        self._ptrs = None
+
+    def __call__(self, value_network: TensorDictModule, params: TensorDictBase) -> torch.nn.Module:
+        leaves = list(params.values(True, True))
+        ptrs = tuple(t.data_ptr() for t in leaves)
+        if self._module is None or ptrs != self._ptrs:
+            shadow = copy.deepcopy(value_network)
+            params.to_module(shadow)
+            self._module, self._ptrs = shadow.module, ptrs
+        return self._module
 
 
 def td_target(

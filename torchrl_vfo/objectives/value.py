@@ -11,6 +11,7 @@ from torchrl.objectives.common import LossModule
 from torchrl.objectives.utils import _GAMMA_LMBDA_DEPREC_ERROR, distance_loss
 
 from torchrl_vfo.objectives.common import (
+    ShadowModule,
     TD0KeysMixin,
     check_finite,
     gather,
@@ -130,6 +131,7 @@ class StateValueTDLoss(TD0KeysMixin, LossModule):
         self.reduction = reduction
         self.convert_to_functional(value_network, "value_network", create_target_params=True)
         self._swap_online = not holds_module_tensors(self.value_network, self.value_network_params)
+        self._target_shadow = ShadowModule()
 
     def _set_in_keys(self) -> None:
         obs = list(self.value_network.in_keys)
@@ -156,6 +158,7 @@ class StateValueTDLoss(TD0KeysMixin, LossModule):
                 self.target_value_network_params,
                 {k: data[next_key(k)] for k in obs_keys},
                 keys.value,
+                shadow=self._target_shadow,
             )
             target = td_target(
                 data[next_key(keys.reward)],
