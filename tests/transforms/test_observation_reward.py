@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import make_transitions
+from conftest import OBS, make_transitions
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule
 from torch import nn
@@ -124,3 +124,22 @@ def test_transform_as_model_inside_workers():
     env = SerialEnv(2, make)
     check_env_specs(env)
     env.close()
+
+
+def test_log_ratio_reward_for_smodice():
+    from torchrl.data import Unbounded
+
+    disc = TensorDictModule(nn.Linear(OBS, 1), in_keys=["observation"], out_keys=["logits"])
+    td = make_transitions(6, n_expert=2)
+    with torch.no_grad():
+        logits = disc.module(td["next", "observation"])
+    out = ObservationRewardTransform(disc, disc_reward="log_ratio")(td.clone())
+    torch.testing.assert_close(out["next", "reward"], logits)
+    probs = TensorDictModule(nn.Sequential(nn.Linear(OBS, 1), nn.Sigmoid()), in_keys=["observation"], out_keys=["p"])
+    probs.module[0].load_state_dict(disc.module.state_dict())
+    out = ObservationRewardTransform(probs, discriminator_output="probs", disc_reward="log_ratio")(td.clone())
+    torch.testing.assert_close(out["next", "reward"], logits, rtol=1e-4, atol=1e-4)
+    spec = ObservationRewardTransform(disc, disc_reward="log_ratio").transform_reward_spec(Unbounded(shape=(1,)))
+    assert isinstance(spec, Unbounded)
+    with pytest.raises(ValueError, match="disc_reward"):
+        ObservationRewardTransform(disc, disc_reward="logit")

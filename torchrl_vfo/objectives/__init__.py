@@ -2,11 +2,13 @@
 from torchrl_vfo.objectives.awr import AWRPolicyLoss
 from torchrl_vfo.objectives.common import advantage_weights, td_target
 from torchrl_vfo.objectives.discriminator import DiscriminatorLoss
+from torchrl_vfo.objectives.smodice import SMODICELoss
 from torchrl_vfo.objectives.value import StateValueTDLoss
 
 __all__ = [
     "AWRPolicyLoss",
     "DiscriminatorLoss",
+    "SMODICELoss",
     "StateValueTDLoss",
     "advantage_weights",
     "td_target",

@@ -13,17 +13,19 @@ from torchrl.objectives.utils import _GAMMA_LMBDA_DEPREC_ERROR
 from torchrl_vfo.objectives.common import (
     WEIGHT_NORMALIZATIONS,
     TD0KeysMixin,
-    actor_dist_on,
     advantage_weights,
+    background_index,
     check_finite,
     check_positive,
+    check_reduction,
     gather,
     holds_module_tensors,
     loss_output,
     next_key,
-    plain_actor_parts,
+    reduce_rows,
     run_value_on,
     td_target,
+    weighted_log_prob,
 )
 
 
@@ -139,10 +141,7 @@ class AWRPolicyLoss(TD0KeysMixin, LossModule):
     ) -> None:
         if gamma is not None:
             raise TypeError(_GAMMA_LMBDA_DEPREC_ERROR)
-        if reduction is None:
-            reduction = "mean"
-        if reduction not in ("mean", "sum", "none"):
-            raise ValueError(f"reduction must be 'mean', 'sum' or 'none', got {reduction!r}.")
+        reduction = check_reduction(reduction)
         if weight_normalization not in WEIGHT_NORMALIZATIONS:
             raise ValueError(
                 f"Unknown weight_normalization {weight_normalization!r}: expected one of "
@@ -172,18 +171,6 @@ class AWRPolicyLoss(TD0KeysMixin, LossModule):
         ]
         self._in_keys = list(dict.fromkeys(keys))
 
-    def _background_index(self, tensordict: TensorDictBase) -> torch.Tensor | None:
-        """Indices of the background rows (``None``: every row, as there is no expert flag)."""
-        flag = tensordict.get(self.tensor_keys.is_expert, None)
-        if flag is None:
-            return None
-        if flag.dtype != torch.bool or flag.shape != (*tensordict.batch_size, 1):
-            raise ValueError(
-                f"{self.tensor_keys.is_expert!r} must be a bool tensor of shape "
-                f"{(*tensordict.batch_size, 1)}, got {flag.dtype} {tuple(flag.shape)}."
-            )
-        return (~flag.squeeze(-1)).nonzero().squeeze(-1)
-
     def _advantage(self, data: dict) -> torch.Tensor:
         keys = self.tensor_keys
         obs_keys = list(self.value_network.in_keys)
@@ -212,7 +199,7 @@ class AWRPolicyLoss(TD0KeysMixin, LossModule):
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """Returns the (reduced) weighted log-likelihood loss and detached metadata."""
-        index = self._background_index(tensordict)
+        index = background_index(tensordict, self.tensor_keys.is_expert)
         if index is not None and index.numel() == 0:
             return self._empty_loss(tensordict)
         name = type(self).__name__
@@ -227,28 +214,8 @@ class AWRPolicyLoss(TD0KeysMixin, LossModule):
         weights, clipped = advantage_weights(
             advantage, self.temperature, self.max_weight, self.weight_normalization
         )
-        action = data[self.tensor_keys.action]
-        check_finite(action, "The background actions")
-        dist = actor_dist_on(
-            self.actor_network, self.actor_network_params, {k: data[k] for k in actor_keys},
-            swap=self._swap_actor, parts=plain_actor_parts(self.actor_network),
-        )
-        log_prob = dist.log_prob(action)
-        if log_prob.shape != weights.shape:
-            raise RuntimeError(
-                f"log_prob of shape {tuple(log_prob.shape)} does not match the batch "
-                f"{tuple(weights.shape)}: the actor's distribution must have the action as event."
-            )
-        loss = -(weights * log_prob)
-        if self.reduction == "none":
-            if index is not None:
-                loss = torch.zeros(
-                    tensordict.batch_size, dtype=loss.dtype, device=loss.device
-                ).index_put((index,), loss)
-        elif self.reduction == "sum":
-            loss = loss.sum()
-        else:
-            loss = loss.mean()
+        log_prob = weighted_log_prob(self, data)
+        loss = reduce_rows(-(weights * log_prob), self.reduction, tensordict.batch_size, index)
         metadata = {
             "weight_mean": weights.mean(),
             "weight_max": weights.max(),

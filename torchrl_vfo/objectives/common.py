@@ -60,6 +60,57 @@ def gather(tensordict: TensorDictBase, keys, loss_name: str, index=None) -> dict
     return out
 
 
+def background_index(tensordict: TensorDictBase, is_expert_key) -> torch.Tensor | None:
+    """Indices of the background rows (``None``: every row, as there is no expert flag)."""
+    flag = tensordict.get(is_expert_key, None)
+    if flag is None:
+        return None
+    if flag.dtype != torch.bool or flag.shape != (*tensordict.batch_size, 1):
+        raise ValueError(
+            f"{is_expert_key!r} must be a bool tensor of shape "
+            f"{(*tensordict.batch_size, 1)}, got {flag.dtype} {tuple(flag.shape)}."
+        )
+    return (~flag.squeeze(-1)).nonzero().squeeze(-1)
+
+
+def check_reduction(reduction: str | None, allowed=("mean", "sum", "none")) -> str:
+    """``None`` -> ``"mean"``; anything outside ``allowed`` is refused by name."""
+    reduction = "mean" if reduction is None else reduction
+    if reduction not in allowed:
+        raise ValueError(f"reduction must be one of {allowed}, got {reduction!r}.")
+    return reduction
+
+
+def reduce_rows(loss: torch.Tensor, reduction: str, batch_size, index=None) -> torch.Tensor:
+    """Reduces per-row losses; with ``"none"`` rows outside ``index`` are zeros of the input's batch."""
+    if reduction == "sum":
+        return loss.sum()
+    if reduction == "mean":
+        return loss.mean()
+    if index is None:
+        return loss
+    return torch.zeros(batch_size, dtype=loss.dtype, device=loss.device).index_put((index,), loss)
+
+
+def weighted_log_prob(loss_module, data: dict) -> torch.Tensor:
+    """``log pi(a|s)`` of ``data``'s rows for a loss with ``actor_network(_params)`` and an
+    ``action`` key; the actions must be finite (an expert row's NaN action fails here)."""
+    action = data[loss_module.tensor_keys.action]
+    check_finite(action, "The background actions of the policy loss")
+    dist = actor_dist_on(
+        loss_module.actor_network, loss_module.actor_network_params,
+        {k: data[k] for k in loss_module.actor_network.in_keys},
+        swap=loss_module._swap_actor, parts=plain_actor_parts(loss_module.actor_network),
+    )
+    log_prob = dist.log_prob(action)
+    if log_prob.shape != action.shape[:1]:
+        raise RuntimeError(
+            f"log_prob of shape {tuple(log_prob.shape)} does not match the batch "
+            f"{tuple(action.shape[:1])}: the actor's distribution must have the action as event."
+        )
+    return log_prob
+
+
 def holds_module_tensors(module: torch.nn.Module, params: TensorDictBase) -> bool:
     """Whether every leaf of ``params`` *is* the module's own parameter or buffer (and vice versa).
 

@@ -1,4 +1,5 @@
-"""Reward transforms of torchrl_vfo."""
+"""Replay-buffer and environment transforms of torchrl_vfo."""
+from torchrl_vfo.transforms.initial_observation import InitialObservationSampler
 from torchrl_vfo.transforms.observation_reward import ObservationRewardTransform
 
-__all__ = ["ObservationRewardTransform"]
+__all__ = ["InitialObservationSampler", "ObservationRewardTransform"]

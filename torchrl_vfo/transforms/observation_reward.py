@@ -5,7 +5,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
-from torchrl.data import Bounded, Composite, TensorSpec
+from torchrl.data import Bounded, Composite, TensorSpec, Unbounded
 from torchrl.envs.transforms import Transform
 
 from torchrl_vfo.objectives.common import check_finite
@@ -40,6 +40,9 @@ class ObservationRewardTransform(Transform):
         expert_reward (float): VfO-bin reward of expert rows. Defaults to ``1.0``.
         background_reward (float): VfO-bin reward of background rows. Defaults to ``0.0``.
         discriminator_output (str): ``"logits"`` (default) or ``"probs"``.
+        disc_reward (str): what is written with a discriminator: ``"probability"`` (VfO-disc:
+            ``d(s')``, default) or ``"log_ratio"`` (``log d(s') - log(1 - d(s'))``, the reward of
+            SMODICE and ORIL-style methods; its spec is then unbounded).
         is_expert_key (NestedKey): the expert flag. Defaults to ``"is_expert"``.
         reward_key (NestedKey): the reward written under ``"next"``. Defaults to ``"reward"``.
 
@@ -64,6 +67,7 @@ class ObservationRewardTransform(Transform):
         expert_reward: float = 1.0,
         background_reward: float = 0.0,
         discriminator_output: str = "logits",
+        disc_reward: str = "probability",
         is_expert_key: NestedKey = "is_expert",
         reward_key: NestedKey = "reward",
     ) -> None:
@@ -71,6 +75,8 @@ class ObservationRewardTransform(Transform):
             raise ValueError(
                 f"discriminator_output must be 'logits' or 'probs', got {discriminator_output!r}."
             )
+        if disc_reward not in ("probability", "log_ratio"):
+            raise ValueError(f"disc_reward must be 'probability' or 'log_ratio', got {disc_reward!r}.")
         if discriminator is not None and not isinstance(discriminator, TensorDictModule):
             raise TypeError(
                 "discriminator must be a TensorDictModule reading the observation, got "
@@ -82,6 +88,7 @@ class ObservationRewardTransform(Transform):
         self.expert_reward = float(expert_reward)
         self.background_reward = float(background_reward)
         self.discriminator_output = discriminator_output
+        self.disc_reward = disc_reward
         self.is_expert_key = is_expert_key
         self.reward_key = reward_key
 
@@ -98,7 +105,14 @@ class ObservationRewardTransform(Transform):
     def _disc_reward(self, next_td: TensorDictBase) -> torch.Tensor:
         td = next_td.select(*self.discriminator.in_keys)
         out = self.discriminator(td).get(self.discriminator.out_keys[0])
-        reward = torch.sigmoid(out) if self.discriminator_output == "logits" else out
+        if self.disc_reward == "log_ratio":
+            if self.discriminator_output == "logits":
+                reward = out
+            else:
+                p = out.clamp(1e-6, 1 - 1e-6)
+                reward = torch.log(p) - torch.log1p(-p)
+        else:
+            reward = torch.sigmoid(out) if self.discriminator_output == "logits" else out
         check_finite(reward, "The discriminator reward")
         return reward
 
@@ -153,11 +167,13 @@ class ObservationRewardTransform(Transform):
             return reward_spec
         return self._bounded_like(reward_spec)
 
-    def _bounded_like(self, spec: TensorSpec) -> Bounded:
+    def _bounded_like(self, spec: TensorSpec) -> TensorSpec:
+        dtype = spec.dtype if spec.dtype.is_floating_point else torch.float32
+        if self.discriminator is not None and self.disc_reward == "log_ratio":
+            return Unbounded(shape=spec.shape, device=spec.device, dtype=dtype)
         if self.discriminator is None:
             low = min(self.expert_reward, self.background_reward)
             high = max(self.expert_reward, self.background_reward)
         else:
             low, high = 0.0, 1.0
-        dtype = spec.dtype if spec.dtype.is_floating_point else torch.float32
         return Bounded(low, high, shape=spec.shape, device=spec.device, dtype=dtype)
