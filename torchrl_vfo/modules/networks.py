@@ -55,6 +55,31 @@ def make_mlp(
     return nn.Sequential(enc, mlp)
 
 
+class ConcatInputs(nn.Module):
+    """Calls ``module`` on its inputs concatenated along the last dimension, so that a network
+    can read several tensordict entries (``V(s, s')``, ``p(a | s, s')``, ``Q(s, a)``).
+
+    Examples:
+        >>> import torch
+        >>> from torch import nn
+        >>> from torchrl_vfo.modules import ConcatInputs
+        >>> ConcatInputs(nn.Linear(5, 1))(torch.zeros(2, 3), torch.zeros(2, 2)).shape
+        torch.Size([2, 1])
+    """
+
+    def __init__(self, module: nn.Module) -> None:
+        super().__init__()
+        self.module = module
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.module(inputs[0] if len(inputs) == 1 else torch.cat(inputs, -1))
+
+
+def _reads(net: nn.Module, in_keys: Sequence) -> nn.Module:
+    """``net`` itself for one input key, else wrapped to read the keys concatenated."""
+    return net if len(in_keys) == 1 else ConcatInputs(net)
+
+
 class GaussianKernelHead(nn.Module):
     r"""Last layer of the discretised policy: a linear layer smoothed along the bin axis.
 
@@ -138,7 +163,7 @@ def make_value_network(
         torch.Size([5, 1])
     """
     return ValueOperator(
-        make_mlp(obs_dim, 1, num_cells, encoder=encoder),
+        _reads(make_mlp(obs_dim, 1, num_cells, encoder=encoder), in_keys),
         in_keys=list(in_keys),
         out_keys=[out_key],
     )
@@ -163,7 +188,8 @@ def make_discriminator(
         torch.Size([5, 1])
     """
     return TensorDictModule(
-        make_mlp(obs_dim, 1, num_cells, encoder=encoder), in_keys=list(in_keys), out_keys=[out_key]
+        _reads(make_mlp(obs_dim, 1, num_cells, encoder=encoder), in_keys), in_keys=list(in_keys),
+        out_keys=[out_key],
     )
 
 
@@ -207,7 +233,7 @@ def make_discretized_actor(
     net = nn.Sequential(
         enc, trunk, GaussianKernelHead(num_cells[-1], action_dim, num_bins, kernel_width=kernel_width)
     )
-    module = TensorDictModule(net, in_keys=list(in_keys), out_keys=["logits"])
+    module = TensorDictModule(_reads(net, in_keys), in_keys=list(in_keys), out_keys=["logits"])
     return ProbabilisticActor(
         module,
         in_keys=["logits"],
@@ -245,7 +271,7 @@ def make_tanh_normal_actor(
         make_mlp(obs_dim, 2 * action_dim, num_cells, encoder=encoder),
         NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
     )
-    module = TensorDictModule(net, in_keys=list(in_keys), out_keys=["loc", "scale"])
+    module = TensorDictModule(_reads(net, in_keys), in_keys=list(in_keys), out_keys=["loc", "scale"])
     return ProbabilisticActor(
         module,
         in_keys=["loc", "scale"],
@@ -267,3 +293,51 @@ def make_actor(head: str, obs_dim: int, action_spec: Bounded, num_cells=(512, 51
         kwargs.pop("num_bins", None)
         kwargs.pop("kernel_width", None)
     return POLICY_HEADS[head](obs_dim, action_spec, num_cells, **kwargs)
+
+
+def make_pair_value_network(
+    obs_dim: int,
+    num_cells: Sequence[int] = (512, 512),
+    *,
+    encoder: str = "none",
+    in_keys: Sequence = ("observation", ("next", "observation")),
+    out_key: str = "pair_value",
+) -> ValueOperator:
+    """``V(s, s')`` over a pair of adjacent observations (DILO's value), as a ``ValueOperator``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_vfo.modules import make_pair_value_network
+        >>> v = make_pair_value_network(3, (16,))
+        >>> td = TensorDict({"observation": torch.randn(4, 3), ("next", "observation"): torch.randn(4, 3)}, [4])
+        >>> v(td)["pair_value"].shape
+        torch.Size([4, 1])
+    """
+    return make_value_network(2 * obs_dim, num_cells, encoder=encoder, in_keys=in_keys, out_key=out_key)
+
+
+def make_inverse_dynamics_model(
+    head: str,
+    obs_dim: int,
+    action_spec: Bounded,
+    num_cells: Sequence[int] = (512, 512),
+    **kwargs,
+) -> ProbabilisticActor:
+    """``p(a | s, s')``, BCO's inverse dynamics model, with the policy's architecture (Appendix B
+    of the VfO paper): an actor of head ``head`` reading ``observation`` and
+    ``("next", "observation")``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_vfo.modules import make_inverse_dynamics_model
+        >>> spec = Bounded(-torch.ones(2), torch.ones(2), (2,))
+        >>> model = make_inverse_dynamics_model("discrete", 3, spec, (16,))
+        >>> td = TensorDict({"observation": torch.randn(4, 3), ("next", "observation"): torch.randn(4, 3)}, [4])
+        >>> model(td)["action"].shape
+        torch.Size([4, 2])
+    """
+    return make_actor(head, 2 * obs_dim, action_spec, num_cells,
+                      in_keys=("observation", ("next", "observation")), **kwargs)
