@@ -87,8 +87,8 @@ class DILOLoss(TD0KeysMixin, LossModule):
         ...     ("next", "terminated"): torch.zeros(8, 1, dtype=torch.bool)}, [8])
         >>> out = loss(batch)
         >>> (out["loss_value"] + out["loss_actor"]).backward()
-        >>> sorted(out.keys())[:3]
-        ['expert_value', 'loss_actor', 'loss_value']
+        >>> [k for k in out.keys() if k.startswith("loss")]
+        ['loss_value', 'loss_actor']
     """
 
     @dataclass
