@@ -102,6 +102,16 @@ def train_bc(
     return actor
 
 
+def demos_path(root, task: str, episodes: int, seed: int = 0, exploration: str = "deterministic") -> Path:
+    """Directory of the expert demos :func:`build_expert_demos` writes."""
+    return Path(root) / task / f"expert_n{episodes}_s{seed}_{exploration}"
+
+
+def ladder_path(root, task: str, level: int, episodes: int, seed: int = 0, head: str = "discrete") -> Path:
+    """Directory of the background dataset of ladder level ``d`` (:func:`build_bc_background`)."""
+    return Path(root) / task / f"background_bc{level}_{head}_n{episodes}_s{seed}"
+
+
 def build_expert_demos(
     root: str | Path,
     task: str,
@@ -120,7 +130,7 @@ def build_expert_demos(
     resumes from its last complete shard.
     """
     root = Path(root)
-    group = root / task / f"expert_n{num_episodes}_s{seed}_{exploration}"
+    group = demos_path(root, task, num_episodes, seed, exploration)
     paths = {"observations": group / "observations", "actions": group / "actions"}
     expert_card = load_expert_card(task, expert_dir)
     if all(dataset_exists(p) for p in paths.values()):
@@ -190,7 +200,7 @@ def build_bc_background(
     (``policy.pt``). Cached by its settings; an interrupted build resumes with the same policy.
     """
     root = Path(root)
-    path = root / task / f"background_bc{num_demos}_{head}_n{num_episodes}_s{seed}"
+    path = ladder_path(root, task, num_demos, num_episodes, seed, head)
     settings = {
         "source_policy": f"BC ({head}, {list(num_cells)}) on {num_demos} expert demos",
         "bc_steps": bc_steps,

@@ -29,7 +29,12 @@ from torchrl._utils import logger as torchrl_logger
 
 from torchrl_vfo.checkpoint import write_json
 from torchrl_vfo.data.experts import load_expert, load_expert_card
-from torchrl_vfo.data.generation import build_bc_background, rollout_into
+from torchrl_vfo.data.generation import (  # noqa: F401 - re-exported path helpers
+    build_bc_background,
+    demos_path,
+    ladder_path,
+    rollout_into,
+)
 from torchrl_vfo.data.store import (
     ShardedBuild,
     dataset_exists,
@@ -41,6 +46,11 @@ from torchrl_vfo.envs.gym import LOCOMOTION_TASKS, task_spec
 
 # The paper's ladder: BC on d demonstrations.
 PAPER_LEVELS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
+
+
+def bimodal_path(root, task: str, fraction: float, episodes: int, seed: int = 0) -> Path:
+    """Directory of the bimodal dataset with expert fraction ``fraction``."""
+    return Path(root) / task / f"bimodal_e{round(100 * fraction):03d}_n{episodes}_s{seed}"
 
 
 def resolve_tasks(task: str | Sequence[str]) -> list[str]:
@@ -212,7 +222,7 @@ def build_bimodal(
     rows = []
     for f in fractions:
         n_expert = round(f * num_episodes)
-        path = Path(root) / task / f"bimodal_e{round(100 * f):03d}_n{num_episodes}_s{seed}"
+        path = bimodal_path(root, task, f, num_episodes, seed)
         if not dataset_exists(path):
             parts, returns, is_expert = [], [], []
             for name, count in (("expert", n_expert), ("random", num_episodes - n_expert)):

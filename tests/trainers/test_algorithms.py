@@ -1,0 +1,84 @@
+"""Every algorithm of the benchmark: built, fed by its sampler, updated, checkpointed."""
+from __future__ import annotations
+
+import pytest
+import torch
+from conftest import OBS, make_transitions
+from torchrl.data import Bounded
+
+from torchrl_vfo.modules import make_discriminator
+from torchrl_vfo.trainers import ALGORITHMS, algorithm_spec, build_algorithm
+from torchrl_vfo.trainers.algorithms import make_sampler
+
+
+def datasets(n=60):
+    def with_episodes(td):
+        td["episode"] = torch.arange(n) // 10
+        td["step"] = torch.arange(n) % 10
+        done = (td["step"] == 9).unsqueeze(-1)
+        td["next", "truncated"] = done
+        td["next", "done"] = done
+        return td
+
+    expert = with_episodes(make_transitions(n, act_dim=None, reward=False))
+    background = with_episodes(make_transitions(n))
+    actions = make_transitions(n).select("action")
+    return expert, background, actions
+
+
+@pytest.mark.parametrize("name", list(ALGORITHMS))
+def test_each_algorithm_trains_and_checkpoints(name, spec):
+    expert, background, actions = datasets()
+    algo = algorithm_spec(name)
+    updater, actor = build_algorithm(name, OBS, spec, num_cells=(16,), pretrain_steps=2)
+    disc = make_discriminator(OBS, (8,)).requires_grad_(False) if algo.reward in ("disc", "log_ratio") else None
+    rb = make_sampler(algo, expert, background, batch_size=16, expert_actions=actions, discriminator=disc)
+    before = {k: v.clone() for k, v in actor.state_dict().items()}
+    for _ in range(4):
+        out = updater.update(rb.sample())
+        assert all(bool(torch.isfinite(v).all()) for k, v in out.items() if k.startswith("loss"))
+    assert any(not torch.equal(before[k], v) for k, v in actor.state_dict().items()), "the policy trained"
+    state = updater.state_dict()
+    other, _ = build_algorithm(name, OBS, spec, num_cells=(16,), pretrain_steps=2)
+    other.load_state_dict(state)
+    batch = rb.sample()
+    torch.manual_seed(1)
+    a = updater.update(batch.clone())
+    torch.manual_seed(1)
+    b = other.update(batch.clone())
+    for key in a.keys():
+        if key.startswith("loss"):
+            torch.testing.assert_close(a[key], b[key])
+
+
+def test_batches_match_the_spec(spec):
+    expert, background, actions = datasets()
+    rb = make_sampler(algorithm_spec("bc"), expert, background, batch_size=8)
+    assert not bool(rb.sample()["is_expert"].any())  # background only
+    rb = make_sampler(algorithm_spec("sqil"), expert, background, batch_size=10, expert_actions=actions)
+    batch = rb.sample()
+    assert int(batch["is_expert"].sum()) == 1 and bool(torch.isfinite(batch["action"]).all())  # alpha 0.9
+    assert batch["next", "reward"].squeeze(-1).tolist()[:2] == [1.0, 0.0]
+    rb = make_sampler(algorithm_spec("dilo"), expert, background, batch_size=8)
+    assert ("next", "next_observation") in rb.sample().keys(True)
+    rb = make_sampler(algorithm_spec("smodice"), expert, background, batch_size=8,
+                      discriminator=make_discriminator(OBS, (8,)))
+    assert rb.sample()["initial_observation"].shape == (8, OBS)
+
+
+def test_bad_algorithm_and_missing_actions(spec):
+    with pytest.raises(ValueError, match="Unknown algorithm 'gail'"):
+        algorithm_spec("gail")
+    expert, background, _ = datasets()
+    with pytest.raises(ValueError, match="needs the expert actions"):
+        make_sampler(algorithm_spec("sqil"), expert, background)
+
+
+def test_bco_phases(spec):
+    updater, _ = build_algorithm("bco", OBS, Bounded(-torch.ones(2), torch.ones(2), (2,)), num_cells=(8,),
+                                 pretrain_steps=3)
+    assert [updater._active() for _ in range(1)] == [["loss_inverse"]]
+    updater.step_count = 3
+    assert updater._active() == ["loss_actor"]
+    updater.step_count = 100
+    assert updater._active() == ["loss_actor"]

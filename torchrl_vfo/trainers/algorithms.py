@@ -1,0 +1,262 @@
+"""VfO and its baselines behind one interface, for benchmarks that compare them on the same data.
+
+Every algorithm is a loss module (``torchrl_vfo.objectives``) plus what it needs from the data;
+:class:`LossUpdater` turns any of those losses into an ``update(batch)`` step with one Adam
+optimiser per ``loss_*`` output, which :func:`~torchrl_vfo.trainers.fit` then drives.
+"""
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+from tensordict import TensorDictBase
+from torchrl.data import Bounded
+from torchrl.objectives import HardUpdate
+
+from torchrl_vfo._torchrl_fixes import SingleForwardBCLoss
+from torchrl_vfo.modules import (
+    make_actor,
+    make_inverse_dynamics_model,
+    make_pair_value_network,
+    make_value_network,
+)
+from torchrl_vfo.objectives import BCOLoss, DILOLoss, OfflineSQILLoss, SMODICELoss
+from torchrl_vfo.trainers.vfo import VfOUpdater
+
+
+@dataclass(frozen=True)
+class AlgorithmSpec:
+    """What an algorithm needs from the data pipeline.
+
+    Attributes:
+        name: registry name.
+        label: name in tables and figures.
+        reward: what ``("next", "reward")`` holds: ``"bin"`` (1 expert / 0 background),
+            ``"disc"`` (``d(s')``), ``"log_ratio"`` (``log d/(1-d)``), ``"env"`` (the true reward)
+            or ``None`` (not read).
+        background_only: batches hold background rows only (``alpha = 1``).
+        expert_actions: the expert rows carry their (privileged) actions.
+        next_next: rows carry ``s''`` (:func:`~torchrl_vfo.data.pairs.with_next_next_observation`).
+        initial_observation: batches carry ``"initial_observation"`` samples.
+        default_alpha: the algorithm's background share when the benchmark gives none.
+    """
+
+    name: str
+    label: str
+    reward: str | None
+    background_only: bool = False
+    expert_actions: bool = False
+    next_next: bool = False
+    initial_observation: bool = False
+    default_alpha: float = 0.5
+
+
+ALGORITHMS = {
+    spec.name: spec
+    for spec in (
+        AlgorithmSpec("vfo_bin", "VfO-bin", "bin"),
+        AlgorithmSpec("vfo_disc", "VfO-disc", "disc"),
+        AlgorithmSpec("awr", "AWR (true reward)", "env", background_only=True, default_alpha=1.0),
+        AlgorithmSpec("bc", "BC", None, background_only=True, default_alpha=1.0),
+        AlgorithmSpec("bco", "BCO", None),
+        AlgorithmSpec("smodice", "SMODICE", "log_ratio", initial_observation=True),
+        AlgorithmSpec("dilo", "DILO", None, next_next=True),
+        AlgorithmSpec("sqil", "SQIL (expert actions)", "bin", expert_actions=True, default_alpha=0.9),
+    )
+}
+
+
+def algorithm_spec(name: str) -> AlgorithmSpec:
+    """The :class:`AlgorithmSpec` of ``name``; an unknown name lists the known ones."""
+    if name not in ALGORITHMS:
+        raise ValueError(f"Unknown algorithm {name!r}: expected one of {', '.join(ALGORITHMS)}.")
+    return ALGORITHMS[name]
+
+
+class LossUpdater:
+    """One optimisation step of a loss module whose ``loss_*`` outputs each train their own
+    parameter group (the gradient isolation every loss of this package guarantees and tests).
+
+    Args:
+        loss: a TorchRL loss module.
+        groups (dict): ``{"loss_x": params}``: the parameters each output trains. An output
+            not listed is computed but not optimised.
+
+    Keyword Args:
+        lr (float): Adam learning rate. Defaults to ``3e-4`` (paper).
+        target_updater: e.g. :class:`~torchrl.objectives.HardUpdate`, stepped after each update.
+        phases (list, optional): ``[(num_steps, ["loss_x", ...]), ...]``: which outputs are
+            optimised during consecutive phases (BCO(0): the inverse model first, then the
+            policy); after the last phase, the last phase's outputs.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_vfo._torchrl_fixes import SingleForwardBCLoss
+        >>> from torchrl_vfo.modules import make_discretized_actor
+        >>> from torchrl_vfo.trainers.algorithms import LossUpdater
+        >>> spec = Bounded(-torch.ones(2), torch.ones(2), (2,))
+        >>> loss = SingleForwardBCLoss(make_discretized_actor(3, spec, (16,)))
+        >>> upd = LossUpdater(loss, {"loss_bc": loss.actor_network_params})
+        >>> out = upd.update(TensorDict(observation=torch.randn(4, 3), action=spec.rand((4,)), batch_size=[4]))
+        >>> list(out.keys())
+        ['loss_bc']
+    """
+
+    def __init__(self, loss, groups: dict, *, lr: float = 3e-4, target_updater=None, phases=None) -> None:
+        self.loss = loss
+        self.optimizers = {k: torch.optim.Adam(list(p.values(True, True)), lr=lr) for k, p in groups.items()}
+        self.target_updater = target_updater
+        self.phases = list(phases or [])
+        self.step_count = 0
+
+    def _active(self) -> list[str]:
+        remaining = self.step_count
+        for steps, keys in self.phases:
+            if remaining < steps:
+                return keys
+            remaining -= steps
+        return self.phases[-1][1] if self.phases else list(self.optimizers)
+
+    def update(self, batch: TensorDictBase) -> TensorDictBase:
+        out = self.loss(batch)
+        active = self._active()
+        for key in active:
+            self.optimizers[key].zero_grad(set_to_none=True)
+        sum(out[key] for key in active).backward()
+        for key in active:
+            self.optimizers[key].step()
+        if self.target_updater is not None:
+            self.target_updater.step()
+        self.step_count += 1
+        return out.detach()
+
+    def state_dict(self) -> dict:
+        return {
+            "loss": self.loss.state_dict(),
+            "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()},
+            "step_count": self.step_count,
+            "target_counter": getattr(self.target_updater, "counter", None),
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        self.loss.load_state_dict(state["loss"])
+        for key, opt in self.optimizers.items():
+            opt.load_state_dict(state["optimizers"][key])
+        self.step_count = int(state["step_count"])
+        if self.target_updater is not None and state.get("target_counter") is not None:
+            self.target_updater.counter = int(state["target_counter"])
+
+
+def build_algorithm(
+    name: str,
+    obs_dim: int,
+    action_spec: Bounded,
+    *,
+    head: str = "discrete",
+    num_cells: Sequence[int] = (512, 512),
+    encoder: str = "none",
+    gamma: float = 0.99,
+    lr: float = 3e-4,
+    temperature: float = 1.0,
+    max_weight: float = 100.0,
+    target_update_interval: int = 200,
+    pretrain_steps: int = 10_000,
+    **actor_kwargs,
+):
+    """Builds ``(updater, actor)`` for algorithm ``name`` with the shared architecture.
+
+    ``temperature``/``max_weight`` are the AWR weights of VfO, AWR and SQIL (DILO uses its own
+    temperature, 10); ``pretrain_steps`` is BCO's inverse-model phase.
+
+    Examples:
+        >>> from torchrl_vfo.data.generation import action_spec_for
+        >>> from torchrl_vfo.trainers.algorithms import build_algorithm
+        >>> updater, actor = build_algorithm("dilo", 17, action_spec_for("HalfCheetah-v5"), num_cells=(16,))
+        >>> type(updater.loss).__name__
+        'DILOLoss'
+    """
+    spec = algorithm_spec(name)
+    act_dim = action_spec.shape[-1]
+    cells = tuple(num_cells)
+    actor = make_actor(head, obs_dim, action_spec, cells, encoder=encoder, **actor_kwargs)
+    if spec.name in ("vfo_bin", "vfo_disc", "awr"):
+        value = make_value_network(obs_dim, cells, encoder=encoder)
+        return VfOUpdater(actor, value, gamma=gamma, temperature=temperature, max_weight=max_weight,
+                          target_update_interval=target_update_interval, lr=lr), actor
+    if spec.name == "bc":
+        loss = SingleForwardBCLoss(actor)
+        return LossUpdater(loss, {"loss_bc": loss.actor_network_params}, lr=lr), actor
+    if spec.name == "bco":
+        inverse = make_inverse_dynamics_model(head, obs_dim, action_spec, cells, encoder=encoder, **actor_kwargs)
+        loss = BCOLoss(actor, inverse)
+        groups = {"loss_inverse": loss.inverse_model_params, "loss_actor": loss.actor_network_params}
+        phases = [(pretrain_steps, ["loss_inverse"]), (1, ["loss_actor"])]
+        return LossUpdater(loss, groups, lr=lr, phases=phases), actor
+    if spec.name == "smodice":
+        loss = SMODICELoss(actor, make_value_network(obs_dim, cells, encoder=encoder), max_weight=max_weight)
+        loss.make_value_estimator(gamma=gamma)
+        groups = {"loss_value": loss.value_network_params, "loss_actor": loss.actor_network_params}
+        return LossUpdater(loss, groups, lr=lr), actor
+    if spec.name == "dilo":
+        loss = DILOLoss(actor, make_pair_value_network(obs_dim, cells, encoder=encoder), max_weight=max_weight)
+        loss.make_value_estimator(gamma=gamma)
+        groups = {"loss_value": loss.value_network_params, "loss_actor": loss.actor_network_params}
+        return LossUpdater(loss, groups, lr=lr), actor
+    q = make_value_network(obs_dim + act_dim, cells, encoder=encoder, in_keys=["observation", "action"],
+                           out_key="state_action_value")
+    loss = OfflineSQILLoss(actor, q, temperature=temperature, max_weight=max_weight)
+    loss.make_value_estimator(gamma=gamma)
+    target = HardUpdate(loss, value_network_update_interval=target_update_interval)
+    groups = {"loss_qvalue": loss.value_network_params, "loss_actor": loss.actor_network_params}
+    return LossUpdater(loss, groups, lr=lr, target_updater=target), actor
+
+
+def make_sampler(
+    spec: AlgorithmSpec,
+    expert: TensorDictBase,
+    background: TensorDictBase,
+    *,
+    alpha: float | None = None,
+    batch_size: int = 256,
+    expert_actions: TensorDictBase | None = None,
+    discriminator=None,
+    storage: str = "tensor",
+):
+    """The :class:`~torchrl_vfo.data.MixtureReplayBuffer` an algorithm trains on, with its
+    reward and input transforms (see :class:`AlgorithmSpec`).
+
+    ``expert_actions`` (the expert demos' ``actions`` dataset, row-aligned) is required by
+    algorithms with ``expert_actions``; ``discriminator`` (frozen) by ``disc``/``log_ratio``
+    rewards. Without ``discriminator`` such an algorithm gets a buffer with no reward transform,
+    which is what pre-training the discriminator needs.
+    """
+    from torchrl.envs import Compose
+
+    from torchrl_vfo.data import MixtureReplayBuffer
+    from torchrl_vfo.data.pairs import with_next_next_observation
+    from torchrl_vfo.transforms import InitialObservationSampler, ObservationRewardTransform
+
+    alpha = 1.0 if spec.background_only else (spec.default_alpha if alpha is None else float(alpha))
+    if spec.expert_actions:
+        if expert_actions is None:
+            raise ValueError(f"{spec.label} needs the expert actions (privileged): pass expert_actions.")
+        if expert_actions.batch_size != expert.batch_size:
+            raise ValueError("expert_actions is not row-aligned with the expert demonstrations.")
+        expert = expert.to_tensordict()
+        expert.set("action", torch.as_tensor(expert_actions["action"]).clone())
+    if spec.next_next:
+        expert, background = with_next_next_observation(expert), with_next_next_observation(background)
+    transforms = []
+    if spec.reward == "bin":
+        transforms.append(ObservationRewardTransform())
+    elif spec.reward in ("disc", "log_ratio") and discriminator is not None:
+        form = "probability" if spec.reward == "disc" else "log_ratio"
+        transforms.append(ObservationRewardTransform(discriminator, disc_reward=form))
+    if spec.initial_observation:
+        transforms.append(InitialObservationSampler(background))
+    transform = None if not transforms else transforms[0] if len(transforms) == 1 else Compose(*transforms)
+    return MixtureReplayBuffer(expert if alpha < 1 else None, background, alpha=alpha,
+                               batch_size=batch_size, storage=storage, transform=transform)
