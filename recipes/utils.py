@@ -165,3 +165,72 @@ def check_resumable(cfg: DictConfig, previous_config_path: Path) -> None:
             f"(previous, now): {diff}. Use another output_dir, or resume=false to start afresh "
             "(the old checkpoint is kept as a backup)."
         )
+
+
+# ------------------------------------------------------------------------------ benchmark grid
+DATA_KINDS = ("sibench", "bimodal")
+
+
+def benchmark_paths(cfg: DictConfig) -> dict:
+    """The datasets one benchmark cell reads; raises naming the setting or the missing dataset
+    (with the command that builds it)."""
+    from torchrl_vfo.data.sibench import bimodal_path, demos_path, ladder_path
+    from torchrl_vfo.data.store import dataset_exists
+    from torchrl_vfo.trainers import algorithm_spec
+
+    algorithm_spec(cfg.algorithm)
+    task_spec(cfg.task)
+    if cfg.data not in DATA_KINDS:
+        raise ValueError(f"data={cfg.data!r}: expected one of {DATA_KINDS}.")
+    d = cfg.datasets
+    demos = demos_path(cfg.root, cfg.task, d.demos_episodes, d.demos_seed, d.demos_exploration)
+    if cfg.data == "sibench":
+        if float(cfg.level) != int(cfg.level) or int(cfg.level) <= 0:
+            raise ValueError(f"level={cfg.level}: a SIBench level is a positive number of demonstrations.")
+        background = ladder_path(cfg.root, cfg.task, int(cfg.level), d.ladder_episodes, d.ladder_seed, d.ladder_head)
+        build = (f"python recipes/sibench.py task={cfg.task} root={cfg.root} 'ladder.levels=[{int(cfg.level)}]' "
+                 f"ladder.episodes={d.ladder_episodes} demos.episodes={d.demos_episodes}")
+    else:
+        if not 0.0 <= float(cfg.level) <= 1.0:
+            raise ValueError(f"level={cfg.level}: a bimodal level is an expert fraction in [0, 1].")
+        background = bimodal_path(cfg.root, cfg.task, float(cfg.level), d.bimodal_episodes, d.bimodal_seed)
+        build = (f"python recipes/sibench.py task={cfg.task} root={cfg.root} bimodal.episodes={d.bimodal_episodes} "
+                 "bimodal.points=<n with this fraction>")
+    paths = {"observations": demos / "observations", "actions": demos / "actions", "background": background}
+    missing = [str(p) for p in paths.values() if not dataset_exists(p)]
+    if missing:
+        raise FileNotFoundError(f"Benchmark cell {cfg.task}/{cfg.data}/{cfg.level}: missing datasets {missing}. "
+                                f"Build them with: {build}")
+    return paths
+
+
+def check_benchmark_grid(argv: list[str], config_dir: Path, config_name: str = "benchmark") -> None:
+    """Checks every cell of a ``-m`` grid given on the command line before Hydra launches any
+    job (Hydra callbacks cannot stop a sweep): unknown algorithm, task or data kind, bad
+    level, missing dataset. Raises ``SystemExit`` listing every bad cell."""
+    import itertools
+
+    from hydra import compose, initialize_config_dir
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    if not ({"-m", "--multirun"} & set(argv)):
+        return
+    args = [a for a in argv if not a.startswith("-") and not a.startswith("hydra")]
+    parser = OverridesParser.create()
+    overrides = parser.parse_overrides(args)
+    choices = []
+    for o in overrides:
+        values = list(o.sweep_string_iterator()) if o.is_sweep_override() else [o.get_value_element_as_str()]
+        choices.append([f"{o.get_key_element()}={v}" for v in values])
+    errors = []
+    with initialize_config_dir(config_dir=str(config_dir), version_base="1.3"):
+        for combo in itertools.product(*choices):
+            try:
+                benchmark_paths(compose(config_name, overrides=list(combo)))
+            except (ValueError, FileNotFoundError) as err:
+                errors.append(f"  {' '.join(c for c in combo if c.split('=')[0] in CELL_KEYS)}: {err}")
+    if errors:
+        raise SystemExit("The benchmark grid has bad cells; nothing was run:\n" + "\n".join(errors))
+
+
+CELL_KEYS = ("algorithm", "task", "data", "level", "seed")

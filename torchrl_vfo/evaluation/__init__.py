@@ -1,5 +1,9 @@
 """Evaluation: rollouts, return statistics and figures."""
 from torchrl_vfo.data.rollout import evaluate_policy, summarize_returns
-from torchrl_vfo.evaluation.plots import plot_learning_curve, plot_return_distributions
+from torchrl_vfo.evaluation.plots import (
+    plot_benchmark,
+    plot_learning_curve,
+    plot_return_distributions,
+)
 
-__all__ = ["evaluate_policy", "plot_learning_curve", "plot_return_distributions", "summarize_returns"]
+__all__ = ["evaluate_policy", "plot_benchmark", "plot_learning_curve", "plot_return_distributions", "summarize_returns"]

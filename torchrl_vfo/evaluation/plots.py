@@ -111,3 +111,61 @@ def plot_return_distributions(
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def plot_benchmark(
+    rows: list[dict],
+    path: str | Path,
+    *,
+    relative: bool = True,
+    group: str = "algorithm",
+    labels: dict | None = None,
+    title: str = "",
+) -> Path:
+    """The paper's Figures 2 and 4 (``relative=True``: improvement over the background return)
+    or their absolute versions (Appendix E), from benchmark rows (:mod:`~torchrl_vfo.evaluation.results`):
+    one panel per task, x = the background data's return, one curve per ``group`` value (an
+    algorithm, or a temperature / mixing ratio for the ablations), mean ± std over seeds.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_vfo.evaluation import plot_benchmark
+        >>> rows = [{"task": "T", "data": "sibench", "algorithm": "bc", "level": d, "seed": s,
+        ...          "return_mean": d + s, "improvement": s, "background_return": d} for d in (1, 2) for s in (0, 1)]
+        >>> plot_benchmark(rows, tempfile.mkdtemp() + "/b.png").suffix
+        '.png'
+    """
+    from torchrl_vfo.evaluation.results import aggregate
+
+    plt = _pyplot()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tasks = sorted({r["task"] for r in rows})
+    fig, axes = plt.subplots(1, max(len(tasks), 1), figsize=(4.5 * max(len(tasks), 1), 3.8), squeeze=False)
+    metric = "improvement" if relative else "return_mean"
+    for ax, task in zip(axes[0], tasks):
+        stats = aggregate([r for r in rows if r["task"] == task], by=(group, "level"))
+        for value in sorted({s[group] for s in stats}, key=str):
+            line = sorted((s for s in stats if s[group] == value), key=lambda s: s["background_return_mean"])
+            x = [s["background_return_mean"] for s in line]
+            y = [s[f"{metric}_mean"] for s in line]
+            e = [s[f"{metric}_std"] for s in line]
+            name = (labels or {}).get(value, str(value))
+            ax.errorbar(x, y, yerr=e, marker="o", capsize=3, label=name)
+        if relative:
+            ax.axhline(0.0, color="k", lw=0.8)
+        else:
+            lo = min(s["background_return_mean"] for s in stats) if stats else 0
+            hi = max(s["background_return_mean"] for s in stats) if stats else 1
+            ax.plot([lo, hi], [lo, hi], color="k", lw=0.8, ls="--", label="background data")
+        ax.set_title(task)
+        ax.set_xlabel("background data return")
+        ax.set_ylabel("improvement over the data" if relative else "return")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

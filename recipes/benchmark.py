@@ -1,0 +1,116 @@
+"""The benchmark: VfO and its baselines on SIBench ladders and bimodal mixtures, one cell per run.
+
+    python recipes/benchmark.py algorithm=dilo level=5                    # one cell
+    python recipes/benchmark.py -m hydra/launcher=joblib hydra.launcher.n_jobs=2 \
+        algorithm=vfo_bin,vfo_disc,bc,bco,smodice,dilo,awr level=1,5,20 seed=0,1   # a grid
+    python recipes/benchmark_figures.py results/cpu_small/runs.csv       # tables + figures
+
+Each run appends its final evaluation to ``results/<name>/runs.csv`` (one row per run) and is
+skipped when that row exists, so an interrupted grid re-run continues where it stopped (an
+interrupted cell resumes from its checkpoint). Every cell is checked before any run starts.
+For clusters, the same grid runs with ``hydra/launcher=submitit_slurm`` (or ``submitit_local``).
+"""
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import hydra
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from torchrl_vfo.checkpoint import load_checkpoint, save_checkpoint, write_json
+from torchrl_vfo.data import evaluate_policy
+from torchrl_vfo.data.generation import action_spec_for
+from torchrl_vfo.data.store import load_dataset
+from torchrl_vfo.envs import task_spec
+from torchrl_vfo.evaluation.results import append_run, has_run
+from torchrl_vfo.modules import make_discriminator
+from torchrl_vfo.trainers import algorithm_spec, build_algorithm, fit, train_discriminator
+from torchrl_vfo.trainers.algorithms import make_sampler
+
+sys.path.insert(0, str(Path(__file__).parent))
+import utils  # noqa: E402
+
+
+def cell_row(cfg: DictConfig, spec) -> dict:
+    alpha = 1.0 if spec.background_only else (spec.default_alpha if cfg.loss.alpha is None else cfg.loss.alpha)
+    return {"task": cfg.task, "data": cfg.data, "level": cfg.level, "algorithm": cfg.algorithm,
+            "seed": cfg.seed, "temperature": cfg.loss.temperature, "alpha": alpha,
+            "steps": cfg.optim.steps}
+
+
+@hydra.main(version_base="1.3", config_path="config", config_name="benchmark")
+def main(cfg: DictConfig) -> dict | None:
+    t0 = time.time()
+    paths = utils.benchmark_paths(cfg)
+    spec = algorithm_spec(cfg.algorithm)
+    runs_csv = Path(cfg.results_dir) / "runs.csv"
+    row = cell_row(cfg, spec)
+    if has_run(runs_csv, row):
+        print(f"skipped (already in {runs_csv}): {row}")
+        return None
+    if cfg.threads:
+        torch.set_num_threads(int(cfg.threads))
+    torch.set_flush_denormal(True)
+    torch.manual_seed(cfg.seed)
+    run_dir = Path(cfg.results_dir) / "runs" / "_".join(
+        f"{k}={row[k]}" for k in ("task", "data", "level", "algorithm", "seed", "temperature", "alpha", "steps"))
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg, resolve=True))
+
+    expert, expert_card = load_dataset(paths["observations"])
+    actions, _ = load_dataset(paths["actions"])
+    background, background_card = load_dataset(paths["background"], required_keys=("action",))
+    obs_dim = task_spec(cfg.task).obs_dim
+    updater, actor = build_algorithm(
+        cfg.algorithm, obs_dim, action_spec_for(cfg.task), head=cfg.network.head,
+        num_cells=tuple(cfg.network.num_cells), encoder=cfg.network.encoder, gamma=cfg.loss.gamma,
+        lr=cfg.optim.lr, temperature=cfg.loss.temperature, max_weight=cfg.loss.max_weight,
+        target_update_interval=cfg.loss.target_update_interval, pretrain_steps=cfg.bco.pretrain_steps,
+    )
+    kwargs = {"alpha": row["alpha"], "batch_size": cfg.optim.batch_size, "expert_actions": actions}
+    discriminator = None
+    if spec.reward in ("disc", "log_ratio"):
+        discriminator = make_discriminator(obs_dim, tuple(cfg.network.num_cells), encoder=cfg.network.encoder)
+        disc_path = run_dir / "discriminator.pt"
+        if disc_path.exists():
+            discriminator.load_state_dict(load_checkpoint(disc_path))
+            discriminator.eval().requires_grad_(False)
+        else:
+            plain = make_sampler(algorithm_spec("vfo_disc"), expert, background, alpha=0.5,
+                                 batch_size=cfg.optim.batch_size)
+            train_discriminator(discriminator, plain.sample, cfg.discriminator.steps, lr=cfg.optim.lr)
+            save_checkpoint(disc_path, discriminator.state_dict())
+    rb = make_sampler(spec, expert, background, discriminator=discriminator, **kwargs)
+
+    def evaluate(step: int) -> dict:
+        res = evaluate_policy(cfg.task, actor, cfg.eval.episodes, seed=10_000 + step,
+                              num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration)
+        res.pop("returns")
+        return res
+
+    result = fit(updater, rb.sample, cfg.optim.steps, checkpoint_path=run_dir / "checkpoint.pt",
+                 checkpoint_every=cfg.checkpoint.every, eval_every=cfg.eval.every, evaluate=evaluate,
+                 desc=f"{spec.label} {cfg.task} {cfg.data}={cfg.level} s{cfg.seed}")
+    final = evaluate_policy(cfg.task, actor, cfg.eval.final_episodes, seed=2_000_000,
+                            num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration)
+    row.update({
+        "return_mean": final["return_mean"], "return_std": final["return_std"],
+        "background_return": background_card["return_mean"], "expert_return": expert_card["return_mean"],
+        "improvement": final["return_mean"] - background_card["return_mean"],
+        "eval_episodes": final["num_episodes"], "wall_time_s": round(time.time() - t0, 1),
+    })
+    write_json(run_dir / "result.json", {**row, "history": result["history"],
+                                         "updates_per_s": result["updates_per_s"]})
+    append_run(runs_csv, row)
+    print(f"{spec.label} on {cfg.task} {cfg.data}={cfg.level} seed {cfg.seed}: "
+          f"{final['return_mean']:.1f} ± {final['return_std']:.1f} (background {row['background_return']:.1f}, "
+          f"improvement {row['improvement']:+.1f}) -> {runs_csv}")
+    return row
+
+
+if __name__ == "__main__":
+    utils.check_benchmark_grid(sys.argv[1:], Path(__file__).parent / "config")
+    main()

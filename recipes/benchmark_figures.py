@@ -1,0 +1,72 @@
+"""Tables and figures of the benchmark, regenerated from ``runs.csv`` alone.
+
+    python recipes/benchmark_figures.py results/cpu_small/runs.csv [--out results/cpu_small]
+
+Writes, per data kind (sibench / bimodal): ``<data>_improvement.png`` (the paper's Figures 2
+and 4: improvement over the background return, per task, one curve per algorithm, mean ± std
+over seeds), ``<data>_absolute.png`` (Appendix E) and, where the table holds runs of one
+algorithm at several temperatures or mixing ratios, ``ablation_temperature_<algo>.png`` and
+``ablation_alpha_<algo>.png`` (Appendix D). Prints a markdown table of the aggregated runs.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from torchrl_vfo.evaluation import plot_benchmark
+from torchrl_vfo.evaluation.results import aggregate, read_runs
+from torchrl_vfo.trainers import ALGORITHMS
+
+LABELS = {name: spec.label for name, spec in ALGORITHMS.items()}
+
+
+def markdown(rows: list[dict]) -> str:
+    lines = ["| task | data | level | algorithm | seeds | background | return | improvement |",
+             "|---|---|---|---|---|---|---|---|"]
+    for s in aggregate(rows):
+        lines.append(
+            f"| {s['task']} | {s['data']} | {s['level']:g} | {LABELS.get(s['algorithm'], s['algorithm'])} | "
+            f"{s['seeds']} | {s['background_return_mean']:.0f} | {s['return_mean_mean']:.0f} ± "
+            f"{s['return_mean_std']:.0f} | {s['improvement_mean']:+.0f} ± {s['improvement_std']:.0f} |"
+        )
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("runs_csv")
+    parser.add_argument("--out", default=None, help="figure directory (default: beside the table)")
+    args = parser.parse_args()
+    rows = read_runs(args.runs_csv)
+    if not rows:
+        raise SystemExit(f"{args.runs_csv} holds no runs.")
+    out = Path(args.out) if args.out else Path(args.runs_csv).parent
+    written = []
+    for data in sorted({r["data"] for r in rows}):
+        subset = [r for r in rows if r["data"] == data]
+        # the main figures compare algorithms at their default temperature / mixing ratio
+        main_rows = [r for r in subset if _is_default(r)]
+        for relative, name in ((True, "improvement"), (False, "absolute")):
+            written.append(plot_benchmark(main_rows or subset, out / f"{data}_{name}.png", relative=relative,
+                                          labels=LABELS, title=f"{data}: {name}"))
+        for param in ("temperature", "alpha"):
+            for algo in sorted({r["algorithm"] for r in subset}):
+                runs = [r for r in subset if r["algorithm"] == algo]
+                if len({r[param] for r in runs}) > 1:
+                    written.append(plot_benchmark(runs, out / f"ablation_{param}_{algo}_{data}.png", group=param,
+                                                  title=f"{LABELS.get(algo, algo)}: {param} ({data})"))
+    print(markdown(rows))
+    for path in written:
+        print(f"figure: {path}")
+
+
+def _is_default(row: dict) -> bool:
+    spec = ALGORITHMS.get(row["algorithm"])
+    if spec is None:
+        return True
+    alpha = 1.0 if spec.background_only else spec.default_alpha
+    return abs(float(row["alpha"]) - alpha) < 1e-9 and abs(float(row["temperature"]) - 1.0) < 1e-9
+
+
+if __name__ == "__main__":
+    main()

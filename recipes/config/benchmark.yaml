@@ -1,0 +1,57 @@
+# One cell of the benchmark grid (task x data x level x algorithm x seed): train, evaluate,
+# append a row to results/<name>/runs.csv (a finished cell is skipped). Run a grid with Hydra's
+# multirun, in parallel with the joblib launcher (README):
+#   python recipes/benchmark.py -m hydra/launcher=joblib algorithm=vfo_bin,bc,dilo level=1,5,20 seed=0,1
+# The datasets come from recipes/sibench.py with the same `datasets` settings; every cell of a
+# grid is checked before any run starts.
+name: cpu_small
+algorithm: vfo_bin        # vfo_bin | vfo_disc | awr | bc | bco | smodice | dilo | sqil
+task: HalfCheetah-v5
+data: sibench             # sibench (ladder level = d) | bimodal (level = expert fraction)
+level: 2
+seed: 0
+root: ${oc.env:TORCHRL_VFO_DATA,data_cache}
+datasets:                 # how recipes/sibench.py built them (defaults = its defaults)
+  demos_episodes: 100
+  demos_seed: 0
+  demos_exploration: deterministic
+  ladder_episodes: 50
+  ladder_seed: 0
+  ladder_head: discrete
+  bimodal_episodes: 50
+  bimodal_seed: 0
+network:
+  head: discrete
+  num_cells: [512, 512]
+  encoder: none
+loss:
+  alpha: null             # background share; null: the algorithm's default (SQIL 0.9, others 0.5)
+  gamma: 0.99
+  temperature: 1.0        # AWR temperature of VfO / AWR / SQIL (paper: 1.0); DILO uses 10
+  max_weight: 100.0
+  target_update_interval: 200
+optim:
+  lr: 3.0e-4
+  batch_size: 256
+  steps: 20_000
+discriminator:
+  steps: 10_000           # VfO-disc and SMODICE (the paper's early stopping)
+bco:
+  pretrain_steps: 10_000  # inverse-model phase, then BC
+eval:
+  every: 10_000
+  episodes: 5
+  final_episodes: 20
+  exploration: random
+  num_envs: 10
+checkpoint:
+  every: 5_000
+results_dir: results/${name}
+threads: 1
+hydra:
+  run:
+    dir: ${results_dir}/hydra/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: ${results_dir}/hydra/multirun_${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,75 @@
+"""recipes/benchmark.py: a tiny grid through Hydra's joblib launcher, resume/skip, figures, bad grids."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from torchrl_vfo.evaluation.results import COLUMNS, read_runs
+
+ROOT = Path(__file__).resolve().parents[2]
+TINY_DATA = ["task=Hopper-v5", "demos.episodes=3", "ladder.levels=[1,2]", "ladder.episodes=3",
+             "ladder.bc_steps=3", "ladder.num_cells=[8]", "bimodal.episodes=2", "bimodal.points=2",
+             "num_envs=2"]
+
+
+def tiny_run(root, results, *overrides, multirun=True):
+    cmd = [sys.executable, str(ROOT / "recipes" / "benchmark.py"), *(["-m"] if multirun else []),
+           f"root={root}", f"results_dir={results}", "task=Hopper-v5", "datasets.demos_episodes=3",
+           "datasets.ladder_episodes=3", "datasets.bimodal_episodes=2", "network.num_cells=[8]",
+           "optim.steps=6", "optim.batch_size=8", "eval.every=3", "eval.episodes=2", "eval.final_episodes=2",
+           "eval.num_envs=2", "discriminator.steps=2", "bco.pretrain_steps=2", "checkpoint.every=3", *overrides]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory, tiny_experts):
+    root = tmp_path_factory.mktemp("bench_data")
+    out = subprocess.run([sys.executable, str(ROOT / "recipes" / "sibench.py"), f"root={root}",
+                          f"expert_dir={tiny_experts}", f"hydra.run.dir={root / 'hydra'}", *TINY_DATA],
+                         capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return root
+
+
+def test_grid_runs_in_parallel_skips_finished_cells_and_draws_figures(tmp_path, data_root):
+    results = tmp_path / "results"
+    out = tiny_run(data_root, results, "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
+                   "algorithm=vfo_bin,dilo,smodice,bco", "level=1,2")
+    assert out.returncode == 0, out.stderr[-4000:]
+    rows = read_runs(results / "runs.csv")
+    assert len(rows) == 8
+    assert set(COLUMNS[:9]) <= set(rows[0])
+    assert {(r["algorithm"], r["level"]) for r in rows} == {(a, float(lv)) for a in ("vfo_bin", "dilo", "smodice", "bco") for lv in (1, 2)}
+    again = tiny_run(data_root, results, "algorithm=vfo_bin,dilo", "level=1,2")
+    assert again.returncode == 0, again.stderr[-3000:]
+    assert again.stdout.count("skipped") == 4 and len(read_runs(results / "runs.csv")) == 8
+    figs = subprocess.run([sys.executable, str(ROOT / "recipes" / "benchmark_figures.py"), str(results / "runs.csv")],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert figs.returncode == 0, figs.stderr[-3000:]
+    assert "| Hopper-v5 | sibench | 1 | VfO-bin | 1 |" in figs.stdout
+    assert (results / "sibench_improvement.png").stat().st_size > 0 and (results / "sibench_absolute.png").exists()
+
+
+def test_other_algorithms_and_bimodal(tmp_path, data_root):
+    results = tmp_path / "results"
+    out = tiny_run(data_root, results, "algorithm=vfo_disc,bc,awr,sqil", "data=bimodal", "level=0.0,1.0")
+    assert out.returncode == 0, out.stderr[-4000:]
+    rows = read_runs(results / "runs.csv")
+    assert len(rows) == 8 and {r["data"] for r in rows} == {"bimodal"}
+    assert {r["alpha"] for r in rows if r["algorithm"] == "sqil"} == {0.9}
+
+
+@pytest.mark.parametrize("override,message", [
+    ("algorithm=vfo_bin,gail", "Unknown algorithm 'gail'"),
+    ("level=1,7", "missing datasets"),
+    ("task=Pong-v5", "Unknown task"),
+    ("data=d4rl", "data='d4rl'"),
+])
+def test_bad_grid_fails_before_any_run(tmp_path, data_root, override, message):
+    results = tmp_path / "results"
+    out = tiny_run(data_root, results, override)
+    assert out.returncode != 0 and message in out.stderr and "nothing was run" in out.stderr
+    assert not (results / "runs.csv").exists() and not (results / "runs").exists()
