@@ -23,15 +23,13 @@ from omegaconf import DictConfig, OmegaConf
 from torchrl_vfo.checkpoint import load_checkpoint, save_checkpoint, write_json
 from torchrl_vfo.data import evaluate_policy
 from torchrl_vfo.data.generation import action_spec_for
+from torchrl_vfo.data.sibench import cell_datasets
 from torchrl_vfo.data.store import load_dataset
 from torchrl_vfo.envs import task_spec
 from torchrl_vfo.evaluation.results import append_run, has_run
 from torchrl_vfo.modules import make_discriminator
 from torchrl_vfo.trainers import algorithm_spec, build_algorithm, fit, train_discriminator
 from torchrl_vfo.trainers.algorithms import make_sampler
-
-sys.path.insert(0, str(Path(__file__).parent))
-import utils  # noqa: E402
 
 
 def cell_row(cfg: DictConfig, spec) -> dict:
@@ -44,8 +42,8 @@ def cell_row(cfg: DictConfig, spec) -> dict:
 @hydra.main(version_base="1.3", config_path="config", config_name="benchmark")
 def main(cfg: DictConfig) -> dict | None:
     t0 = time.time()
-    paths = utils.benchmark_paths(cfg)
     spec = algorithm_spec(cfg.algorithm)
+    paths = cell_datasets(cfg.root, cfg.task, cfg.data, cfg.level, **cfg.datasets)
     runs_csv = Path(cfg.results_dir) / "runs.csv"
     row = cell_row(cfg, spec)
     if has_run(runs_csv, row):
@@ -112,5 +110,9 @@ def main(cfg: DictConfig) -> dict | None:
 
 
 if __name__ == "__main__":
+    # checked here, in the launching process: Hydra callbacks cannot stop a sweep
+    sys.path.insert(0, str(Path(__file__).parent))
+    import utils
+
     utils.check_benchmark_grid(sys.argv[1:], Path(__file__).parent / "config")
     main()

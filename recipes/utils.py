@@ -168,40 +168,13 @@ def check_resumable(cfg: DictConfig, previous_config_path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------ benchmark grid
-DATA_KINDS = ("sibench", "bimodal")
-
-
 def benchmark_paths(cfg: DictConfig) -> dict:
-    """The datasets one benchmark cell reads; raises naming the setting or the missing dataset
-    (with the command that builds it)."""
-    from torchrl_vfo.data.sibench import bimodal_path, demos_path, ladder_path
-    from torchrl_vfo.data.store import dataset_exists
+    """The datasets one benchmark cell reads (see :func:`torchrl_vfo.data.sibench.cell_datasets`)."""
+    from torchrl_vfo.data.sibench import cell_datasets
     from torchrl_vfo.trainers import algorithm_spec
 
     algorithm_spec(cfg.algorithm)
-    task_spec(cfg.task)
-    if cfg.data not in DATA_KINDS:
-        raise ValueError(f"data={cfg.data!r}: expected one of {DATA_KINDS}.")
-    d = cfg.datasets
-    demos = demos_path(cfg.root, cfg.task, d.demos_episodes, d.demos_seed, d.demos_exploration)
-    if cfg.data == "sibench":
-        if float(cfg.level) != int(cfg.level) or int(cfg.level) <= 0:
-            raise ValueError(f"level={cfg.level}: a SIBench level is a positive number of demonstrations.")
-        background = ladder_path(cfg.root, cfg.task, int(cfg.level), d.ladder_episodes, d.ladder_seed, d.ladder_head)
-        build = (f"python recipes/sibench.py task={cfg.task} root={cfg.root} 'ladder.levels=[{int(cfg.level)}]' "
-                 f"ladder.episodes={d.ladder_episodes} demos.episodes={d.demos_episodes}")
-    else:
-        if not 0.0 <= float(cfg.level) <= 1.0:
-            raise ValueError(f"level={cfg.level}: a bimodal level is an expert fraction in [0, 1].")
-        background = bimodal_path(cfg.root, cfg.task, float(cfg.level), d.bimodal_episodes, d.bimodal_seed)
-        build = (f"python recipes/sibench.py task={cfg.task} root={cfg.root} bimodal.episodes={d.bimodal_episodes} "
-                 "bimodal.points=<n with this fraction>")
-    paths = {"observations": demos / "observations", "actions": demos / "actions", "background": background}
-    missing = [str(p) for p in paths.values() if not dataset_exists(p)]
-    if missing:
-        raise FileNotFoundError(f"Benchmark cell {cfg.task}/{cfg.data}/{cfg.level}: missing datasets {missing}. "
-                                f"Build them with: {build}")
-    return paths
+    return cell_datasets(cfg.root, cfg.task, cfg.data, cfg.level, **cfg.datasets)
 
 
 def check_benchmark_grid(argv: list[str], config_dir: Path, config_name: str = "benchmark") -> None:

@@ -73,3 +73,12 @@ def test_bad_grid_fails_before_any_run(tmp_path, data_root, override, message):
     out = tiny_run(data_root, results, override)
     assert out.returncode != 0 and message in out.stderr and "nothing was run" in out.stderr
     assert not (results / "runs.csv").exists() and not (results / "runs").exists()
+
+
+def test_cluster_launcher_runs_locally(tmp_path, data_root):
+    """The submitit launcher (SLURM on a cluster) in its local mode: jobs run in fresh processes."""
+    results = tmp_path / "results"
+    out = tiny_run(data_root, results, "hydra/launcher=submitit_local", "hydra.launcher.timeout_min=10",
+                   "algorithm=bc", "level=1,2")
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert len(read_runs(results / "runs.csv")) == 2

@@ -270,3 +270,51 @@ def non_monotonic_levels(rows: list[dict]) -> list[tuple]:
         for a, b in zip(rows, rows[1:])
         if b["return_mean"] < a["return_mean"]
     ]
+
+
+DATA_KINDS = ("sibench", "bimodal")
+
+
+def cell_datasets(
+    root,
+    task: str,
+    data: str,
+    level,
+    *,
+    demos_episodes: int = 100,
+    demos_seed: int = 0,
+    demos_exploration: str = "deterministic",
+    ladder_episodes: int = 50,
+    ladder_seed: int = 0,
+    ladder_head: str = "discrete",
+    bimodal_episodes: int = 50,
+    bimodal_seed: int = 0,
+) -> dict:
+    """The datasets of one benchmark cell: ``{"observations", "actions", "background"}`` paths.
+
+    ``data="sibench"``: ``level`` is the ladder's ``d``; ``data="bimodal"``: the expert fraction.
+    Raises naming the bad setting, or the missing datasets and the ``recipes/sibench.py``
+    command that builds them. The keyword defaults are ``recipes/sibench.py``'s.
+    """
+    task_spec(task)
+    if data not in DATA_KINDS:
+        raise ValueError(f"data={data!r}: expected one of {DATA_KINDS}.")
+    demos = demos_path(root, task, demos_episodes, demos_seed, demos_exploration)
+    if data == "sibench":
+        if float(level) != int(level) or int(level) <= 0:
+            raise ValueError(f"level={level}: a SIBench level is a positive number of demonstrations.")
+        background = ladder_path(root, task, int(level), ladder_episodes, ladder_seed, ladder_head)
+        build = (f"python recipes/sibench.py task={task} root={root} 'ladder.levels=[{int(level)}]' "
+                 f"ladder.episodes={ladder_episodes} demos.episodes={demos_episodes}")
+    else:
+        if not 0.0 <= float(level) <= 1.0:
+            raise ValueError(f"level={level}: a bimodal level is an expert fraction in [0, 1].")
+        background = bimodal_path(root, task, float(level), bimodal_episodes, bimodal_seed)
+        build = (f"python recipes/sibench.py task={task} root={root} bimodal.episodes={bimodal_episodes} "
+                 "bimodal.points=<a sweep with this fraction>")
+    paths = {"observations": demos / "observations", "actions": demos / "actions", "background": background}
+    missing = [str(p) for p in paths.values() if not dataset_exists(p)]
+    if missing:
+        raise FileNotFoundError(f"Benchmark cell {task}/{data}/{level}: missing datasets {missing}. "
+                                f"Build them with: {build}")
+    return paths
