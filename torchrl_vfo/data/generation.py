@@ -20,7 +20,7 @@ from torchrl_vfo._torchrl_fixes import SingleForwardBCLoss
 from torchrl_vfo.checkpoint import save_checkpoint
 from torchrl_vfo.data.experts import load_expert, load_expert_card
 from torchrl_vfo.data.rollout import rollout_episodes
-from torchrl_vfo.data.store import ShardedBuild, dataset_exists, load_dataset, return_stats
+from torchrl_vfo.data.store import ShardedBuild, cached, dataset_exists, load_dataset, return_stats
 from torchrl_vfo.envs.gym import task_spec
 from torchrl_vfo.modules import make_actor
 
@@ -206,14 +206,7 @@ def build_bc_background(
         "bc_steps": bc_steps,
         "exploration": exploration,
     }
-    if dataset_exists(path):
-        _, card = load_dataset(path, check_values=False)
-        stale = {k: (card.get(k), v) for k, v in settings.items() if card.get(k) != v}
-        if stale:
-            raise ValueError(
-                f"The cached background dataset {path} was built with other settings "
-                f"(cached, requested): {stale}. Delete it or use another data root."
-            )
+    if cached(path, settings):
         return path
     demos_td = load_demos(demos, num_demos)
     build = ShardedBuild(path, {**settings, "demos": str(demos["observations"]), "episodes": num_episodes,

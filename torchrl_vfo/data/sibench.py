@@ -37,6 +37,7 @@ from torchrl_vfo.data.generation import (  # noqa: F401 - re-exported path helpe
 )
 from torchrl_vfo.data.store import (
     ShardedBuild,
+    cached,
     dataset_exists,
     load_dataset,
     return_stats,
@@ -170,11 +171,7 @@ def build_rollouts(
     policy = None
     if source == "expert":
         settings["expert_card_return_mean"] = load_expert_card(task, expert_dir).get("return_mean")
-    if dataset_exists(path):
-        _, card = load_dataset(path, check_values=False)
-        stale = {k: (card.get(k), v) for k, v in settings.items() if card.get(k) != v}
-        if stale:
-            raise ValueError(f"The cached rollouts {path} were built with other settings (cached, requested): {stale}.")
+    if cached(path, settings):
         return path
     if source == "expert":
         policy, _ = load_expert(task, expert_dir)

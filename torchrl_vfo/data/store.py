@@ -150,6 +150,22 @@ def load_dataset(
     return data, card
 
 
+def cached(path: str | Path, settings: dict) -> bool:
+    """Whether ``path`` holds a complete dataset built with ``settings`` (checked against its
+    card). A complete dataset built with other settings raises, naming them, rather than being
+    reused or silently replaced."""
+    if not dataset_exists(path):
+        return False
+    _, card = load_dataset(path, check_values=False)
+    stale = {k: (card.get(k), v) for k, v in settings.items() if card.get(k) != v}
+    if stale:
+        raise ValueError(
+            f"The cached dataset {path} was built with other settings (cached, requested): "
+            f"{stale}. Delete it or use another data root."
+        )
+    return True
+
+
 BUILD = "build.json"
 SHARDS = "shards"
 
