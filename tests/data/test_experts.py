@@ -36,3 +36,22 @@ def test_shipped_halfcheetah_expert_card():
     actor, card = load_expert("HalfCheetah-v5")
     assert card["eval_episodes"] >= 20 and "command" in card
     assert card["return_mean"] > 1000
+
+
+@pytest.mark.parametrize("task", ["HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "Ant-v5"])
+def test_every_shipped_expert_has_a_usable_card(task):
+    if not (EXPERTS_DIR / f"{task}.pt").exists():
+        pytest.skip(f"no {task} expert shipped")
+    import torch
+    from tensordict import TensorDict
+
+    from torchrl_vfo.envs import task_spec
+
+    actor, card = load_expert(task)
+    assert card["task"] == task and card["eval_episodes"] >= 20
+    assert card["command"].startswith("python recipes/train_expert.py")
+    assert f"env.task={task}" in card["command"] or task == "HalfCheetah-v5"  # the recipe default
+    assert {"return_mean", "return_std", "train_time_s", "config"} <= set(card)
+    obs = torch.randn(4, task_spec(task).obs_dim)
+    action = actor(TensorDict(observation=obs, batch_size=[4]))["action"]
+    assert action.shape == (4, task_spec(task).action_dim) and bool((action.abs() <= 1).all())
