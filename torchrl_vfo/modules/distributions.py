@@ -42,7 +42,7 @@ class DiscretizedActionDistribution(D.Distribution):
         self.num_bins = logits.shape[-1]
         if self.num_bins < 2:
             raise ValueError(f"num_bins must be >= 2, got {self.num_bins}.")
-        self.logits = logits - logits.logsumexp(-1, keepdim=True)
+        self.logits = torch.log_softmax(logits, -1)
         low = torch.as_tensor(low, dtype=logits.dtype, device=logits.device)
         high = torch.as_tensor(high, dtype=logits.dtype, device=logits.device)
         action_dim = logits.shape[-2]
