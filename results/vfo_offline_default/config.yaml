@@ -2,9 +2,14 @@ env:
   task: HalfCheetah-v5
   seed: 0
 data:
-  root: data_cache
+  root: /work/fresh_default/data_cache
   expert_dir: null
+  expert_source: null
+  minari_root: null
+  d4rl_root: null
+  robomimic_obs_keys: null
   expert_episodes: 50
+  expert_seed: 0
   expert_exploration: deterministic
   bc_demos: 2
   bc_head: discrete
@@ -61,4 +66,4 @@ compile:
   enabled: false
   mode: null
 exp_name: HalfCheetah-v5_vfo-bin_bc2_s0
-output_dir: outputs/vfo_offline/HalfCheetah-v5_vfo-bin_bc2_s0
+output_dir: /work/fresh_default/out
