@@ -22,10 +22,10 @@ from torchrl_vfo.objectives.common import (
     holds_module_tensors,
     loss_output,
     next_key,
+    policy_log_prob,
     reduce_rows,
     run_value_on,
     td_target,
-    weighted_log_prob,
 )
 
 
@@ -214,7 +214,7 @@ class AWRPolicyLoss(TD0KeysMixin, LossModule):
         weights, clipped = advantage_weights(
             advantage, self.temperature, self.max_weight, self.weight_normalization
         )
-        log_prob = weighted_log_prob(self, data)
+        log_prob = policy_log_prob(self, data)
         loss = reduce_rows(-(weights * log_prob), self.reduction, tensordict.batch_size, index)
         metadata = {
             "weight_mean": weights.mean(),

@@ -17,7 +17,6 @@ from torchrl_vfo.objectives.common import (
     gather,
     holds_module_tensors,
     loss_output,
-    plain_actor_parts,
 )
 
 
@@ -99,16 +98,19 @@ class BCOLoss(LossModule):
     def _dist(self, name: str, inputs: dict):
         network = getattr(self, name)
         swap = self._swap_actor if name == "actor_network" else self._swap_inverse
-        return actor_dist_on(network, getattr(self, f"{name}_params"), inputs, swap=swap,
-                             parts=plain_actor_parts(network))
+        return actor_dist_on(network, getattr(self, f"{name}_params"), inputs, swap=swap)
+
+    @staticmethod
+    @torch.no_grad()
+    def _most_likely(dist) -> torch.Tensor:
+        return dist.deterministic_sample if hasattr(dist, "deterministic_sample") else dist.mode
 
     @torch.no_grad()
     def label(self, tensordict: TensorDictBase) -> torch.Tensor:
         """The inverse model's most likely action for every row of ``tensordict``."""
         data = gather(tensordict, self.inverse_model.in_keys, type(self).__name__)
         with set_exploration_type(ExplorationType.DETERMINISTIC):
-            dist = self._dist("inverse_model", data)
-        return dist.deterministic_sample if hasattr(dist, "deterministic_sample") else dist.mode
+            return self._most_likely(self._dist("inverse_model", data))
 
     @dispatch
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
@@ -121,7 +123,8 @@ class BCOLoss(LossModule):
         inv_in = gather(tensordict, [*self.inverse_model.in_keys, keys.action], name, rows)
         action_bg = inv_in.pop(keys.action)
         check_finite(action_bg, "The background actions")
-        loss_inverse = -self._dist("inverse_model", inv_in).log_prob(action_bg).mean()
+        inverse_dist = self._dist("inverse_model", inv_in)
+        loss_inverse = -inverse_dist.log_prob(action_bg).mean()
         action = tensordict.get(keys.action, None)
         if action is None:
             raise KeyError(f"{name} needs {keys.action!r} on the background rows.")
@@ -130,8 +133,8 @@ class BCOLoss(LossModule):
         if index is not None and index.numel() < tensordict.batch_size[0]:
             expert = tensordict.get(keys.is_expert).squeeze(-1)
             action[expert] = self.label(tensordict[expert])
-            labels_bg = self.label(tensordict[~expert])
-            label_error = (labels_bg - action_bg).abs().mean()
+            # the background rows' labels come from the distribution loss_inverse already built
+            label_error = (self._most_likely(inverse_dist) - action_bg).abs().mean()
         actor_in = gather(tensordict, self.actor_network.in_keys, name)
         loss_actor = -self._dist("actor_network", actor_in).log_prob(action).mean()
         self._clear_weakrefs(tensordict, "actor_network_params", "inverse_model_params")

@@ -92,7 +92,7 @@ def reduce_rows(loss: torch.Tensor, reduction: str, batch_size, index=None) -> t
     return torch.zeros(batch_size, dtype=loss.dtype, device=loss.device).index_put((index,), loss)
 
 
-def weighted_log_prob(loss_module, data: dict) -> torch.Tensor:
+def policy_log_prob(loss_module, data: dict) -> torch.Tensor:
     """``log pi(a|s)`` of ``data``'s rows for a loss with ``actor_network(_params)`` and an
     ``action`` key; the actions must be finite (an expert row's NaN action fails here)."""
     action = data[loss_module.tensor_keys.action]
@@ -100,7 +100,7 @@ def weighted_log_prob(loss_module, data: dict) -> torch.Tensor:
     dist = actor_dist_on(
         loss_module.actor_network, loss_module.actor_network_params,
         {k: data[k] for k in loss_module.actor_network.in_keys},
-        swap=loss_module._swap_actor, parts=plain_actor_parts(loss_module.actor_network),
+        swap=loss_module._swap_actor,
     )
     log_prob = dist.log_prob(action)
     if log_prob.shape != action.shape[:1]:
@@ -202,11 +202,13 @@ def plain_actor_parts(actor):
     return net, prob
 
 
-def actor_dist_on(actor, params: TensorDictBase, inputs: dict, *, swap: bool = True, parts=None):
+def actor_dist_on(actor, params: TensorDictBase, inputs: dict, *, swap: bool = True):
     """``actor.get_dist`` on ``{in_key: tensor}`` inputs. For a plain actor
-    (:func:`plain_actor_parts`, passed as ``parts``) the network runs on tensors and the
-    distribution is built from its outputs, exactly as ``get_dist`` does, without the tensordict
-    round trip (~0.3 ms per call on a CPU); any other actor goes through ``get_dist``."""
+    (:func:`plain_actor_parts`, checked on every call so that hooks added later are honoured)
+    the network runs on tensors and the distribution is built from its outputs, exactly as
+    ``get_dist`` does, without the tensordict round trip (~0.3 ms per call on a CPU); any other
+    actor goes through ``get_dist``."""
+    parts = plain_actor_parts(actor)
     if parts is None:
         batch = next(iter(inputs.values())).shape[:1]
         with params_in(actor, params, swap=swap):

@@ -20,8 +20,8 @@ from torchrl_vfo.objectives.common import (
     holds_module_tensors,
     loss_output,
     next_key,
+    policy_log_prob,
     run_value_on,
-    weighted_log_prob,
 )
 
 
@@ -205,7 +205,7 @@ class DILOLoss(TD0KeysMixin, LossModule):
         index = background.nonzero().squeeze(-1)
         policy_data = gather(tensordict, [keys.action, *self.actor_network.in_keys], name, index)
         weights, clipped = advantage_weights(v[index].detach(), self.temperature, self.max_weight)
-        loss_actor = -(weights * weighted_log_prob(self, policy_data)).mean()
+        loss_actor = -(weights * policy_log_prob(self, policy_data)).mean()
         metadata = {
             "expert_value": v[expert].detach().mean(),
             "background_value": v[background].detach().mean(),

@@ -19,9 +19,9 @@ from torchrl_vfo.objectives.common import (
     holds_module_tensors,
     loss_output,
     next_key,
+    policy_log_prob,
     run_value_on,
     td_target,
-    weighted_log_prob,
 )
 
 DIVERGENCES = ("chi", "kl")
@@ -181,7 +181,7 @@ class SMODICELoss(TD0KeysMixin, LossModule):
         else:
             loss_value = initial + torch.logsumexp(residual, 0) - torch.log(torch.tensor(float(n)))
         weights = self._weights(residual.detach())
-        log_prob = weighted_log_prob(self, data)
+        log_prob = policy_log_prob(self, data)
         loss_actor = -(weights * log_prob).mean()
         metadata = {
             "initial_value": v0.detach().mean(),

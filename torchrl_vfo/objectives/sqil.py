@@ -22,10 +22,9 @@ from torchrl_vfo.objectives.common import (
     holds_module_tensors,
     loss_output,
     next_key,
-    plain_actor_parts,
+    policy_log_prob,
     run_value_on,
     td_target,
-    weighted_log_prob,
 )
 
 
@@ -150,7 +149,7 @@ class OfflineSQILLoss(TD0KeysMixin, LossModule):
     def _policy_sample(self, observation: torch.Tensor, obs_key) -> torch.Tensor:
         with set_exploration_type(ExplorationType.RANDOM):
             dist = actor_dist_on(self.actor_network, self.actor_network_params, {obs_key: observation},
-                                 swap=self._swap_actor, parts=plain_actor_parts(self.actor_network))
+                                 swap=self._swap_actor)
         return dist.sample()
 
     def _q(self, obs, action, params, **kwargs) -> torch.Tensor:
@@ -179,7 +178,7 @@ class OfflineSQILLoss(TD0KeysMixin, LossModule):
             advantage = (q.detach() - baseline).squeeze(-1)
         loss_qvalue = (q - target).pow(2).mean()
         weights, clipped = advantage_weights(advantage, self.temperature, self.max_weight)
-        loss_actor = -(weights * weighted_log_prob(self, data)).mean()
+        loss_actor = -(weights * policy_log_prob(self, data)).mean()
         metadata = {"qvalue": q.detach().mean(), "advantage": advantage.mean(),
                     "weight_mean": weights.mean(), "clip_fraction": clipped.float().mean()}
         self._clear_weakrefs(tensordict, "actor_network_params", "value_network_params",
