@@ -97,11 +97,18 @@ def save_dataset(data: TensorDictBase, path: str | Path, card: dict, *, overwrit
         )
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} already exists; pass overwrite=True to replace it.")
+    return _write_atomically(path, lambda tmp: _full_card(card, data.memmap(tmp / DATA)))
+
+
+def _write_atomically(path: Path, write) -> Path:
+    """Runs ``write(tmp)`` (which fills ``tmp / DATA`` and returns the full card) in a sibling
+    temporary directory, writes the card last, and renames the directory to ``path``; an
+    interruption leaves only the hidden temporary directory, which never loads as a dataset."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.incomplete-{uuid.uuid4().hex[:8]}")
     try:
-        data.memmap(tmp / DATA)
-        (tmp / CARD).write_text(json.dumps(_full_card(card, data), indent=2) + "\n")
+        full_card = write(tmp)
+        (tmp / CARD).write_text(json.dumps(full_card, indent=2) + "\n")
         if path.exists():
             shutil.rmtree(path)
         os.replace(tmp, path)
@@ -223,10 +230,6 @@ class ShardedBuild:
         """Whether shard ``index`` is complete (an interrupted shard is not)."""
         return dataset_exists(self._shard(index))
 
-    @property
-    def num_shards(self) -> int:
-        return len([p for p in (self.work / SHARDS).iterdir() if dataset_exists(p)])
-
     def write_shard(self, index: int, data: TensorDictBase, meta: dict) -> None:
         save_dataset(data, self._shard(index), meta, overwrite=True)
 
@@ -266,9 +269,8 @@ class ShardedBuild:
     @staticmethod
     def _concat_to(target: Path, parts: list, card: dict, files: dict) -> None:
         total = sum(p.batch_size.numel() for p in parts)
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_name(f".{target.name}.incomplete-{uuid.uuid4().hex[:8]}")
-        try:
+
+        def write(tmp: Path) -> dict:
             out = parts[0][:1].to_tensordict().expand(total).memmap_like(tmp / DATA)
             start = 0
             for part in parts:
@@ -277,12 +279,6 @@ class ShardedBuild:
                 start += n
             for name, src in files.items():
                 shutil.copyfile(src, tmp / name)
-            full_card = _full_card(card, out)
-            del out
-            (tmp / CARD).write_text(json.dumps(full_card, indent=2) + "\n")
-            if target.exists():
-                shutil.rmtree(target)
-            os.replace(tmp, target)
-        finally:
-            if tmp.exists():
-                shutil.rmtree(tmp, ignore_errors=True)
+            return _full_card(card, out)
+
+        _write_atomically(target, write)
