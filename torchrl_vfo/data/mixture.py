@@ -181,41 +181,21 @@ class MixtureReplayBuffer:
             self._common = sorted(exp_keys or bg_keys, key=str)
             self._background_only = {}
 
-    def _leaves(self, buffer: ReplayBuffer | None) -> dict | None:
+    def _leaves(self, buffer: ReplayBuffer) -> dict:
         """The storage tensors of an owned buffer (fixed once filled), fetched once."""
-        if buffer is None:
-            return None
         cache = self.__dict__.setdefault("_leaf_cache", {})
         if id(buffer) not in cache:
             cache[id(buffer)] = dict(buffer.storage._storage.items(True, True))
         return cache[id(buffer)]
 
-    def _fast_sample(self, n_expert: int, n_background: int) -> TensorDictBase:
-        """The same batch as the generic path, gathered leaf by leaf from the storages' tensors
-        (indices still from each buffer's TorchRL sampler): ~3x cheaper per batch on a CPU."""
-        exp, bg = self._leaves(self.expert), self._leaves(self.background)
-        ie = self.expert.sampler.sample(self.expert.storage, n_expert)[0] if n_expert else None
-        ib = self.background.sampler.sample(self.background.storage, n_background)[0] if n_background else None
-        data = {}
-        for key in self._common:
-            parts = ([exp[key][ie]] if n_expert else []) + ([bg[key][ib]] if n_background else [])
-            data[key] = parts[0] if len(parts) == 1 else torch.cat(parts)
-        for key, proto in self._background_only.items():
-            parts = [bg[key][ib]] if n_background else []
-            if n_expert:
-                fill = torch.full((n_expert, *proto.shape[1:]), _fill_value(proto.dtype), dtype=proto.dtype)
-                parts.insert(0, fill)
-            data[key] = parts[0] if len(parts) == 1 else torch.cat(parts)
-        flag = torch.zeros(n_expert + n_background, 1, dtype=torch.bool)
-        flag[:n_expert] = True
-        data[self.is_expert_key] = flag
-        return TensorDict(data, batch_size=[n_expert + n_background])
-
-    def _draw(self, buffer: ReplayBuffer, n: int) -> TensorDictBase:
+    def _draw(self, buffer: ReplayBuffer, n: int, keys) -> dict | TensorDictBase:
+        """``n`` rows of ``keys``. A buffer built here has no transform, so its storage's tensors
+        are gathered leaf by leaf at indices from its own TorchRL sampler (~3x cheaper per batch
+        on a CPU than indexing the storage's tensordict); a user's buffer is sampled as it is."""
         if id(buffer) in self._owned:
-            # a buffer built here has no transform: skip the wrapper, keep its sampler and storage
             index, _ = buffer.sampler.sample(buffer.storage, n)
-            return buffer.storage[index]
+            leaves = self._leaves(buffer)
+            return {key: leaves[key][index] for key in keys}
         return buffer.sample(batch_size=n)
 
     def split(self, batch_size: int | None = None) -> tuple[int, int]:
@@ -227,26 +207,24 @@ class MixtureReplayBuffer:
     def sample(self, batch_size: int | None = None) -> TensorDictBase:
         """Draws one mixed batch (with replacement within each dataset)."""
         n_expert, n_background = self.split(batch_size)
-        members = [b for b, n in ((self.expert, n_expert), (self.background, n_background)) if n]
-        if all(id(b) in self._owned and isinstance(b.storage, TensorStorage) for b in members):
-            batch = self._fast_sample(n_expert, n_background)
-            return batch if self.transform is None else self.transform(batch)
-        parts = []
-        if n_expert:
-            exp = self._draw(self.expert, n_expert).select(*self._common)
-            for key, proto in self._background_only.items():
-                exp.set(key, torch.full((n_expert, *proto.shape[1:]), _fill_value(proto.dtype), dtype=proto.dtype))
-            parts.append(exp)
-        if n_background:
-            bg = self._draw(self.background, n_background)
-            parts.append(bg.select(*self._common, *self._background_only))
-        batch = parts[0] if len(parts) == 1 else torch.cat(parts, 0)
+        exp = self._draw(self.expert, n_expert, self._common) if n_expert else None
+        bg = (self._draw(self.background, n_background, [*self._common, *self._background_only])
+              if n_background else None)
+        data = {}
+        for key in self._common:
+            parts = [src[key] for src in (exp, bg) if src is not None]
+            data[key] = parts[0] if len(parts) == 1 else torch.cat(parts)
+        for key, proto in self._background_only.items():
+            parts = [bg[key]] if bg is not None else []
+            if n_expert:
+                fill = torch.full((n_expert, *proto.shape[1:]), _fill_value(proto.dtype), dtype=proto.dtype)
+                parts.insert(0, fill)
+            data[key] = parts[0] if len(parts) == 1 else torch.cat(parts)
         flag = torch.zeros(n_expert + n_background, 1, dtype=torch.bool)
         flag[:n_expert] = True
-        batch.set(self.is_expert_key, flag)
-        if self.transform is not None:
-            batch = self.transform(batch)
-        return batch
+        data[self.is_expert_key] = flag
+        batch = TensorDict(data, batch_size=[n_expert + n_background])
+        return batch if self.transform is None else self.transform(batch)
 
     def __iter__(self):
         while True:
