@@ -221,7 +221,7 @@ def read_d4rl(source: str | Path, *, root: str | Path | None = None) -> TensorDi
 
 def _read_d4rl(source, root) -> tuple[TensorDict, int]:
     path = Path(source)
-    if path.suffix in (".hdf5", ".h5") or (path.is_file() and not path.is_dir()):
+    if path.suffix in (".hdf5", ".h5") or path.is_file():
         return _read_d4rl_hdf5(path)
     from torchrl.data.datasets import D4RLExperienceReplay
 

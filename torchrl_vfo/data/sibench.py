@@ -29,7 +29,7 @@ from torchrl._utils import logger as torchrl_logger
 
 from torchrl_vfo.checkpoint import write_json
 from torchrl_vfo.data.experts import load_expert, load_expert_card
-from torchrl_vfo.data.generation import (  # noqa: F401 - re-exported path helpers
+from torchrl_vfo.data.generation import (
     build_bc_background,
     demos_path,
     ladder_path,
