@@ -13,6 +13,7 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs import ExplorationType, set_exploration_type
 
+from torchrl_vfo.data.store import return_stats
 from torchrl_vfo.envs.gym import make_gym_factory
 
 _EXPLORATION = {
@@ -209,11 +210,4 @@ def summarize_returns(returns) -> dict:
     returns = np.asarray(returns, dtype=np.float64)
     if returns.size == 0:
         raise ValueError("Cannot summarise an empty set of returns.")
-    return {
-        "return_mean": float(returns.mean()),
-        "return_std": float(returns.std()),
-        "return_min": float(returns.min()),
-        "return_max": float(returns.max()),
-        "num_episodes": int(returns.size),
-        "returns": [float(r) for r in returns],
-    }
+    return {**return_stats(returns), "num_episodes": int(returns.size), "returns": [float(r) for r in returns]}
