@@ -20,7 +20,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_vfo.checkpoint import load_checkpoint, save_checkpoint, write_json
+from torchrl_vfo.checkpoint import write_json
 from torchrl_vfo.data import evaluate_policy
 from torchrl_vfo.data.generation import action_spec_for
 from torchrl_vfo.data.sibench import cell_datasets
@@ -28,7 +28,7 @@ from torchrl_vfo.data.store import load_dataset
 from torchrl_vfo.envs import task_spec
 from torchrl_vfo.evaluation.results import append_run, has_run
 from torchrl_vfo.modules import make_discriminator
-from torchrl_vfo.trainers import algorithm_spec, build_algorithm, fit, train_discriminator
+from torchrl_vfo.trainers import algorithm_spec, build_algorithm, fit, pretrained_discriminator
 from torchrl_vfo.trainers.algorithms import make_sampler
 
 
@@ -72,15 +72,11 @@ def main(cfg: DictConfig) -> dict | None:
     discriminator = None
     if spec.reward in ("disc", "log_ratio"):
         discriminator = make_discriminator(obs_dim, tuple(cfg.network.num_cells), encoder=cfg.network.encoder)
-        disc_path = run_dir / "discriminator.pt"
-        if disc_path.exists():
-            discriminator.load_state_dict(load_checkpoint(disc_path))
-            discriminator.eval().requires_grad_(False)
-        else:
-            plain = make_sampler(algorithm_spec("vfo_disc"), expert, background, alpha=0.5,
-                                 batch_size=cfg.optim.batch_size)
-            train_discriminator(discriminator, plain.sample, cfg.discriminator.steps, lr=cfg.optim.lr)
-            save_checkpoint(disc_path, discriminator.state_dict())
+        # pre-trained on a 50/50 mixture with no reward transform (the discriminator gives the reward)
+        plain = make_sampler(algorithm_spec("vfo_disc"), expert, background, alpha=0.5,
+                             batch_size=cfg.optim.batch_size)
+        pretrained_discriminator(discriminator, run_dir / "discriminator.pt", plain.sample,
+                                 cfg.discriminator.steps, lr=cfg.optim.lr)
     rb = make_sampler(spec, expert, background, discriminator=discriminator, **kwargs)
 
     def evaluate(step: int) -> dict:

@@ -19,10 +19,10 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_vfo.checkpoint import CheckpointError, load_checkpoint, save_checkpoint, write_json
+from torchrl_vfo.checkpoint import write_json
 from torchrl_vfo.data import evaluate_policy
 from torchrl_vfo.evaluation import plot_learning_curve
-from torchrl_vfo.trainers import fit, train_discriminator
+from torchrl_vfo.trainers import fit, pretrained_discriminator
 from torchrl_vfo.transforms import ObservationRewardTransform
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -54,20 +54,9 @@ def main(cfg: DictConfig) -> dict:
         rb.transform = ObservationRewardTransform()
     elif cfg.loss.reward == "disc":
         disc = utils.make_discriminator_net(cfg)
-        disc_path = out_dir / "discriminator.pt"
-        if disc_path.exists() and cfg.resume:
-            try:
-                disc.load_state_dict(load_checkpoint(disc_path))
-            except RuntimeError as err:
-                raise CheckpointError(
-                    f"{disc_path} does not match this run's discriminator ({err}); it was left "
-                    "in place: use another output_dir or resume=false."
-                ) from err
-            disc.eval().requires_grad_(False)
-        else:
-            stats = train_discriminator(disc, rb.sample, cfg.discriminator.steps, lr=cfg.optim.lr)
-            save_checkpoint(disc_path, disc.state_dict())
-            utils.log_metrics(logger, {f"discriminator/{k}": v for k, v in stats.items()}, 0)
+        stats = pretrained_discriminator(disc, out_dir / "discriminator.pt", rb.sample,
+                                         cfg.discriminator.steps, lr=cfg.optim.lr, resume=cfg.resume)
+        utils.log_metrics(logger, {f"discriminator/{k}": v for k, v in stats.items()}, 0)
         rb.transform = ObservationRewardTransform(disc)
 
     def evaluate(step: int) -> dict:

@@ -82,3 +82,22 @@ def test_mismatched_checkpoint(tmp_path, spec):
     other = VfOUpdater(make_discretized_actor(3, spec, (8,), num_bins=11), make_value_network(3, (8,)))
     with pytest.raises(CheckpointError, match="does not match"):
         fit(other, make_rb().sample, 4, checkpoint_path=ckpt)
+
+
+def test_pretrained_discriminator_trains_once_then_loads(tmp_path):
+    from conftest import OBS
+
+    from torchrl_vfo.modules import make_discriminator
+    from torchrl_vfo.trainers import pretrained_discriminator
+
+    batch = make_transitions(8, n_expert=4)
+    disc = make_discriminator(OBS, (8,))
+    stats = pretrained_discriminator(disc, tmp_path / "d.pt", lambda: batch, 3)
+    assert stats and not any(p.requires_grad for p in disc.parameters())
+    other = make_discriminator(OBS, (8,))
+    assert pretrained_discriminator(other, tmp_path / "d.pt", lambda: batch, 3) == {}
+    for a, b in zip(disc.parameters(), other.parameters()):
+        assert torch.equal(a, b)
+    with pytest.raises(CheckpointError, match="does not match this run's discriminator"):
+        pretrained_discriminator(make_discriminator(OBS, (4,)), tmp_path / "d.pt", lambda: batch, 3)
+    assert (tmp_path / "d.pt").exists()

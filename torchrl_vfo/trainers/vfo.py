@@ -231,3 +231,32 @@ def train_discriminator(
     discriminator.eval()
     discriminator.requires_grad_(False)
     return {} if out is None else {k: float(v) for k, v in out.detach().items()}
+
+
+def pretrained_discriminator(
+    discriminator,
+    path: str | Path,
+    sample: Callable[[], TensorDictBase],
+    num_steps: int,
+    *,
+    lr: float = 3e-4,
+    resume: bool = True,
+) -> dict:
+    """The frozen discriminator of a run: loaded from ``path`` when it exists (and ``resume``),
+    otherwise pre-trained with :func:`train_discriminator` and saved there. Returns the training
+    diagnostics (empty when loaded). A checkpoint that does not fit ``discriminator`` raises
+    :class:`~torchrl_vfo.checkpoint.CheckpointError` and is left in place."""
+    path = Path(path)
+    if path.exists() and resume:
+        try:
+            discriminator.load_state_dict(load_checkpoint(path))
+        except RuntimeError as err:
+            raise CheckpointError(
+                f"{path} does not match this run's discriminator ({err}); it was left in place: "
+                "use another output directory (output_dir, results_dir) or resume=false."
+            ) from err
+        discriminator.eval().requires_grad_(False)
+        return {}
+    stats = train_discriminator(discriminator, sample, num_steps, lr=lr)
+    save_checkpoint(path, discriminator.state_dict())
+    return stats
