@@ -67,6 +67,7 @@ def main(cfg: DictConfig) -> dict | None:
         num_cells=tuple(cfg.network.num_cells), encoder=cfg.network.encoder, gamma=cfg.loss.gamma,
         lr=cfg.optim.lr, temperature=cfg.loss.temperature, max_weight=cfg.loss.max_weight,
         target_update_interval=cfg.loss.target_update_interval, pretrain_steps=cfg.bco.pretrain_steps,
+        num_steps=cfg.optim.steps,
     )
     kwargs = {"alpha": row["alpha"], "batch_size": cfg.optim.batch_size, "expert_actions": actions}
     discriminator = None

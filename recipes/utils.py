@@ -171,9 +171,9 @@ def check_resumable(cfg: DictConfig, previous_config_path: Path) -> None:
 def benchmark_paths(cfg: DictConfig) -> dict:
     """The datasets one benchmark cell reads (see :func:`torchrl_vfo.data.sibench.cell_datasets`)."""
     from torchrl_vfo.data.sibench import cell_datasets
-    from torchrl_vfo.trainers import algorithm_spec
+    from torchrl_vfo.trainers.algorithms import check_schedule
 
-    algorithm_spec(cfg.algorithm)
+    check_schedule(cfg.algorithm, cfg.optim.steps, cfg.bco.pretrain_steps)
     return cell_datasets(cfg.root, cfg.task, cfg.data, cfg.level, **cfg.datasets)
 
 

@@ -67,10 +67,11 @@ def test_other_algorithms_and_bimodal(tmp_path, data_root):
     ("level=1,7", "missing datasets"),
     ("task=Pong-v5", "Unknown task"),
     ("data=d4rl", "data='d4rl'"),
+    ("algorithm=bco bco.pretrain_steps=100000", "policy is never trained"),
 ])
 def test_bad_grid_fails_before_any_run(tmp_path, data_root, override, message):
     results = tmp_path / "results"
-    out = tiny_run(data_root, results, override)
+    out = tiny_run(data_root, results, *override.split())
     assert out.returncode != 0 and message in out.stderr and "nothing was run" in out.stderr
     assert not (results / "runs.csv").exists() and not (results / "runs").exists()
 

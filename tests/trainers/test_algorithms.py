@@ -82,3 +82,6 @@ def test_bco_phases(spec):
     assert updater._active() == ["loss_actor"]
     updater.step_count = 100
     assert updater._active() == ["loss_actor"]
+    with pytest.raises(ValueError, match=r"pretrain_steps=10\) must be shorter than the 10 updates"):
+        build_algorithm("bco", OBS, Bounded(-torch.ones(2), torch.ones(2), (2,)), num_cells=(8,),
+                        pretrain_steps=10, num_steps=10)

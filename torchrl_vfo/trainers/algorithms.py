@@ -150,6 +150,26 @@ class LossUpdater:
             self.target_updater.counter = int(state["target_counter"])
 
 
+def check_schedule(name: str, num_steps: int, pretrain_steps: int = 10_000) -> None:
+    """Rejects a training schedule in which algorithm ``name`` cannot train its policy.
+
+    BCO's inverse-model phase (``pretrain_steps``) comes out of the ``num_steps`` updates; when
+    it takes them all, the policy is never trained.
+
+    Examples:
+        >>> from torchrl_vfo.trainers.algorithms import check_schedule
+        >>> check_schedule("bco", 10_000, pretrain_steps=3_000)
+    """
+    spec = algorithm_spec(name)
+    if num_steps < 1:
+        raise ValueError(f"num_steps must be a positive number of updates, got {num_steps}.")
+    if spec.name == "bco" and not 0 <= pretrain_steps < num_steps:
+        raise ValueError(
+            f"BCO's inverse-model phase (pretrain_steps={pretrain_steps}) must be shorter than the "
+            f"{num_steps} updates it comes out of, or the policy is never trained."
+        )
+
+
 def build_algorithm(
     name: str,
     obs_dim: int,
@@ -164,12 +184,14 @@ def build_algorithm(
     max_weight: float = 100.0,
     target_update_interval: int = 200,
     pretrain_steps: int = 10_000,
+    num_steps: int | None = None,
     **actor_kwargs,
 ):
     """Builds ``(updater, actor)`` for algorithm ``name`` with the shared architecture.
 
     ``temperature``/``max_weight`` are the AWR weights of VfO, AWR and SQIL (DILO uses its own
-    temperature, 10); ``pretrain_steps`` is BCO's inverse-model phase.
+    temperature, 10); ``pretrain_steps`` is BCO's inverse-model phase, which comes out of the
+    ``num_steps`` updates (checked by :func:`check_schedule` when ``num_steps`` is given).
 
     Examples:
         >>> from torchrl_vfo.data.generation import action_spec_for
@@ -179,6 +201,8 @@ def build_algorithm(
         'DILOLoss'
     """
     spec = algorithm_spec(name)
+    if num_steps is not None:
+        check_schedule(name, num_steps, pretrain_steps)
     act_dim = action_spec.shape[-1]
     cells = tuple(num_cells)
     actor = make_actor(head, obs_dim, action_spec, cells, encoder=encoder, **actor_kwargs)
