@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import math
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -302,7 +303,7 @@ def advantage_weights(
             f"Unknown weight normalization {normalization!r}: expected one of {WEIGHT_NORMALIZATIONS}."
         )
     log_w = advantage / temperature
-    log_max = torch.log(torch.as_tensor(max_weight, dtype=advantage.dtype))
+    log_max = math.log(max_weight)
     clipped = log_w > log_max
     weights = torch.exp(log_w.clamp_max(log_max))
     if normalization == "batch_mean" and weights.numel():
@@ -327,7 +328,21 @@ def loss_output(loss: torch.Tensor, metadata: dict, batch_size, reduction: str) 
     batch_size = batch_size if reduction == "none" else []
     out = TensorDict(loss, batch_size=batch_size)
     for key, value in metadata.items():
-        out.set(key, value.detach().expand(batch_size) if value.ndim == 0 else value.detach())
+        if value.requires_grad:
+            value = value.detach()
+        if value.ndim == 0 and len(batch_size):
+            value = value.expand(batch_size)
+        out.set(key, value)
+    return out
+
+
+def detach_output(out: TensorDictBase) -> TensorDictBase:
+    """``out`` with every entry that carries a graph detached, in place (an update's output:
+    its ``loss_*`` entries; the diagnostics of :func:`loss_output` are already detached, and
+    detaching them again would cost one op per entry per update)."""
+    for key, value in list(out.items(True, True)):
+        if value.requires_grad:
+            out.set(key, value.detach())
     return out
 
 

@@ -22,6 +22,7 @@ from torchrl_vfo.modules import (
     make_value_network,
 )
 from torchrl_vfo.objectives import BCOLoss, DILOLoss, OfflineSQILLoss, SMODICELoss
+from torchrl_vfo.objectives.common import detach_output
 from torchrl_vfo.trainers.vfo import VfOUpdater
 
 
@@ -131,7 +132,7 @@ class LossUpdater:
         if self.target_updater is not None:
             self.target_updater.step()
         self.step_count += 1
-        return out.detach()
+        return detach_output(out)
 
     def state_dict(self) -> dict:
         return {

@@ -12,6 +12,7 @@ from torchrl.objectives import HardUpdate
 
 from torchrl_vfo.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_vfo.objectives import AWRPolicyLoss, StateValueTDLoss
+from torchrl_vfo.objectives.common import detach_output
 
 
 class VfOUpdater:
@@ -104,7 +105,7 @@ class VfOUpdater:
         self.value_optim.step()
         self.actor_optim.step()
         self.target_updater.step()
-        return value_out.update(actor_out).detach()
+        return detach_output(value_out.update(actor_out))
 
     def state_dict(self) -> dict:
         return {
