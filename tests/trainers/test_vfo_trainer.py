@@ -41,6 +41,19 @@ def test_update_steps_both_networks_and_target(spec):
     assert (upd.value_loss.target_value_network_params == upd.value_loss.value_network_params).all()
 
 
+def test_update_output_is_the_two_loss_outputs(spec):
+    """update() builds its output from the losses' methods: the same entries and values as the
+    two loss modules' own outputs on that batch (computed before the step), all detached."""
+    upd = make_updater(spec)
+    batch = make_rb().sample()
+    expected = upd.value_loss(batch).update(upd.actor_loss(batch))
+    out = upd.update(batch)
+    assert set(out.keys()) == set(expected.keys())
+    for key, value in expected.items():
+        torch.testing.assert_close(out[key], value.detach(), msg=key)
+        assert not out[key].requires_grad and out[key].shape == ()
+
+
 def test_fit_resumes_exactly(tmp_path, spec):
     rb = make_rb()
     ckpt = tmp_path / "ckpt.pt"

@@ -7,12 +7,11 @@ from pathlib import Path
 
 import torch
 import tqdm
-from tensordict import TensorDictBase
+from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import HardUpdate
 
 from torchrl_vfo.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_vfo.objectives import AWRPolicyLoss, StateValueTDLoss
-from torchrl_vfo.objectives.common import detach_output
 
 
 class VfOUpdater:
@@ -95,17 +94,26 @@ class VfOUpdater:
         self.value_network = value_network
 
     def update(self, batch: TensorDictBase) -> TensorDictBase:
-        """One VfO step on a mixed batch; returns the detached losses and diagnostics."""
-        value_out = self.value_loss(batch)
-        actor_out = self.actor_loss(batch)
+        """One VfO step on a mixed batch; returns the detached losses and diagnostics.
+
+        The output holds what ``value_loss(batch)`` and ``actor_loss(batch)`` would return
+        together; it is built once from the losses' ``value_loss``/``actor_loss`` methods
+        rather than from two loss outputs merged (one tensordict and one call wrapper less
+        per loss and step).
+        """
+        loss_value, value_meta = self.value_loss.value_loss(batch)
+        loss_actor, actor_meta = self.actor_loss.actor_loss(batch)
         self.value_optim.zero_grad(set_to_none=True)
         self.actor_optim.zero_grad(set_to_none=True)
-        value_out["loss_value"].backward()
-        actor_out["loss_actor"].backward()
+        loss_value.backward()
+        loss_actor.backward()
         self.value_optim.step()
         self.actor_optim.step()
         self.target_updater.step()
-        return detach_output(value_out.update(actor_out))
+        out = {"loss_value": loss_value.detach(), "loss_actor": loss_actor.detach()}
+        out.update((k, v.mean()) for k, v in value_meta.items())
+        out.update(actor_meta)
+        return TensorDict(out, batch_size=[])
 
     def state_dict(self) -> dict:
         return {
