@@ -21,13 +21,17 @@ LABELS = {name: spec.label for name, spec in ALGORITHMS.items()}
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = ["| task | data | level | algorithm | seeds | background | return | improvement |",
-             "|---|---|---|---|---|---|---|---|"]
-    for s in aggregate(rows):
+    """One line per (task, data, level, algorithm, temperature, alpha, steps), mean ± std over
+    seeds, so that ablation runs and other budgets never merge with the main runs."""
+    lines = ["| task | data | level | algorithm | λ | α | steps | seeds | background | return | improvement |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    by = ("task", "data", "algorithm", "level", "temperature", "alpha", "steps")
+    for s in aggregate(rows, by=by):
         lines.append(
             f"| {s['task']} | {s['data']} | {s['level']:g} | {LABELS.get(s['algorithm'], s['algorithm'])} | "
-            f"{s['seeds']} | {s['background_return_mean']:.0f} | {s['return_mean_mean']:.0f} ± "
-            f"{s['return_mean_std']:.0f} | {s['improvement_mean']:+.0f} ± {s['improvement_std']:.0f} |"
+            f"{s['temperature']:g} | {s['alpha']:g} | {s['steps']:g} | {s['seeds']} | "
+            f"{s['background_return_mean']:.0f} | {s['return_mean_mean']:.0f} ± {s['return_mean_std']:.0f} | "
+            f"{s['improvement_mean']:+.0f} ± {s['improvement_std']:.0f} |"
         )
     return "\n".join(lines)
 
@@ -51,7 +55,7 @@ def main() -> None:
                                           labels=LABELS, title=f"{data}: {name}"))
         for param in ("temperature", "alpha"):
             for algo in sorted({r["algorithm"] for r in subset}):
-                runs = [r for r in subset if r["algorithm"] == algo]
+                runs = ablation_runs(subset, algo, param)
                 if len({r[param] for r in runs}) > 1:
                     written.append(plot_benchmark(runs, out / f"ablation_{param}_{algo}_{data}.png", group=param,
                                                   title=f"{LABELS.get(algo, algo)}: {param} ({data})"))
@@ -60,12 +64,22 @@ def main() -> None:
         print(f"figure: {path}")
 
 
-def _is_default(row: dict) -> bool:
+def ablation_runs(rows: list[dict], algorithm: str, param: str) -> list[dict]:
+    """The runs of ``algorithm`` for an ablation of ``param`` (``"temperature"`` or ``"alpha"``):
+    one knob at a time, the other one at the algorithm's default."""
+    return [r for r in rows if r["algorithm"] == algorithm and _is_default(r, ignore=param)]
+
+
+def _is_default(row: dict, ignore: str | None = None) -> bool:
+    """Whether a run used its algorithm's default mixing ratio and temperature 1 (``ignore``:
+    the one of the two that an ablation varies)."""
     spec = ALGORITHMS.get(row["algorithm"])
     if spec is None:
         return True
     alpha = 1.0 if spec.background_only else spec.default_alpha
-    return abs(float(row["alpha"]) - alpha) < 1e-9 and abs(float(row["temperature"]) - 1.0) < 1e-9
+    ok_alpha = ignore == "alpha" or abs(float(row["alpha"]) - alpha) < 1e-9
+    ok_temperature = ignore == "temperature" or abs(float(row["temperature"]) - 1.0) < 1e-9
+    return ok_alpha and ok_temperature
 
 
 if __name__ == "__main__":

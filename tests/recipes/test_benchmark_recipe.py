@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from torchrl_vfo.evaluation.results import COLUMNS, read_runs
+from torchrl_vfo.evaluation.results import COLUMNS, append_run, read_runs
 
 ROOT = Path(__file__).resolve().parents[2]
 TINY_DATA = ["task=Hopper-v5", "demos.episodes=3", "ladder.levels=[1,2]", "ladder.episodes=3",
@@ -49,7 +49,7 @@ def test_grid_runs_in_parallel_skips_finished_cells_and_draws_figures(tmp_path, 
     figs = subprocess.run([sys.executable, str(ROOT / "recipes" / "benchmark_figures.py"), str(results / "runs.csv")],
                           capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert figs.returncode == 0, figs.stderr[-3000:]
-    assert "| Hopper-v5 | sibench | 1 | VfO-bin | 1 |" in figs.stdout
+    assert "| Hopper-v5 | sibench | 1 | VfO-bin | 1 | 0.5 | 6 | 1 |" in figs.stdout
     assert (results / "sibench_improvement.png").stat().st_size > 0 and (results / "sibench_absolute.png").exists()
 
 
@@ -83,3 +83,32 @@ def test_cluster_launcher_runs_locally(tmp_path, data_root):
                    "algorithm=bc", "level=1,2")
     assert out.returncode == 0, out.stderr[-3000:]
     assert len(read_runs(results / "runs.csv")) == 2
+
+
+def test_figures_draw_one_knob_ablations_from_the_table_alone(tmp_path):
+    """Appendix D figures: a temperature ablation holds the runs at the default mixing ratio
+    only, an alpha ablation those at temperature 1, and both come from runs.csv alone."""
+    runs = tmp_path / "runs.csv"
+    for seed in (0, 1):
+        for temperature, alpha in ((0.3, 0.5), (1.0, 0.5), (3.0, 0.5), (1.0, 0.25), (1.0, 0.75)):
+            append_run(runs, {"task": "Hopper-v5", "data": "sibench", "level": 5, "algorithm": "vfo_bin",
+                              "seed": seed, "return_mean": 100.0 * temperature + alpha + seed, "return_std": 1.0,
+                              "background_return": 90.0, "expert_return": 1000.0, "improvement": 10.0,
+                              "temperature": temperature, "alpha": alpha, "steps": 10})
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import benchmark_figures
+
+    rows = read_runs(runs)
+    assert {(r["temperature"], r["alpha"]) for r in benchmark_figures.ablation_runs(rows, "vfo_bin", "temperature")} \
+        == {(0.3, 0.5), (1.0, 0.5), (3.0, 0.5)}
+    assert {(r["temperature"], r["alpha"]) for r in benchmark_figures.ablation_runs(rows, "vfo_bin", "alpha")} \
+        == {(1.0, 0.25), (1.0, 0.5), (1.0, 0.75)}
+    out = subprocess.run([sys.executable, str(ROOT / "recipes" / "benchmark_figures.py"), str(runs)],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    for name in ("ablation_temperature_vfo_bin_sibench.png", "ablation_alpha_vfo_bin_sibench.png",
+                 "sibench_improvement.png"):
+        assert (tmp_path / name).stat().st_size > 0
+    # one table line per setting, mean over its two seeds
+    assert "| Hopper-v5 | sibench | 5 | VfO-bin | 1 | 0.5 | 10 | 2 | 90 | 101 ± 0 |" in out.stdout
+    assert "| Hopper-v5 | sibench | 5 | VfO-bin | 0.3 | 0.5 | 10 | 2 |" in out.stdout
