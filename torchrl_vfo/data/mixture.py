@@ -19,6 +19,21 @@ STORAGES = ("tensor", "memmap", "inplace")
 REQUIRED_KEYS = ("observation", ("next", "observation"), ("next", "terminated"))
 
 
+def _nested(flat: dict) -> dict:
+    """``{("next", "obs"): x}`` -> ``{"next": {"obs": x}}`` (a tensordict builds from nested
+    dicts about twice as fast as from tuple keys)."""
+    out = {}
+    for key, value in flat.items():
+        if isinstance(key, tuple):
+            node = out
+            for part in key[:-1]:
+                node = node.setdefault(part, {})
+            node[key[-1]] = value
+        else:
+            out[key] = value
+    return out
+
+
 def _fill_value(dtype: torch.dtype):
     if dtype.is_floating_point or dtype.is_complex:
         return float("nan")
@@ -217,14 +232,21 @@ class MixtureReplayBuffer:
         for key, proto in self._background_only.items():
             parts = [bg[key]] if bg is not None else []
             if n_expert:
-                fill = torch.full((n_expert, *proto.shape[1:]), _fill_value(proto.dtype), dtype=proto.dtype)
-                parts.insert(0, fill)
+                parts.insert(0, self._fill(key, proto, n_expert))
             data[key] = parts[0] if len(parts) == 1 else torch.cat(parts)
         flag = torch.zeros(n_expert + n_background, 1, dtype=torch.bool)
         flag[:n_expert] = True
         data[self.is_expert_key] = flag
-        batch = TensorDict(data, batch_size=[n_expert + n_background])
+        batch = TensorDict(_nested(data), batch_size=[n_expert + n_background])
         return batch if self.transform is None else self.transform(batch)
+
+    def _fill(self, key, proto: torch.Tensor, n: int) -> torch.Tensor:
+        """The NaN (or sentinel) block of a background-only entry for ``n`` expert rows, made
+        once per shape: ``torch.cat`` copies it, so no batch shares it."""
+        cache = self.__dict__.setdefault("_fill_cache", {})
+        if (key, n) not in cache:
+            cache[(key, n)] = torch.full((n, *proto.shape[1:]), _fill_value(proto.dtype), dtype=proto.dtype)
+        return cache[(key, n)]
 
     def __iter__(self):
         while True:
