@@ -47,6 +47,9 @@ eval:
 checkpoint:
   every: 5_000
 results_dir: results/${name}
+# the table the final evaluations go to; another table over the same results_dir re-evaluates
+# finished cells from their checkpoints without training (e.g. with eval.exploration=deterministic)
+runs_csv: ${results_dir}/runs.csv
 threads: 1
 hydra:
   run:

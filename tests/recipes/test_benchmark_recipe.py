@@ -60,6 +60,15 @@ def test_other_algorithms_and_bimodal(tmp_path, data_root):
     rows = read_runs(results / "runs.csv")
     assert len(rows) == 8 and {r["data"] for r in rows} == {"bimodal"}
     assert {r["alpha"] for r in rows if r["algorithm"] == "sqil"} == {0.9}
+    # another table over the same runs: finished cells are re-evaluated from their checkpoints,
+    # with no training step
+    checkpoints = {p: p.stat().st_mtime_ns for p in (results / "runs").glob("*/checkpoint.pt")}
+    assert len(checkpoints) == 8
+    again = tiny_run(data_root, results, "algorithm=vfo_disc,bc,awr,sqil", "data=bimodal", "level=0.0,1.0",
+                     f"runs_csv={results / 'deterministic.csv'}", "eval.exploration=deterministic")
+    assert again.returncode == 0, again.stderr[-4000:]
+    assert len(read_runs(results / "deterministic.csv")) == 8 and len(read_runs(results / "runs.csv")) == 8
+    assert {p: p.stat().st_mtime_ns for p in checkpoints} == checkpoints
 
 
 @pytest.mark.parametrize("override,message", [
