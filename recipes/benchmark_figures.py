@@ -56,6 +56,9 @@ def main() -> None:
         for param in ("temperature", "alpha"):
             for algo in sorted({r["algorithm"] for r in subset}):
                 runs = ablation_runs(subset, algo, param)
+                # only the tasks where the knob was varied
+                varied = {r["task"] for r in runs if not _is_default(r)}
+                runs = [r for r in runs if r["task"] in varied]
                 if len({r[param] for r in runs}) > 1:
                     written.append(plot_benchmark(runs, out / f"ablation_{param}_{algo}_{data}.png", group=param,
                                                   title=f"{LABELS.get(algo, algo)}: {param} ({data})"))

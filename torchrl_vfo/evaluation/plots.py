@@ -145,7 +145,8 @@ def plot_benchmark(
     metric = "improvement" if relative else "return_mean"
     for ax, task in zip(axes[0], tasks):
         stats = aggregate([r for r in rows if r["task"] == task], by=(group, "level"))
-        for value in sorted({s[group] for s in stats}, key=str):
+        # numbers (temperatures, mixing ratios) in numeric order, names alphabetically
+        for value in sorted({s[group] for s in stats}, key=lambda v: (isinstance(v, str), v)):
             line = sorted((s for s in stats if s[group] == value), key=lambda s: s["background_return_mean"])
             x = [s["background_return_mean"] for s in line]
             y = [s[f"{metric}_mean"] for s in line]
