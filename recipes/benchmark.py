@@ -44,7 +44,7 @@ def main(cfg: DictConfig) -> dict | None:
     t0 = time.time()
     spec = algorithm_spec(cfg.algorithm)
     paths = cell_datasets(cfg.root, cfg.task, cfg.data, cfg.level, **cfg.datasets)
-    runs_csv = Path(cfg.get("runs_csv") or Path(cfg.results_dir) / "runs.csv")
+    runs_csv = Path(cfg.runs_csv)
     row = cell_row(cfg, spec)
     if has_run(runs_csv, row):
         print(f"skipped (already in {runs_csv}): {row}")

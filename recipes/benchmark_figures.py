@@ -56,9 +56,6 @@ def main() -> None:
         for param in ("temperature", "alpha"):
             for algo in sorted({r["algorithm"] for r in subset}):
                 runs = ablation_runs(subset, algo, param)
-                # only the tasks where the knob was varied
-                varied = {r["task"] for r in runs if not _is_default(r)}
-                runs = [r for r in runs if r["task"] in varied]
                 if len({r[param] for r in runs}) > 1:
                     written.append(plot_benchmark(runs, out / f"ablation_{param}_{algo}_{data}.png", group=param,
                                                   title=f"{LABELS.get(algo, algo)}: {param} ({data})"))
@@ -69,8 +66,11 @@ def main() -> None:
 
 def ablation_runs(rows: list[dict], algorithm: str, param: str) -> list[dict]:
     """The runs of ``algorithm`` for an ablation of ``param`` (``"temperature"`` or ``"alpha"``):
-    one knob at a time, the other one at the algorithm's default."""
-    return [r for r in rows if r["algorithm"] == algorithm and _is_default(r, ignore=param)]
+    one knob at a time, the other one at the algorithm's default, on the tasks where ``param``
+    was varied."""
+    runs = [r for r in rows if r["algorithm"] == algorithm and _is_default(r, ignore=param)]
+    varied = {r["task"] for r in runs if not _is_default(r)}
+    return [r for r in runs if r["task"] in varied]
 
 
 def _is_default(row: dict, ignore: str | None = None) -> bool:
