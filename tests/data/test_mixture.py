@@ -47,6 +47,14 @@ def test_background_only_keys_are_nan_or_sentinel_on_expert_rows():
     assert bool((batch["episode"][flag] == -1).all()) and bool((batch["episode"][~flag] >= 0).all())
 
 
+@pytest.mark.parametrize("storage", ["tensor", "inplace"])
+def test_batch_keys_are_the_datasets_without_storage_bookkeeping(storage):
+    exp, bg = expert(), background()
+    batch = MixtureReplayBuffer(exp, bg, batch_size=8, storage=storage).sample()
+    expected = set(bg.keys(True, True)) | {"is_expert"}
+    assert set(batch.keys(True, True)) == expected  # no "index" of the storages
+
+
 def test_reference_ensemble_does_not_mix_per_batch():
     """Why this class exists: ReplayBufferEnsemble draws whole members per batch."""
     members = []

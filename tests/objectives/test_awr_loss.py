@@ -62,6 +62,22 @@ def test_expert_rows_are_excluded_and_need_no_action(spec):
     assert out["loss_actor"] == 0 and out["loss_actor"].requires_grad
 
 
+@pytest.mark.parametrize("reduction", ["mean", "none"])
+def test_interleaved_expert_rows_match_a_contiguous_batch(spec, reduction):
+    # a contiguous block of background rows is read as a slice, any other layout by index
+    loss, *_ = make(spec, reduction=reduction)
+    td = make_transitions(10, n_expert=4, terminated_every=3)
+    perm = torch.tensor([4, 0, 5, 6, 1, 7, 2, 8, 3, 9])
+    out, shuffled = loss(td), loss(td[perm])
+    for key in ("weight_mean", "weight_max", "clip_fraction", "advantage", "log_prob"):
+        torch.testing.assert_close(shuffled[key], out[key])
+    if reduction == "none":
+        torch.testing.assert_close(shuffled["loss_actor"], out["loss_actor"][perm])
+        assert bool((shuffled["loss_actor"][td[perm]["is_expert"].squeeze(-1)] == 0).all())
+    else:
+        torch.testing.assert_close(shuffled["loss_actor"], out["loss_actor"])
+
+
 def test_without_flag_every_row_counts(spec):
     loss, actor, _, net = make(spec)
     td = make_transitions(6)

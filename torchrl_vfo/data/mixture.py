@@ -58,7 +58,9 @@ class MixtureReplayBuffer:
     background-only key hold ``NaN`` (``-1`` / ``False`` for integer / bool keys): never a
     plausible action, so a policy loss that forgot to drop expert rows fails loudly instead of
     learning from fake actions. :class:`~torchrl_vfo.objectives.AWRPolicyLoss` drops them. Keys
-    only the expert has are not returned. Expert rows come first, then background rows.
+    only the expert has are not returned, nor, for datasets given as tensordicts, the
+    ``"index"`` bookkeeping entry TorchRL's storages add (in a mixed batch it would point into
+    two storages). Expert rows come first, then background rows.
 
     Args:
         expert: expert transitions (observation-only is fine): a flat :class:`TensorDict` in the
@@ -179,8 +181,15 @@ class MixtureReplayBuffer:
                 raise KeyError(f"The {name} dataset lacks the TED entries {missing}.")
         if needs_action and bg is not None and "action" not in bg.keys():
             raise KeyError("The background dataset has no 'action' entry.")
-        leaves = lambda td: set() if td is None else set(td.keys(True, True))  # noqa: E731
-        exp_keys, bg_keys = leaves(exp), leaves(bg)
+        def leaves(td, buffer) -> set:
+            if td is None:
+                return set()
+            keys = set(td.keys(True, True))
+            # the "index" a TorchRL storage writes into every row: in a mixed batch it would
+            # point into two storages at once, and gathering it costs two copies per batch
+            return keys - {"index"} if id(buffer) in self._owned else keys
+
+        exp_keys, bg_keys = leaves(exp, self.expert), leaves(bg, self.background)
         if exp is not None and bg is not None:
             common = exp_keys & bg_keys
             for key in sorted(common, key=str):

@@ -14,7 +14,7 @@ from torchrl_vfo.objectives.common import (
     WEIGHT_NORMALIZATIONS,
     TD0KeysMixin,
     advantage_weights,
-    background_index,
+    background_rows,
     check_finite,
     check_positive,
     check_reduction,
@@ -22,6 +22,7 @@ from torchrl_vfo.objectives.common import (
     holds_module_tensors,
     loss_output,
     next_key,
+    num_rows,
     policy_log_prob,
     reduce_rows,
     run_value_on,
@@ -199,8 +200,8 @@ class AWRPolicyLoss(TD0KeysMixin, LossModule):
 
     def actor_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict]:
         """Returns the (reduced) weighted log-likelihood loss and detached metadata."""
-        index = background_index(tensordict, self.tensor_keys.is_expert)
-        if index is not None and index.numel() == 0:
+        index = background_rows(tensordict, self.tensor_keys.is_expert)
+        if index is not None and num_rows(index) == 0:
             return self._empty_loss(tensordict)
         name = type(self).__name__
         actor_keys = list(self.actor_network.in_keys)
@@ -216,12 +217,16 @@ class AWRPolicyLoss(TD0KeysMixin, LossModule):
         )
         log_prob = policy_log_prob(self, data)
         loss = reduce_rows(-(weights * log_prob), self.reduction, tensordict.batch_size, index)
+        # the four means in one reduction
+        weight_mean, clip_fraction, advantage_mean, log_prob_mean = torch.stack(
+            [weights, clipped.to(weights.dtype), advantage, log_prob.detach()]
+        ).mean(-1).unbind()
         metadata = {
-            "weight_mean": weights.mean(),
+            "weight_mean": weight_mean,
             "weight_max": weights.max(),
-            "clip_fraction": clipped.float().mean(),
-            "advantage": advantage.mean(),
-            "log_prob": log_prob.detach().mean(),
+            "clip_fraction": clip_fraction,
+            "advantage": advantage_mean,
+            "log_prob": log_prob_mean,
         }
         self._clear_weakrefs(tensordict, "actor_network_params", "value_network_params")
         return loss, metadata

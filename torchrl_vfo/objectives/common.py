@@ -38,8 +38,15 @@ def require_keys(tensordict: TensorDictBase, keys, loss_name: str) -> None:
 
 
 def check_finite(tensor: torch.Tensor, what: str) -> None:
-    """Raises a ``ValueError`` when ``tensor`` holds NaN or inf (skipped under torch.compile)."""
-    if not is_compiling() and not bool(torch.isfinite(tensor).all()):
+    """Raises a ``ValueError`` when ``tensor`` holds NaN or inf (skipped under torch.compile).
+
+    NaN and inf propagate through a sum, so a finite sum proves every entry finite with one
+    reduction (``isfinite(...).all()`` issues five ops, and losses check every step); only a
+    non-finite sum, which finite entries can also give by overflowing, is checked entry by entry.
+    """
+    if is_compiling() or math.isfinite(tensor.detach().sum()):
+        return
+    if not bool(torch.isfinite(tensor).all()):
         raise ValueError(
             f"{what} contains NaN or inf. Check the dataset, and that a reward was written for "
             "every row (expert rows have no reward until ObservationRewardTransform sets one)."
@@ -52,7 +59,8 @@ def next_key(key):
 
 
 def gather(tensordict: TensorDictBase, keys, loss_name: str, index=None) -> dict:
-    """``{key: tensordict[key][index]}``; a missing key raises a ``KeyError`` naming every one."""
+    """``{key: tensordict[key][index]}`` (``index``: a tensor, a slice or ``None``, all rows); a
+    missing key raises a ``KeyError`` naming every one."""
     out = {k: tensordict.get(k, None) for k in keys}
     if any(v is None for v in out.values()):
         require_keys(tensordict, keys, loss_name)
@@ -74,6 +82,34 @@ def background_index(tensordict: TensorDictBase, is_expert_key) -> torch.Tensor 
     return (~flag.squeeze(-1)).nonzero().squeeze(-1)
 
 
+def background_rows(tensordict: TensorDictBase, is_expert_key) -> torch.Tensor | slice | None:
+    """:func:`background_index`, as a ``slice`` when the background rows are one contiguous
+    block (how :class:`~torchrl_vfo.data.MixtureReplayBuffer` lays out a batch): the rows of a
+    slice are views, where an index copies every entry it gathers. Use :func:`num_rows` for
+    its length."""
+    index = background_index(tensordict, is_expert_key)
+    if index is None or index.numel() == 0:
+        return index
+    first, last = index[[0, -1]].tolist()
+    if last - first + 1 == index.numel():
+        return slice(first, last + 1)
+    return index
+
+
+def num_rows(rows: torch.Tensor | slice) -> int:
+    """How many rows a :func:`background_rows` result selects."""
+    return rows.stop - rows.start if isinstance(rows, slice) else rows.numel()
+
+
+def row_means(metadata: dict) -> dict:
+    """``{key: value.mean()}`` of same-shaped per-row tensors, in one reduction (a diagnostic
+    mean costs three ops on a CPU, and losses report several every step)."""
+    if not metadata:
+        return {}
+    means = torch.stack(list(metadata.values())).flatten(1).mean(1)
+    return dict(zip(metadata, means.unbind()))
+
+
 def check_reduction(reduction: str | None, allowed=("mean", "sum", "none")) -> str:
     """``None`` -> ``"mean"``; anything outside ``allowed`` is refused by name."""
     reduction = "mean" if reduction is None else reduction
@@ -83,14 +119,17 @@ def check_reduction(reduction: str | None, allowed=("mean", "sum", "none")) -> s
 
 
 def reduce_rows(loss: torch.Tensor, reduction: str, batch_size, index=None) -> torch.Tensor:
-    """Reduces per-row losses; with ``"none"`` rows outside ``index`` are zeros of the input's batch."""
+    """Reduces per-row losses; with ``"none"`` rows outside ``index`` (a tensor or a slice) are
+    zeros of the input's batch."""
     if reduction == "sum":
         return loss.sum()
     if reduction == "mean":
         return loss.mean()
     if index is None:
         return loss
-    return torch.zeros(batch_size, dtype=loss.dtype, device=loss.device).index_put((index,), loss)
+    out = torch.zeros(batch_size, dtype=loss.dtype, device=loss.device)
+    out[index] = loss
+    return out
 
 
 def policy_log_prob(loss_module, data: dict) -> torch.Tensor:
@@ -264,8 +303,10 @@ def td_target(
     ``r / (1 - gamma)`` when ``terminal_bootstrap`` (Appendix A: "continue receiving the same
     reward"), so ``target = r / (1 - gamma)``; otherwise it is ``0`` and ``target = r``.
 
-    The TD(0) part is TorchRL's :func:`~torchrl.objectives.value.functional.td0_return_estimate`;
-    ``gamma`` comes from the loss's :class:`~torchrl.objectives.value.TD0Estimator`
+    Without the bootstrap this is TorchRL's
+    :func:`~torchrl.objectives.value.functional.td0_return_estimate`; with it, the value of a
+    terminal ``s'`` is replaced rather than zeroed, in one ``torch.where``. ``gamma`` comes from
+    the loss's :class:`~torchrl.objectives.value.TD0Estimator`
     (``loss.make_value_estimator(gamma=...)``).
 
     Examples:
@@ -280,10 +321,9 @@ def td_target(
             f"reward {tuple(reward.shape)}, next value {tuple(next_value.shape)} and terminated "
             f"{tuple(terminated.shape)} must have the same shape."
         )
-    target = td0_return_estimate(gamma, next_value, reward, terminated)
     if terminal_bootstrap:
-        target = target + torch.where(terminated, gamma * reward / (1 - gamma), 0.0)
-    return target
+        return reward + gamma * torch.where(terminated, reward / (1 - gamma), next_value)
+    return td0_return_estimate(gamma, next_value, reward, terminated)
 
 
 def advantage_weights(

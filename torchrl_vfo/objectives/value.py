@@ -18,6 +18,7 @@ from torchrl_vfo.objectives.common import (
     holds_module_tensors,
     loss_output,
     next_key,
+    row_means,
     run_value_on,
     td_target,
 )
@@ -183,5 +184,5 @@ class StateValueTDLoss(TD0KeysMixin, LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         loss, metadata = self.value_loss(tensordict)
         if self.reduction != "none":
-            metadata = {k: v.mean() for k, v in metadata.items()}
+            metadata = row_means(metadata)
         return loss_output({"loss_value": loss}, metadata, tensordict.batch_size, self.reduction)

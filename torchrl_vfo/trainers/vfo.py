@@ -12,6 +12,7 @@ from torchrl.objectives import HardUpdate
 
 from torchrl_vfo.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
 from torchrl_vfo.objectives import AWRPolicyLoss, StateValueTDLoss
+from torchrl_vfo.objectives.common import row_means
 
 
 class VfOUpdater:
@@ -111,7 +112,7 @@ class VfOUpdater:
         self.actor_optim.step()
         self.target_updater.step()
         out = {"loss_value": loss_value.detach(), "loss_actor": loss_actor.detach()}
-        out.update((k, v.mean()) for k, v in value_meta.items())
+        out.update(row_means(value_meta))
         out.update(actor_meta)
         return TensorDict(out, batch_size=[])
 

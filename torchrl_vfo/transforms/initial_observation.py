@@ -28,8 +28,9 @@ class InitialObservationSampler(Transform):
         >>> from torchrl_vfo.transforms import InitialObservationSampler
         >>> data = TensorDict({"observation": torch.arange(6.).unsqueeze(-1),
         ...                    "step": torch.tensor([0, 1, 2, 0, 1, 2])}, [6])
-        >>> batch = TensorDict({"observation": torch.zeros(4, 1)}, [4])
-        >>> sorted(set(InitialObservationSampler(data)(batch)["initial_observation"].view(-1).tolist()))
+        >>> batch = TensorDict({"observation": torch.zeros(64, 1)}, [64])
+        >>> sampler = InitialObservationSampler(data, generator=torch.Generator().manual_seed(0))
+        >>> sorted(set(sampler(batch)["initial_observation"].view(-1).tolist()))
         [0.0, 3.0]
     """
 
