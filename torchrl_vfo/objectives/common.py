@@ -268,23 +268,33 @@ class ShadowModule:
     """A copy of a plain value network whose tensors *are* a loss's target parameters.
 
     ``HardUpdate``/``SoftUpdate`` and ``load_state_dict`` write target parameters in place, so
-    the copy stays in sync; it is rebuilt when the parameters are replaced (``.to(device)``).
-    Evaluating it costs one plain forward, where swapping the target parameters into the online
-    module with ``to_module`` costs ~0.15 ms more per call on a CPU. Not a submodule: it adds
-    nothing to ``state_dict`` or ``parameters()``.
+    the copy stays in sync; it is rebuilt when the parameters are replaced: the owning loss calls
+    :meth:`reset` from ``_apply`` (``.to(device)``, ``.double()``...), and every call compares
+    the storage of the first and last parameter with the copy's (walking every leaf of a
+    ``TensorDictParams`` costs ~100 Python calls). Evaluating it costs one plain forward, where
+    swapping the target parameters into the online module with ``to_module`` costs ~0.15 ms more
+    per call on a CPU. Not a submodule: it adds nothing to ``state_dict`` or ``parameters()``.
     """
 
     def __init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        """Forgets the copy: the next call rebuilds it from the parameters it is given."""
         self._module = None
+        self._ends = None
         self._ptrs = None
 
+    def _end_ptrs(self, params: TensorDictBase) -> tuple:
+        return tuple(params.get(key).data_ptr() for key in self._ends)
+
     def __call__(self, value_network: TensorDictModule, params: TensorDictBase) -> torch.nn.Module:
-        leaves = list(params.values(True, True))
-        ptrs = tuple(t.data_ptr() for t in leaves)
-        if self._module is None or ptrs != self._ptrs:
+        if self._module is None or self._end_ptrs(params) != self._ptrs:
             shadow = copy.deepcopy(value_network)
             params.to_module(shadow)
-            self._module, self._ptrs = shadow.module, ptrs
+            keys = list(params.keys(True, True))
+            self._module, self._ends = shadow.module, (keys[0], keys[-1])
+            self._ptrs = self._end_ptrs(params)
         return self._module
 
 
@@ -412,6 +422,13 @@ class TD0KeysMixin:
         obs_keys = list(self.value_network.in_keys)
         keys = self.tensor_keys
         return [*obs_keys, *map(next_key, obs_keys), next_key(keys.reward), next_key(keys.terminated)]
+
+    def _apply(self, fn, *args, **kwargs):
+        # new parameter tensors (.to(device), .double()...): target copies are rebuilt on next use
+        for value in vars(self).values():
+            if isinstance(value, ShadowModule):
+                value.reset()
+        return super()._apply(fn, *args, **kwargs)
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
         if self._value_estimator is not None:
