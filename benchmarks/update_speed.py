@@ -6,9 +6,11 @@ Both loops run the same maths (TD(0) value step with target network + terminal b
 exponentiated AWR on background rows, Adam, hard target update every 200 steps). Blocks of
 the two are interleaved and the median block time is compared, since these machines are noisy.
 
-    python benchmarks/update_speed.py [--blocks 10] [--steps 50] [--threads 0]
+    python benchmarks/update_speed.py [--blocks 10] [--steps 50] [--threads 0] [--compile]
 
 The last number of the last line is the ratio library_time / plain_time (1.0 = no overhead).
+``--compile`` also times the library update under ``torch.compile`` (what the recipes'
+``compile.enabled=true`` does), interleaved with the other two; its compilation is not timed.
 """
 from __future__ import annotations
 
@@ -61,6 +63,12 @@ class Library:
 
     def step(self):
         self.updater.update(self.rb.sample())
+
+
+class CompiledLibrary(Library):
+    def __init__(self, expert, background):
+        super().__init__(expert, background)
+        self.updater.update = torch.compile(self.updater.update)
 
 
 class Plain:
@@ -128,22 +136,29 @@ def main():
     parser.add_argument("--blocks", type=int, default=10)
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--threads", type=int, default=0)
+    parser.add_argument("--compile", action="store_true", help="also time the compiled update")
     args = parser.parse_args()
     if args.threads:
         torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     expert, background = datasets()
-    lib, plain = Library(expert, background), Plain(expert, background)
-    for impl in (lib, plain):
-        time_block(impl, 10)  # warm-up
-    times = {"library": [], "plain": []}
+    impls = {"library": Library(expert, background), "plain": Plain(expert, background)}
+    if args.compile:
+        impls["compiled"] = CompiledLibrary(expert, background)
+    for impl in impls.values():
+        time_block(impl, 10)  # warm-up (and compilation)
+    times = {name: [] for name in impls}
     for _ in range(args.blocks):
-        times["library"].append(time_block(lib, args.steps))
-        times["plain"].append(time_block(plain, args.steps))
+        for name, impl in impls.items():
+            times[name].append(time_block(impl, args.steps))
     med = {k: statistics.median(v) for k, v in times.items()}
     print(f"threads={torch.get_num_threads()} batch={BATCH} hidden={HIDDEN} bins={BINS} "
           f"blocks={args.blocks}x{args.steps} steps")
     print(f"plain PyTorch loop : {1 / med['plain']:7.1f} updates/s ({1000 * med['plain']:.2f} ms/update)")
+    if args.compile:
+        print(f"torchrl_vfo compiled: {1 / med['compiled']:6.1f} updates/s "
+              f"({1000 * med['compiled']:.2f} ms/update), "
+              f"compiled / plain: {med['compiled'] / med['plain']:.3f}")
     print(f"torchrl_vfo modules: {1 / med['library']:7.1f} updates/s ({1000 * med['library']:.2f} ms/update)")
     print(f"overhead ratio (library time / plain time): {med['library'] / med['plain']:.3f}")
 
