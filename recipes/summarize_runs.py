@@ -2,8 +2,12 @@
 
     python recipes/summarize_runs.py outputs/vfo_offline/*            # one row per run
     python recipes/summarize_runs.py --group outputs/vfo_offline/*    # mean ± std over seeds
+    python recipes/summarize_runs.py --group --last 4 --plot curves.png outputs/vfo_offline/*
 
-A run is grouped with the others of the same config apart from ``env.seed``.
+A run is grouped with the others of the same config apart from ``env.seed``. ``--last K`` adds
+the mean of each run's last K evaluations during training (a steadier number than the final
+checkpoint's, since returns swing from one checkpoint to the next); ``--plot`` draws every run's
+learning curve, one colour per group, with the background and expert returns.
 """
 from __future__ import annotations
 
@@ -40,13 +44,19 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+")
     parser.add_argument("--group", action="store_true")
+    parser.add_argument("--last", type=int, default=0, metavar="K",
+                        help="add the mean of each run's last K training evaluations")
+    parser.add_argument("--plot", default=None, metavar="PNG", help="save the learning curves here")
     args = parser.parse_args()
+    if args.last < 0:
+        raise SystemExit(f"--last must be >= 0, got {args.last}.")
     runs = load_runs(args.runs)
     if not runs:
         raise SystemExit("No finished run (results.json + config.yaml) among the given paths.")
     cols = [k.split(".")[-1] for k in KEYS]
-    print("| " + " | ".join([*cols, "seeds", "return (mean ± std)", "background", "improvement"]) + " |")
-    print("|" + "---|" * (len(cols) + 4))
+    extra = [f"last {args.last} evals"] if args.last else []
+    print("| " + " | ".join([*cols, "seeds", "return (mean ± std)", *extra, "background", "improvement"]) + " |")
+    print("|" + "---|" * (len(cols) + 4 + len(extra)))
     groups: dict[tuple, list[dict]] = {}
     for run in runs:
         key = tuple(run[k] for k in KEYS) if args.group else (run["name"],)
@@ -57,8 +67,32 @@ def main() -> None:
         spread = statistics.pstdev(rets) if len(rets) > 1 else members[0]["return_std"]
         cells = [str(members[0][k]) for k in KEYS]
         seeds = ",".join(str(m["seed"]) for m in members)
+        if args.last:
+            lasts = [statistics.mean(h["return_mean"] for h in m.get("history", [])[-args.last:])
+                     for m in members if m.get("history")]
+            cells_extra = [f"{statistics.mean(lasts):.0f}" if lasts else "n/a"]
+        else:
+            cells_extra = []
         print(f"| {' | '.join(cells)} | {seeds} | {statistics.mean(rets):.0f} ± {spread:.0f} | "
+              f"{''.join(c + ' | ' for c in cells_extra)}"
               f"{members[0]['background_return']:.0f} | {statistics.mean(imps):+.0f} |")
+    if args.plot:
+        from torchrl_vfo.evaluation import plot_runs
+
+        varying = [i for i in range(len(KEYS)) if len({k[i] for k in groups}) > 1] if args.group else []
+
+        def label(key, members):
+            if not args.group:
+                return members[0]["name"]
+            return ", ".join(f"{cols[i]}={key[i]}" for i in varying) or str(members[0]["loss.reward"])
+
+        first = runs[0]
+        path = plot_runs(
+            {label(k, m): [r.get("history", []) for r in m] for k, m in groups.items()}, args.plot,
+            background_return=first.get("background_return"), expert_return=first.get("expert_return"),
+            title=f"{first.get('task', '')} (background: BC on {first.get('bc_demos', '?')} demos)",
+        )
+        print(f"\nlearning curves: {path}")
 
 
 if __name__ == "__main__":

@@ -16,7 +16,8 @@ def fake_run(path: Path, seed: int, ret: float) -> None:
     cfg = {"loss": {"reward": "bin", "temperature": 1.0}, "optim": {"steps": 10}, "env": {"seed": seed}}
     (path / "config.yaml").write_text(yaml.safe_dump(cfg))
     res = {"seed": seed, "return_mean": ret, "return_std": 5.0, "background_return": 100.0,
-           "improvement": ret - 100.0}
+           "improvement": ret - 100.0,
+           "history": [{"step": 5, "return_mean": ret - 20}, {"step": 10, "return_mean": ret - 10}]}
     (path / "results.json").write_text(json.dumps(res))
 
 
@@ -31,3 +32,22 @@ def test_group_over_seeds(tmp_path):
     rows = [line for line in out.splitlines() if line.startswith("| bin")]
     assert len(rows) == 1 and "| 0,1 |" in rows[0].replace("1,0", "0,1")
     assert "120 ± 10" in rows[0] and "+20" in rows[0]
+
+
+def test_last_evaluations_and_plot(tmp_path):
+    fake_run(tmp_path / "a", 0, 110.0)
+    fake_run(tmp_path / "b", 1, 130.0)
+    png = tmp_path / "curves.png"
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / "summarize_runs.py"), "--group", "--last", "1",
+         "--plot", str(png), str(tmp_path / "a"), str(tmp_path / "b")],
+        capture_output=True, text=True, check=True,
+    ).stdout
+    row = next(line for line in out.splitlines() if line.startswith("| bin"))
+    assert "| 110 |" in row  # mean of (100, 120), the last evaluation of each seed
+    assert png.stat().st_size > 0
+    bad = subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / "summarize_runs.py"), "--last", "-1", str(tmp_path / "a")],
+        capture_output=True, text=True,
+    )
+    assert bad.returncode != 0 and "--last must be >= 0" in bad.stderr

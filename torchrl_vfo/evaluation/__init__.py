@@ -4,6 +4,8 @@ from torchrl_vfo.evaluation.plots import (
     plot_benchmark,
     plot_learning_curve,
     plot_return_distributions,
+    plot_runs,
 )
 
-__all__ = ["evaluate_policy", "plot_benchmark", "plot_learning_curve", "plot_return_distributions", "summarize_returns"]
+__all__ = ["evaluate_policy", "plot_benchmark", "plot_learning_curve", "plot_return_distributions", "plot_runs",
+           "summarize_returns"]

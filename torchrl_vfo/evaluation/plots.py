@@ -66,6 +66,59 @@ def plot_learning_curve(
     return path
 
 
+def plot_runs(
+    runs: dict[str, list[dict]],
+    path: str | Path,
+    *,
+    background_return: float | None = None,
+    expert_return: float | None = None,
+    title: str = "",
+) -> Path:
+    """Learning curves of several runs (e.g. the seeds of two settings) on one figure.
+
+    ``runs`` maps a label to a list of runs, each a list of evaluations (``step``,
+    ``return_mean``); every run is a thin line and each label's mean over runs, at the steps
+    all of its runs evaluated, a thick one. The background and expert returns are reference
+    lines. Saved as a PNG.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_vfo.evaluation import plot_runs
+        >>> run = lambda r: [{"step": 1, "return_mean": r}, {"step": 2, "return_mean": r + 1}]
+        >>> plot_runs({"VfO-bin": [run(1.0), run(2.0)]}, tempfile.mkdtemp() + "/r.png").suffix
+        '.png'
+    """
+    import numpy as np
+
+    plt = _pyplot()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for i, (label, members) in enumerate(runs.items()):
+        color = f"C{i}"
+        for history in members:
+            ax.plot([h["step"] for h in history], [h["return_mean"] for h in history],
+                    color=color, alpha=0.35, lw=1)
+        common = sorted(set.intersection(*(set(h["step"] for h in m) for m in members)))
+        if common:
+            at = [{h["step"]: h["return_mean"] for h in m} for m in members]
+            ax.plot(common, [np.mean([a[s] for a in at]) for s in common], color=color, lw=2.5,
+                    marker="o", label=f"{label} (mean of {len(members)})")
+    if background_return is not None:
+        ax.axhline(background_return, color="tab:gray", ls="--", label="background data")
+    if expert_return is not None:
+        ax.axhline(expert_return, color="tab:green", ls=":", label="expert")
+    ax.set_xlabel("gradient steps")
+    ax.set_ylabel("episode return")
+    ax.set_title(title)
+    ax.legend(loc="best")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot_return_distributions(
     panels: dict[str, list[dict]],
     path: str | Path,
