@@ -7,7 +7,10 @@
 
 Datasets are generated on first use and cached under ``data.root`` (``$TORCHRL_VFO_DATA`` or
 ``./data_cache``). Outputs go to ``output_dir``: logs, ``checkpoint.pt`` (re-running the same
-command resumes), ``results.json`` and ``learning_curve.png``.
+command resumes), ``results.json`` and ``learning_curve.png``. Re-running a finished run with a
+larger ``optim.steps`` trains on; with other ``eval.*`` settings only (e.g.
+``eval.exploration=deterministic eval.final_seed=3000000``) it re-evaluates the checkpoint
+without training. The previous ``results.json`` is then kept as ``results.<UTC time>.json``.
 """
 from __future__ import annotations
 
@@ -77,7 +80,7 @@ def main(cfg: DictConfig) -> dict:
         desc=f"VfO-{cfg.loss.reward}",
     )
     final = evaluate_policy(
-        cfg.env.task, actor, cfg.eval.final_episodes, seed=2_000_000,
+        cfg.env.task, actor, cfg.eval.final_episodes, seed=cfg.eval.final_seed,
         num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration,
     )
     summary = {
@@ -90,6 +93,7 @@ def main(cfg: DictConfig) -> dict:
         "return_std": final["return_std"],
         "eval_episodes": final["num_episodes"],
         "eval_exploration": cfg.eval.exploration,
+        "eval_seed": cfg.eval.final_seed,
         "background_return": background_return,
         "background_return_std": data["background_card"]["return_std"],
         "expert_return": expert_return,
@@ -98,7 +102,14 @@ def main(cfg: DictConfig) -> dict:
         "wall_time_s": round(time.time() - t_start, 1),
         "history": result["history"],
     }
-    write_json(out_dir / "results.json", summary)
+    results_path = out_dir / "results.json"
+    if results_path.exists():  # a finished run re-evaluated or extended: keep what it reported
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        backup, n = out_dir / f"results.{stamp}.json", 1
+        while backup.exists():
+            backup, n = out_dir / f"results.{stamp}-{n}.json", n + 1
+        results_path.rename(backup)
+    write_json(results_path, summary)
     utils.log_metrics(
         logger,
         {"final/return_mean": final["return_mean"], "final/return_std": final["return_std"],

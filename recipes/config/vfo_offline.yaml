@@ -50,6 +50,7 @@ eval:
   every: 10_000
   episodes: 10
   final_episodes: 50
+  final_seed: 2_000_000        # seeds the final evaluation's environments (the same for every run)
   exploration: random         # random (the paper's stochastic policy) | deterministic
   num_envs: 16
 logger:

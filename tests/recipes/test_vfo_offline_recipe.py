@@ -61,6 +61,16 @@ def test_vfo_bin_end_to_end_and_resume(tmp_path, expert_dir):
     run(tmp_path, expert_dir, "optim.steps=30", "eval.every=10")
     res = json.loads((out / "results.json").read_text())
     assert [h["step"] for h in res["history"]] == [10, 20, 30]
+    # other evaluation settings only: the checkpoint is re-evaluated, not trained, and the
+    # previous results are kept
+    before = (out / "checkpoint.pt").read_bytes()
+    run(tmp_path, expert_dir, "optim.steps=30", "eval.every=10", "eval.exploration=deterministic",
+        "eval.final_seed=7")
+    res = json.loads((out / "results.json").read_text())
+    assert res["eval_exploration"] == "deterministic" and res["eval_seed"] == 7 and res["steps"] == 30
+    assert (out / "checkpoint.pt").read_bytes() == before
+    kept = [json.loads(p.read_text()) for p in out.glob("results.*.json")]
+    assert sorted(k["steps"] for k in kept) == [20, 30] and kept[0]["eval_exploration"] == "random"
     # other training settings in the same output dir: refused, checkpoint untouched
     before = (out / "checkpoint.pt").read_bytes()
     env = {**os.environ, "TORCHRL_VFO_DATA": str(tmp_path / "data")}
