@@ -4,7 +4,9 @@ Paper sizes: two 512-unit MLPs (value, policy), batch 256, 101 bins per action d
 (Gaussian-kernel head), HalfCheetah dimensions (17 obs, 6 actions), alpha = 0.5.
 Both loops run the same maths (TD(0) value step with target network + terminal bootstrap,
 exponentiated AWR on background rows, Adam, hard target update every 200 steps). Blocks of
-the two are interleaved and the median block time is compared, since these machines are noisy.
+the two are interleaved, in alternating order, and the ratio is the median over adjacent pairs
+of blocks of library time / plain time: these machines are noisy and drift, and a pair's two
+blocks see the same machine state.
 
     python benchmarks/update_speed.py [--blocks 10] [--steps 50] [--threads 0] [--compile]
 
@@ -148,19 +150,21 @@ def main():
     for impl in impls.values():
         time_block(impl, 10)  # warm-up (and compilation)
     times = {name: [] for name in impls}
-    for _ in range(args.blocks):
-        for name, impl in impls.items():
-            times[name].append(time_block(impl, args.steps))
+    names = list(impls)
+    for block in range(args.blocks):
+        for name in names if block % 2 == 0 else names[::-1]:
+            times[name].append(time_block(impls[name], args.steps))
     med = {k: statistics.median(v) for k, v in times.items()}
+    ratio = {k: statistics.median(a / b for a, b in zip(times[k], times["plain"])) for k in times}
     print(f"threads={torch.get_num_threads()} batch={BATCH} hidden={HIDDEN} bins={BINS} "
           f"blocks={args.blocks}x{args.steps} steps")
     print(f"plain PyTorch loop : {1 / med['plain']:7.1f} updates/s ({1000 * med['plain']:.2f} ms/update)")
     if args.compile:
         print(f"torchrl_vfo compiled: {1 / med['compiled']:6.1f} updates/s "
               f"({1000 * med['compiled']:.2f} ms/update), "
-              f"compiled / plain: {med['compiled'] / med['plain']:.3f}")
+              f"compiled / plain: {ratio['compiled']:.3f}")
     print(f"torchrl_vfo modules: {1 / med['library']:7.1f} updates/s ({1000 * med['library']:.2f} ms/update)")
-    print(f"overhead ratio (library time / plain time): {med['library'] / med['plain']:.3f}")
+    print(f"overhead ratio (library time / plain time, median over block pairs): {ratio['library']:.3f}")
 
 
 if __name__ == "__main__":
