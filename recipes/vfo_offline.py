@@ -22,7 +22,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from torchrl_vfo.checkpoint import write_json
+from torchrl_vfo.checkpoint import keep_aside, write_json
 from torchrl_vfo.data import evaluate_policy
 from torchrl_vfo.evaluation import plot_learning_curve
 from torchrl_vfo.trainers import fit, pretrained_discriminator
@@ -104,11 +104,7 @@ def main(cfg: DictConfig) -> dict:
     }
     results_path = out_dir / "results.json"
     if results_path.exists():  # a finished run re-evaluated or extended: keep what it reported
-        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-        backup, n = out_dir / f"results.{stamp}.json", 1
-        while backup.exists():
-            backup, n = out_dir / f"results.{stamp}-{n}.json", n + 1
-        results_path.rename(backup)
+        keep_aside(results_path, out_dir / time.strftime("results.%Y%m%dT%H%M%SZ.json", time.gmtime()))
     write_json(results_path, summary)
     utils.log_metrics(
         logger,

@@ -35,6 +35,28 @@ def atomic_write(path: str | Path, write) -> Path:
     return path
 
 
+def keep_aside(path: str | Path, backup: str | Path) -> Path:
+    """Renames ``path`` to ``backup``, or to ``backup`` with ``-1``, ``-2``... before its suffix
+    when that name is taken (a rename onto an existing file would silently replace it).
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_vfo.checkpoint import keep_aside
+        >>> d = Path(tempfile.mkdtemp())
+        >>> for _ in range(2):
+        ...     _ = (d / "r.json").write_text("{}")
+        ...     print(keep_aside(d / "r.json", d / "r.old.json").name)
+        r.old.json
+        r.old-1.json
+    """
+    backup = Path(backup)
+    candidate, n = backup, 1
+    while candidate.exists():
+        candidate, n = backup.with_name(f"{backup.stem}-{n}{backup.suffix}"), n + 1
+    return Path(path).rename(candidate)
+
+
 def write_json(path: str | Path, obj) -> Path:
     """Writes ``obj`` as indented JSON, atomically."""
     return atomic_write(path, lambda tmp: tmp.write_text(json.dumps(obj, indent=2) + "\n"))

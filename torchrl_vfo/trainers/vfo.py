@@ -10,7 +10,7 @@ import tqdm
 from tensordict import TensorDict, TensorDictBase
 from torchrl.objectives import HardUpdate
 
-from torchrl_vfo.checkpoint import CheckpointError, load_checkpoint, save_checkpoint
+from torchrl_vfo.checkpoint import CheckpointError, keep_aside, load_checkpoint, save_checkpoint
 from torchrl_vfo.objectives import AWRPolicyLoss, StateValueTDLoss
 from torchrl_vfo.objectives.common import row_means
 
@@ -172,8 +172,8 @@ def fit(
             step, history = int(state["step"]), list(state["history"])
             torch.set_rng_state(state["rng"])
         else:
-            backup = checkpoint_path.with_name(f"{checkpoint_path.name}.bak-{int(time.time())}")
-            checkpoint_path.rename(backup)
+            stamp = int(time.time())
+            keep_aside(checkpoint_path, checkpoint_path.with_name(f"{checkpoint_path.name}.bak-{stamp}"))
 
     def checkpoint() -> None:
         if checkpoint_path is not None:
