@@ -13,6 +13,23 @@ def _pyplot():
     return plt
 
 
+def _finish_returns_figure(plt, fig, ax, path: Path, background_return, expert_return, title) -> Path:
+    """Reference lines, labels and legend of a return-vs-steps figure; saves it as a PNG."""
+    if background_return is not None:
+        ax.axhline(background_return, color="tab:gray", ls="--", label="background data")
+    if expert_return is not None:
+        ax.axhline(expert_return, color="tab:green", ls=":", label="expert")
+    ax.set_xlabel("gradient steps")
+    ax.set_ylabel("episode return")
+    ax.set_title(title)
+    ax.legend(loc="best")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def plot_learning_curve(
     history: list[dict],
     path: str | Path,
@@ -51,19 +68,7 @@ def plot_learning_curve(
             fmt="s", color="tab:red", capsize=4,
             label=f"final ({final.get('num_episodes', '?')} episodes)",
         )
-    if background_return is not None:
-        ax.axhline(background_return, color="tab:gray", ls="--", label="background data")
-    if expert_return is not None:
-        ax.axhline(expert_return, color="tab:green", ls=":", label="expert")
-    ax.set_xlabel("gradient steps")
-    ax.set_ylabel("episode return")
-    ax.set_title(title)
-    ax.legend(loc="best")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _finish_returns_figure(plt, fig, ax, path, background_return, expert_return, title)
 
 
 def plot_runs(
@@ -104,19 +109,7 @@ def plot_runs(
             at = [{h["step"]: h["return_mean"] for h in m} for m in members]
             ax.plot(common, [np.mean([a[s] for a in at]) for s in common], color=color, lw=2.5,
                     marker="o", label=f"{label} (mean of {len(members)})")
-    if background_return is not None:
-        ax.axhline(background_return, color="tab:gray", ls="--", label="background data")
-    if expert_return is not None:
-        ax.axhline(expert_return, color="tab:green", ls=":", label="expert")
-    ax.set_xlabel("gradient steps")
-    ax.set_ylabel("episode return")
-    ax.set_title(title)
-    ax.legend(loc="best")
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _finish_returns_figure(plt, fig, ax, path, background_return, expert_return, title)
 
 
 def plot_return_distributions(
