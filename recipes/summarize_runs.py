@@ -67,15 +67,13 @@ def main() -> None:
         spread = statistics.pstdev(rets) if len(rets) > 1 else members[0]["return_std"]
         cells = [str(members[0][k]) for k in KEYS]
         seeds = ",".join(str(m["seed"]) for m in members)
+        cells += [seeds, f"{statistics.mean(rets):.0f} ± {spread:.0f}"]
         if args.last:
-            lasts = [statistics.mean(h["return_mean"] for h in m.get("history", [])[-args.last:])
+            lasts = [statistics.mean(h["return_mean"] for h in m["history"][-args.last:])
                      for m in members if m.get("history")]
-            cells_extra = [f"{statistics.mean(lasts):.0f}" if lasts else "n/a"]
-        else:
-            cells_extra = []
-        print(f"| {' | '.join(cells)} | {seeds} | {statistics.mean(rets):.0f} ± {spread:.0f} | "
-              f"{''.join(c + ' | ' for c in cells_extra)}"
-              f"{members[0]['background_return']:.0f} | {statistics.mean(imps):+.0f} |")
+            cells.append(f"{statistics.mean(lasts):.0f}" if lasts else "n/a")
+        cells += [f"{members[0]['background_return']:.0f}", f"{statistics.mean(imps):+.0f}"]
+        print("| " + " | ".join(cells) + " |")
     if args.plot:
         from torchrl_vfo.evaluation import plot_runs
 

@@ -25,6 +25,7 @@ from torchrl_vfo.objectives.common import (
     num_rows,
     policy_log_prob,
     reduce_rows,
+    row_means,
     run_value_on,
     td_target,
 )
@@ -217,17 +218,13 @@ class AWRPolicyLoss(TD0KeysMixin, LossModule):
         )
         log_prob = policy_log_prob(self, data)
         loss = reduce_rows(-(weights * log_prob), self.reduction, tensordict.batch_size, index)
-        # the four means in one reduction
-        weight_mean, clip_fraction, advantage_mean, log_prob_mean = torch.stack(
-            [weights, clipped.to(weights.dtype), advantage, log_prob.detach()]
-        ).mean(-1).unbind()
-        metadata = {
-            "weight_mean": weight_mean,
-            "weight_max": weights.max(),
-            "clip_fraction": clip_fraction,
-            "advantage": advantage_mean,
-            "log_prob": log_prob_mean,
-        }
+        metadata = row_means({
+            "weight_mean": weights,
+            "clip_fraction": clipped.to(weights.dtype),
+            "advantage": advantage,
+            "log_prob": log_prob.detach(),
+        })
+        metadata["weight_max"] = weights.max()
         self._clear_weakrefs(tensordict, "actor_network_params", "value_network_params")
         return loss, metadata
 
