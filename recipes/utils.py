@@ -104,6 +104,7 @@ def make_updater(cfg: DictConfig, actor, value) -> VfOUpdater:
         value_loss_function=cfg.loss.value_loss_function,
         target_update_interval=cfg.loss.target_update_interval,
         lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay,
+        actor_ema=cfg.optim.get("actor_ema"),
     )
 
 
@@ -136,9 +137,10 @@ def set_runtime(cfg: DictConfig) -> None:
     torch.set_flush_denormal(bool(cfg.get("flush_denormal", True)))
 
 
-# settings that may change between an interrupted run and its resumption
-RESUMABLE_CHANGES = ("optim.steps", "eval", "logger", "checkpoint", "resume", "threads",
-                     "flush_denormal", "compile")
+# settings that may change between an interrupted run and its resumption (the actor's weight
+# average only changes which weights are evaluated, never the updates)
+RESUMABLE_CHANGES = ("optim.steps", "optim.actor_ema", "eval", "logger", "checkpoint", "resume",
+                     "threads", "flush_denormal", "compile")
 
 
 def check_resumable(cfg: DictConfig, previous_config_path: Path) -> None:

@@ -9,8 +9,9 @@ Datasets are generated on first use and cached under ``data.root`` (``$TORCHRL_V
 ``./data_cache``). Outputs go to ``output_dir``: logs, ``checkpoint.pt`` (re-running the same
 command resumes), ``results.json`` and ``learning_curve.png``. Re-running a finished run with a
 larger ``optim.steps`` trains on; with other ``eval.*`` settings only (e.g.
-``eval.exploration=deterministic eval.final_seed=3000000``) it re-evaluates the checkpoint
-without training. The previous ``results.json`` is then kept as ``results.<UTC time>.json``.
+``eval.exploration=deterministic eval.final_seed=3000000``, or ``optim.actor_ema=null`` for the
+trained weights of a run that averaged them) it re-evaluates the checkpoint without training.
+The previous ``results.json`` is then kept as ``results.<UTC time>.json``.
 """
 from __future__ import annotations
 
@@ -63,10 +64,11 @@ def main(cfg: DictConfig) -> dict:
         rb.transform = ObservationRewardTransform(disc)
 
     def evaluate(step: int) -> dict:
-        res = evaluate_policy(
-            cfg.env.task, actor, cfg.eval.episodes, seed=10_000 + step,
-            num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration,
-        )
+        with updater.evaluation_actor() as policy:
+            res = evaluate_policy(
+                cfg.env.task, policy, cfg.eval.episodes, seed=10_000 + step,
+                num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration,
+            )
         res.pop("returns")
         return res
 
@@ -79,10 +81,11 @@ def main(cfg: DictConfig) -> dict:
         log=lambda m, s: utils.log_metrics(logger, m, s), log_every=cfg.logger.log_every,
         desc=f"VfO-{cfg.loss.reward}",
     )
-    final = evaluate_policy(
-        cfg.env.task, actor, cfg.eval.final_episodes, seed=cfg.eval.final_seed,
-        num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration,
-    )
+    with updater.evaluation_actor() as policy:
+        final = evaluate_policy(
+            cfg.env.task, policy, cfg.eval.final_episodes, seed=cfg.eval.final_seed,
+            num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration,
+        )
     summary = {
         "task": cfg.env.task,
         "algorithm": f"vfo-{cfg.loss.reward}" if cfg.loss.reward != "env" else "awr-oracle",
@@ -94,6 +97,7 @@ def main(cfg: DictConfig) -> dict:
         "eval_episodes": final["num_episodes"],
         "eval_exploration": cfg.eval.exploration,
         "eval_seed": cfg.eval.final_seed,
+        "actor_ema": cfg.optim.get("actor_ema"),
         "background_return": background_return,
         "background_return_std": data["background_card"]["return_std"],
         "expert_return": expert_return,

@@ -46,6 +46,7 @@ optim:
   weight_decay: 0.0
   batch_size: 256
   steps: 40_000
+  actor_ema: null             # e.g. 0.9999: evaluate an average of the actor's weights (training unchanged)
 eval:
   every: 10_000
   episodes: 10

@@ -81,6 +81,20 @@ def test_vfo_bin_end_to_end_and_resume(tmp_path, expert_dir):
     assert (out / "checkpoint.pt").read_bytes() == before
 
 
+def test_actor_ema_is_evaluated_and_can_be_switched_off(tmp_path, expert_dir):
+    from torchrl_vfo.checkpoint import load_checkpoint
+
+    run(tmp_path, expert_dir, "optim.steps=10", "eval.every=10", "optim.actor_ema=0.9")
+    out = tmp_path / "out"
+    assert json.loads((out / "results.json").read_text())["actor_ema"] == 0.9
+    assert "actor_ema" in load_checkpoint(out / "checkpoint.pt")["updater"]
+    # the trained (not averaged) weights of the same checkpoint: re-evaluated, not trained
+    before = (out / "checkpoint.pt").read_bytes()
+    run(tmp_path, expert_dir, "optim.steps=10", "eval.every=10", "optim.actor_ema=null")
+    assert json.loads((out / "results.json").read_text())["actor_ema"] is None
+    assert (out / "checkpoint.pt").read_bytes() == before
+
+
 def test_external_minari_expert_source_is_one_config_change(tmp_path, expert_dir):
     """A (locally created) Minari expert dataset replaces the shipped expert's rollouts."""
     from torchrl_vfo.data.interop import write_minari

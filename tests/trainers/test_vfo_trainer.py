@@ -19,10 +19,14 @@ def make_rb():
     )
 
 
-def make_updater(spec, interval=5):
+def make_updater(spec, interval=5, **kwargs):
     torch.manual_seed(0)
     return VfOUpdater(make_discretized_actor(3, spec, (16,), num_bins=11), make_value_network(3, (16,)),
-                      target_update_interval=interval)
+                      target_update_interval=interval, **kwargs)
+
+
+def actor_weights(upd):
+    return {k: v.detach().clone() for k, v in upd.actor.named_parameters()}
 
 
 def test_update_steps_both_networks_and_target(spec):
@@ -72,6 +76,56 @@ def test_fit_resumes_exactly(tmp_path, spec):
     torch.testing.assert_close(
         resumed.actor_loss.actor_network_params.to_dict(), full.actor_loss.actor_network_params.to_dict()
     )
+
+
+def test_actor_ema_averages_without_changing_training(spec):
+    """The average is e_k = decay * e_{k-1} + (1 - decay) * w_k, computed here by hand from the
+    weights after each step; the trained weights are those of an updater without an average."""
+    decay = 0.7
+    plain, averaged = make_updater(spec), make_updater(spec, actor_ema=decay)
+    rb = make_rb()
+    expected = actor_weights(averaged)
+    for _ in range(4):
+        batch = rb.sample()
+        plain.update(batch)
+        averaged.update(batch)
+        expected = {k: decay * expected[k] + (1 - decay) * w for k, w in actor_weights(averaged).items()}
+    trained = actor_weights(averaged)
+    torch.testing.assert_close(trained, actor_weights(plain), rtol=0, atol=0)
+    assert all(not torch.equal(expected[k], trained[k]) for k in trained)
+    with averaged.evaluation_actor() as policy:
+        assert policy is averaged.actor
+        torch.testing.assert_close(actor_weights(averaged), expected)
+        policy(batch.select("observation"))
+    torch.testing.assert_close(actor_weights(averaged), trained, rtol=0, atol=0)  # swapped back
+    with plain.evaluation_actor() as policy:  # no average: the actor itself, untouched
+        assert policy is plain.actor
+        torch.testing.assert_close(actor_weights(plain), trained, rtol=0, atol=0)
+
+
+def test_actor_ema_checkpoint_round_trip_and_start(tmp_path, spec):
+    rb = make_rb()
+    averaged = make_updater(spec, actor_ema=0.5)
+    for _ in range(3):
+        averaged.update(rb.sample())
+    restored = make_updater(spec, actor_ema=0.5)
+    restored.load_state_dict(averaged.state_dict())
+    torch.testing.assert_close(restored.actor_ema_params.to_dict(), averaged.actor_ema_params.to_dict())
+    # a checkpoint trained without an average starts it from the weights it holds
+    started = make_updater(spec, actor_ema=0.5)
+    started.load_state_dict(make_updater(spec).state_dict() | {"actor_loss": averaged.actor_loss.state_dict()})
+    with started.evaluation_actor():
+        torch.testing.assert_close(actor_weights(started), actor_weights(averaged))
+    bad = averaged.state_dict()
+    bad["actor_ema"] = {"weight": torch.zeros(1)}
+    with pytest.raises(KeyError, match="actor average does not match"):
+        make_updater(spec, actor_ema=0.5).load_state_dict(bad)
+
+
+@pytest.mark.parametrize("decay", [0.0, 1.0, -0.1, 2.0])
+def test_actor_ema_out_of_range(spec, decay):
+    with pytest.raises(ValueError, match="actor_ema must be in"):
+        make_updater(spec, actor_ema=decay)
 
 
 def test_corrupt_checkpoint_is_reported_and_kept(tmp_path, spec):

@@ -1,8 +1,9 @@
 """The VfO update (Algorithm 1) assembled from the loss modules, and an offline training loop."""
 from __future__ import annotations
 
+import contextlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import torch
@@ -34,6 +35,12 @@ class VfOUpdater:
         target_update_interval (int): paper: ``200``.
         lr (float): Adam learning rate of both networks (paper: ``3e-4``).
         weight_decay (float): AdamW weight decay (paper: ``0`` on D4RL).
+        actor_ema (float, optional): decay of an exponential moving average of the actor's
+            weights, updated after every step (``0.9999``: an average over the last ~10k
+            steps). It leaves training unchanged: only :meth:`evaluation_actor` uses it, to
+            evaluate or export a policy that does not swing with the last few updates. A
+            checkpoint without an average (older, or trained without one) starts it from the
+            actor's weights when loaded. ``None`` (default, the paper's): no average.
 
     Examples:
         >>> import torch
@@ -52,6 +59,12 @@ class VfOUpdater:
         ...     ("next", "terminated"): torch.zeros(8, 1, dtype=torch.bool)}, [8])
         >>> sorted(upd.update(batch).keys())[:3]
         ['advantage', 'clip_fraction', 'log_prob']
+        >>> averaged = VfOUpdater(make_discretized_actor(3, spec, (16,)), make_value_network(3, (16,)),
+        ...                       actor_ema=0.999)
+        >>> _ = averaged.update(batch)
+        >>> with averaged.evaluation_actor() as policy:  # the averaged weights, swapped in
+        ...     policy(batch.select("observation"))["action"].shape
+        torch.Size([8, 2])
     """
 
     def __init__(
@@ -68,9 +81,12 @@ class VfOUpdater:
         target_update_interval: int = 200,
         lr: float = 3e-4,
         weight_decay: float = 0.0,
+        actor_ema: float | None = None,
     ) -> None:
         if target_update_interval < 1:
             raise ValueError(f"target_update_interval must be >= 1, got {target_update_interval}.")
+        if actor_ema is not None and not 0.0 < actor_ema < 1.0:
+            raise ValueError(f"actor_ema must be in (0, 1) (a decay) or None, got {actor_ema}.")
         self.value_loss = StateValueTDLoss(
             value_network, loss_function=value_loss_function, terminal_bootstrap=terminal_bootstrap
         )
@@ -93,6 +109,13 @@ class VfOUpdater:
         self.actor_optim = opt(self.actor_loss.actor_network_params.values(True, True), **kwargs)
         self.actor = actor
         self.value_network = value_network
+        self.actor_ema = actor_ema
+        self.actor_ema_params = self._actor_weights().clone() if actor_ema is not None else None
+
+    def _actor_weights(self) -> TensorDictBase:
+        """The actor's floating-point leaves (parameters and buffers), detached."""
+        params = self.actor_loss.actor_network_params.data
+        return params.select(*(k for k, v in params.items(True, True) if v.is_floating_point()))
 
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One VfO step on a mixed batch; returns the detached losses and diagnostics.
@@ -111,19 +134,35 @@ class VfOUpdater:
         self.value_optim.step()
         self.actor_optim.step()
         self.target_updater.step()
+        if self.actor_ema_params is not None:
+            self.actor_ema_params.lerp_(self._actor_weights(), 1.0 - self.actor_ema)
         out = {"loss_value": loss_value.detach(), "loss_actor": loss_actor.detach()}
         out.update(row_means(value_meta))
         out.update(actor_meta)
         return TensorDict(out, batch_size=[])
 
+    @contextlib.contextmanager
+    def evaluation_actor(self) -> Iterator:
+        """The actor to evaluate: with ``actor_ema``, the actor with its averaged weights swapped
+        in for the duration of the ``with`` block (the trained weights are back afterwards);
+        otherwise the actor itself."""
+        if self.actor_ema_params is None:
+            yield self.actor
+            return
+        with self.actor_ema_params.to_module(self.actor):
+            yield self.actor
+
     def state_dict(self) -> dict:
-        return {
+        state = {
             "value_loss": self.value_loss.state_dict(),
             "actor_loss": self.actor_loss.state_dict(),
             "value_optim": self.value_optim.state_dict(),
             "actor_optim": self.actor_optim.state_dict(),
             "target_counter": self.target_updater.counter,
         }
+        if self.actor_ema_params is not None:
+            state["actor_ema"] = self.actor_ema_params.to_dict()
+        return state
 
     def load_state_dict(self, state: dict) -> None:
         self.value_loss.load_state_dict(state["value_loss"])
@@ -131,6 +170,14 @@ class VfOUpdater:
         self.value_optim.load_state_dict(state["value_optim"])
         self.actor_optim.load_state_dict(state["actor_optim"])
         self.target_updater.counter = int(state["target_counter"])
+        if self.actor_ema_params is not None:
+            if "actor_ema" in state:
+                average = TensorDict(state["actor_ema"], batch_size=[])
+                if set(average.keys(True, True)) != set(self.actor_ema_params.keys(True, True)):
+                    raise KeyError("the checkpoint's actor average does not match this actor's weights")
+                self.actor_ema_params.update_(average)
+            else:  # no average saved: start it from the weights just loaded
+                self.actor_ema_params.update_(self._actor_weights())
 
 
 def fit(
