@@ -87,7 +87,7 @@ def test_actor_ema_is_evaluated_and_can_be_switched_off(tmp_path, expert_dir):
     run(tmp_path, expert_dir, "optim.steps=10", "eval.every=10", "optim.actor_ema=0.9")
     out = tmp_path / "out"
     assert json.loads((out / "results.json").read_text())["actor_ema"] == 0.9
-    assert "actor_ema" in load_checkpoint(out / "checkpoint.pt")["updater"]
+    assert "actor_average" in load_checkpoint(out / "checkpoint.pt")["updater"]
     # the trained (not averaged) weights of the same checkpoint: re-evaluated, not trained
     before = (out / "checkpoint.pt").read_bytes()
     run(tmp_path, expert_dir, "optim.steps=10", "eval.every=10", "optim.actor_ema=null")

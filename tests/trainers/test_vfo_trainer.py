@@ -110,21 +110,21 @@ def test_actor_ema_checkpoint_round_trip_and_start(tmp_path, spec):
         averaged.update(rb.sample())
     restored = make_updater(spec, actor_ema=0.5)
     restored.load_state_dict(averaged.state_dict())
-    torch.testing.assert_close(restored.actor_ema_params.to_dict(), averaged.actor_ema_params.to_dict())
+    torch.testing.assert_close(restored.actor_average.average.to_dict(), averaged.actor_average.average.to_dict())
     # a checkpoint trained without an average starts it from the weights it holds
     started = make_updater(spec, actor_ema=0.5)
     started.load_state_dict(make_updater(spec).state_dict() | {"actor_loss": averaged.actor_loss.state_dict()})
     with started.evaluation_actor():
         torch.testing.assert_close(actor_weights(started), actor_weights(averaged))
     bad = averaged.state_dict()
-    bad["actor_ema"] = {"weight": torch.zeros(1)}
-    with pytest.raises(KeyError, match="actor average does not match"):
+    bad["actor_average"] = {"decay": 0.5, "average": {"weight": torch.zeros(1)}}
+    with pytest.raises(KeyError, match="saved weight average does not match"):
         make_updater(spec, actor_ema=0.5).load_state_dict(bad)
 
 
 @pytest.mark.parametrize("decay", [0.0, 1.0, -0.1, 2.0])
 def test_actor_ema_out_of_range(spec, decay):
-    with pytest.raises(ValueError, match="actor_ema must be in"):
+    with pytest.raises(ValueError, match="decay must be in"):
         make_updater(spec, actor_ema=decay)
 
 

@@ -1,9 +1,8 @@
 """The VfO update (Algorithm 1) assembled from the loss modules, and an offline training loop."""
 from __future__ import annotations
 
-import contextlib
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -14,6 +13,7 @@ from torchrl.objectives import HardUpdate
 from torchrl_vfo.checkpoint import CheckpointError, keep_aside, load_checkpoint, save_checkpoint
 from torchrl_vfo.objectives import AWRPolicyLoss, StateValueTDLoss
 from torchrl_vfo.objectives.common import row_means
+from torchrl_vfo.trainers.averaging import ActorWeightAverage, evaluation_policy, load_average_state
 
 
 class VfOUpdater:
@@ -35,12 +35,13 @@ class VfOUpdater:
         target_update_interval (int): paper: ``200``.
         lr (float): Adam learning rate of both networks (paper: ``3e-4``).
         weight_decay (float): AdamW weight decay (paper: ``0`` on D4RL).
-        actor_ema (float, optional): decay of an exponential moving average of the actor's
-            weights, updated after every step (``0.9999``: an average over the last ~10k
-            steps). It leaves training unchanged: only :meth:`evaluation_actor` uses it, to
-            evaluate or export a policy that does not swing with the last few updates. A
-            checkpoint without an average (older, or trained without one) starts it from the
-            actor's weights when loaded. ``None`` (default, the paper's): no average.
+        actor_ema (float, optional): decay of an
+            :class:`~torchrl_vfo.trainers.ActorWeightAverage` of the actor's weights, updated
+            after every step (``0.9999``: an average over the last ~10k steps). It leaves
+            training unchanged: only :meth:`evaluation_actor` uses it, to evaluate or export a
+            policy that does not swing with the last few updates. A checkpoint without an
+            average (older, or trained without one) starts it from the actor's weights when
+            loaded. ``None`` (default, the paper's): no average.
 
     Examples:
         >>> import torch
@@ -85,8 +86,6 @@ class VfOUpdater:
     ) -> None:
         if target_update_interval < 1:
             raise ValueError(f"target_update_interval must be >= 1, got {target_update_interval}.")
-        if actor_ema is not None and not 0.0 < actor_ema < 1.0:
-            raise ValueError(f"actor_ema must be in (0, 1) (a decay) or None, got {actor_ema}.")
         self.value_loss = StateValueTDLoss(
             value_network, loss_function=value_loss_function, terminal_bootstrap=terminal_bootstrap
         )
@@ -109,13 +108,7 @@ class VfOUpdater:
         self.actor_optim = opt(self.actor_loss.actor_network_params.values(True, True), **kwargs)
         self.actor = actor
         self.value_network = value_network
-        self.actor_ema = actor_ema
-        self.actor_ema_params = self._actor_weights().clone() if actor_ema is not None else None
-
-    def _actor_weights(self) -> TensorDictBase:
-        """The actor's floating-point leaves (parameters and buffers), detached."""
-        params = self.actor_loss.actor_network_params.data
-        return params.select(*(k for k, v in params.items(True, True) if v.is_floating_point()))
+        self.actor_average = ActorWeightAverage(actor, actor_ema) if actor_ema is not None else None
 
     def update(self, batch: TensorDictBase) -> TensorDictBase:
         """One VfO step on a mixed batch; returns the detached losses and diagnostics.
@@ -134,23 +127,18 @@ class VfOUpdater:
         self.value_optim.step()
         self.actor_optim.step()
         self.target_updater.step()
-        if self.actor_ema_params is not None:
-            self.actor_ema_params.lerp_(self._actor_weights(), 1.0 - self.actor_ema)
+        if self.actor_average is not None:
+            self.actor_average.step()
         out = {"loss_value": loss_value.detach(), "loss_actor": loss_actor.detach()}
         out.update(row_means(value_meta))
         out.update(actor_meta)
         return TensorDict(out, batch_size=[])
 
-    @contextlib.contextmanager
-    def evaluation_actor(self) -> Iterator:
-        """The actor to evaluate: with ``actor_ema``, the actor with its averaged weights swapped
-        in for the duration of the ``with`` block (the trained weights are back afterwards);
-        otherwise the actor itself."""
-        if self.actor_ema_params is None:
-            yield self.actor
-            return
-        with self.actor_ema_params.to_module(self.actor):
-            yield self.actor
+    def evaluation_actor(self):
+        """Context giving the actor to evaluate: with ``actor_ema``, the actor holding its
+        averaged weights for the duration of the ``with`` block (the trained weights are back
+        afterwards); otherwise the actor itself."""
+        return evaluation_policy(self.actor_average, self.actor)
 
     def state_dict(self) -> dict:
         state = {
@@ -160,8 +148,8 @@ class VfOUpdater:
             "actor_optim": self.actor_optim.state_dict(),
             "target_counter": self.target_updater.counter,
         }
-        if self.actor_ema_params is not None:
-            state["actor_ema"] = self.actor_ema_params.to_dict()
+        if self.actor_average is not None:
+            state["actor_average"] = self.actor_average.state_dict()
         return state
 
     def load_state_dict(self, state: dict) -> None:
@@ -170,14 +158,7 @@ class VfOUpdater:
         self.value_optim.load_state_dict(state["value_optim"])
         self.actor_optim.load_state_dict(state["actor_optim"])
         self.target_updater.counter = int(state["target_counter"])
-        if self.actor_ema_params is not None:
-            if "actor_ema" in state:
-                average = TensorDict(state["actor_ema"], batch_size=[])
-                if set(average.keys(True, True)) != set(self.actor_ema_params.keys(True, True)):
-                    raise KeyError("the checkpoint's actor average does not match this actor's weights")
-                self.actor_ema_params.update_(average)
-            else:  # no average saved: start it from the weights just loaded
-                self.actor_ema_params.update_(self._actor_weights())
+        load_average_state(self.actor_average, state)
 
 
 def fit(
