@@ -19,7 +19,7 @@ from pathlib import Path
 import yaml
 
 KEYS = ("loss.reward", "loss.temperature", "loss.max_weight", "loss.weight_normalization",
-        "network.head", "network.encoder", "optim.steps", "data.bc_demos")
+        "network.head", "network.encoder", "optim.steps", "optim.actor_ema", "data.bc_demos")
 
 
 def _get(cfg: dict, dotted: str):

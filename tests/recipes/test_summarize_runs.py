@@ -11,9 +11,10 @@ import yaml
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def fake_run(path: Path, seed: int, ret: float) -> None:
+def fake_run(path: Path, seed: int, ret: float, actor_ema=None) -> None:
     path.mkdir(parents=True)
-    cfg = {"loss": {"reward": "bin", "temperature": 1.0}, "optim": {"steps": 10}, "env": {"seed": seed}}
+    cfg = {"loss": {"reward": "bin", "temperature": 1.0}, "optim": {"steps": 10, "actor_ema": actor_ema},
+           "env": {"seed": seed}}
     (path / "config.yaml").write_text(yaml.safe_dump(cfg))
     res = {"seed": seed, "return_mean": ret, "return_std": 5.0, "background_return": 100.0,
            "improvement": ret - 100.0,
@@ -32,6 +33,17 @@ def test_group_over_seeds(tmp_path):
     rows = [line for line in out.splitlines() if line.startswith("| bin")]
     assert len(rows) == 1 and "| 0,1 |" in rows[0].replace("1,0", "0,1")
     assert "120 ± 10" in rows[0] and "+20" in rows[0]
+
+
+def test_weight_averaged_runs_are_their_own_group(tmp_path):
+    fake_run(tmp_path / "a", 0, 110.0)
+    fake_run(tmp_path / "b", 0, 150.0, actor_ema=0.9999)
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / "summarize_runs.py"), "--group", *map(str, tmp_path.iterdir())],
+        capture_output=True, text=True, check=True,
+    ).stdout
+    rows = sorted(line for line in out.splitlines() if line.startswith("| bin"))
+    assert len(rows) == 2 and any("| 0.9999 |" in r and "150 ± 5" in r for r in rows)
 
 
 def test_last_evaluations_and_plot(tmp_path):
