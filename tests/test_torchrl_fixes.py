@@ -1,12 +1,14 @@
 """Shows the TorchRL 0.15 behaviour worked around in torchrl_vfo._torchrl_fixes."""
 from __future__ import annotations
 
+import pytest
 import torch
 from conftest import make_transitions
-from torchrl.objectives import BCLoss
+from torchrl.objectives import BCLoss, HardUpdate
 
-from torchrl_vfo._torchrl_fixes import SingleForwardBCLoss
-from torchrl_vfo.modules import make_discretized_actor
+from torchrl_vfo._torchrl_fixes import PeriodicHardUpdate, SingleForwardBCLoss
+from torchrl_vfo.modules import make_discretized_actor, make_value_network
+from torchrl_vfo.objectives import StateValueTDLoss
 
 
 def count_forwards(loss_cls, spec):
@@ -24,6 +26,57 @@ def test_bcloss_evaluates_stochastic_actor_twice(spec):
     assert n_torchrl == 2, "upstream BCLoss runs the actor, then get_dist again"
     assert n_fixed == 1
     torch.testing.assert_close(loss_fixed, loss_torchrl)
+
+
+def count_target_steps(updater_cls, num_calls, interval=4):
+    """``_step`` calls (one per target tensordict, over all its leaves) made by ``num_calls``
+    calls of ``step()``."""
+    loss = StateValueTDLoss(make_value_network(3, (8,)))
+    updater = updater_cls(loss, value_network_update_interval=interval)
+    calls = []
+    original = updater._step
+    updater._step = lambda src, dst: (calls.append(1), original(src, dst))
+    for _ in range(num_calls):
+        updater.step()
+    return len(calls)
+
+
+def test_hard_update_walks_the_targets_on_every_step():
+    """torchrl 0.15.0: HardUpdate.step looks up the target tensordict, checks its leaves'
+    ``requires_grad`` and calls ``_step`` on every call, though it copies only every
+    ``value_network_update_interval`` calls; PeriodicHardUpdate does so on the copy calls.
+    When this test fails, upstream returns early and PeriodicHardUpdate can go."""
+    assert count_target_steps(HardUpdate, 8) == 8
+    assert count_target_steps(PeriodicHardUpdate, 8) == 2  # the copies at calls 4 and 8
+
+
+@pytest.mark.parametrize("interval", [1, 3])
+def test_periodic_hard_update_copies_like_hard_update(interval):
+    """Same copies at the same calls, same counter, after each of 7 calls."""
+    runs = []
+    for cls in (HardUpdate, PeriodicHardUpdate):
+        torch.manual_seed(0)
+        loss = StateValueTDLoss(make_value_network(3, (8,)))
+        updater = cls(loss, value_network_update_interval=interval)
+        trace = []
+        for _ in range(7):
+            with torch.no_grad():
+                loss.value_network_params.apply(lambda p: p.add_(torch.randn_like(p)))
+            updater.step()
+            trace.append((updater.counter, loss.target_value_network_params.clone()))
+        runs.append(trace)
+    for (c_up, t_up), (c_fix, t_fix) in zip(*runs):
+        assert c_up == c_fix
+        assert (t_up == t_fix).all()
+
+
+def test_periodic_hard_update_checks_target_not_in_graph_when_copying():
+    loss = StateValueTDLoss(make_value_network(3, (8,)))
+    updater = PeriodicHardUpdate(loss, value_network_update_interval=2)
+    updater.step()
+    loss.target_value_network_params.apply(lambda p: p.requires_grad_(True))
+    with pytest.raises(RuntimeError, match="part of a graph"):
+        updater.step()
 
 
 def test_tensordict_numel_of_empty_batch_is_one():

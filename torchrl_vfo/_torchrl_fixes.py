@@ -12,12 +12,20 @@
    Minari's own API, in one place: :func:`torchrl_vfo.data.interop.read_minari`.
    ``tests/test_torchrl_fixes.py::test_minari_experience_replay_returns_zeros`` shows the bug
    (upstream fix: ``td_data.memmap(path)``).
+3. ``torchrl.objectives.HardUpdate.step`` (0.15.0) does its whole walk on every call: it
+   touches the loss's target attributes, looks up each target tensordict, checks its leaves'
+   ``requires_grad`` and calls ``_step``, although it copies only on every
+   ``value_network_update_interval``-th call. That costs ~40 µs per update on a CPU, 0.4% of a VfO
+   update at paper sizes. :class:`PeriodicHardUpdate` only counts the calls in between and does
+   the walk on the calls that copy.
+   ``tests/test_torchrl_fixes.py::test_hard_update_walks_the_targets_on_every_step`` shows the
+   walk (upstream fix: return early from ``step`` when no copy is due).
 """
 from __future__ import annotations
 
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.nn import dispatch
-from torchrl.objectives import BCLoss
+from torchrl.objectives import BCLoss, HardUpdate
 
 
 class SingleForwardBCLoss(BCLoss):
@@ -57,3 +65,34 @@ class SingleForwardBCLoss(BCLoss):
         loss = self._reduce_loss(-dist.log_prob(action), tensordict=tensordict)
         self._clear_weakrefs(tensordict, "actor_network_params")
         return TensorDict({"loss_bc": loss}, batch_size=tensordict.batch_size if loss.ndim else [])
+
+
+class PeriodicHardUpdate(HardUpdate):
+    """:class:`torchrl.objectives.HardUpdate` that touches the parameters only when it copies.
+
+    The same copies at the same calls, the same ``counter`` and the same checks on the calls that
+    copy; the calls in between only count (see item 3 of this module's notes).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl.objectives import ValueEstimators
+        >>> from torchrl_vfo._torchrl_fixes import PeriodicHardUpdate
+        >>> from torchrl_vfo.modules import make_value_network
+        >>> from torchrl_vfo.objectives import StateValueTDLoss
+        >>> loss = StateValueTDLoss(make_value_network(3, (8,)))
+        >>> updater = PeriodicHardUpdate(loss, value_network_update_interval=3)
+        >>> with torch.no_grad():
+        ...     _ = loss.value_network_params.apply(lambda p: p.add_(1.0))
+        >>> updater.step(); updater.step()
+        >>> bool((loss.target_value_network_params == loss.value_network_params).all())
+        False
+        >>> updater.step()  # the third call copies
+        >>> bool((loss.target_value_network_params == loss.value_network_params).all())
+        True
+    """
+
+    def step(self) -> None:
+        if self.initialized and not self._copy_due:
+            self.counter += 1
+            return
+        super().step()

@@ -12,9 +12,8 @@ from dataclasses import dataclass
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded
-from torchrl.objectives import HardUpdate
 
-from torchrl_vfo._torchrl_fixes import SingleForwardBCLoss
+from torchrl_vfo._torchrl_fixes import PeriodicHardUpdate, SingleForwardBCLoss
 from torchrl_vfo.modules import (
     make_actor,
     make_inverse_dynamics_model,
@@ -234,7 +233,7 @@ def build_algorithm(
                            out_key="state_action_value")
     loss = OfflineSQILLoss(actor, q, temperature=temperature, max_weight=max_weight)
     loss.make_value_estimator(gamma=gamma)
-    target = HardUpdate(loss, value_network_update_interval=target_update_interval)
+    target = PeriodicHardUpdate(loss, value_network_update_interval=target_update_interval)
     groups = {"loss_qvalue": loss.value_network_params, "loss_actor": loss.actor_network_params}
     return LossUpdater(loss, groups, lr=lr, target_updater=target), actor
 

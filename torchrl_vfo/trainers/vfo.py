@@ -8,8 +8,8 @@ from pathlib import Path
 import torch
 import tqdm
 from tensordict import TensorDict, TensorDictBase
-from torchrl.objectives import HardUpdate
 
+from torchrl_vfo._torchrl_fixes import PeriodicHardUpdate
 from torchrl_vfo.checkpoint import CheckpointError, keep_aside, load_checkpoint, save_checkpoint
 from torchrl_vfo.objectives import AWRPolicyLoss, StateValueTDLoss
 from torchrl_vfo.objectives.common import row_means
@@ -21,7 +21,9 @@ class VfOUpdater:
 
     Both losses are computed with the parameters of step ``k-1``, then the value and policy take
     one Adam step each, then :class:`~torchrl.objectives.HardUpdate` counts the step (the
-    target value network is refreshed every ``target_update_interval`` steps).
+    target value network is refreshed every ``target_update_interval`` steps; it is the
+    :class:`~torchrl_vfo._torchrl_fixes.PeriodicHardUpdate` subclass, which does not walk the
+    parameters on the steps that do not copy).
 
     Args:
         actor: a TorchRL probabilistic actor.
@@ -99,7 +101,7 @@ class VfOUpdater:
             terminal_bootstrap=terminal_bootstrap,
         )
         self.actor_loss.make_value_estimator(gamma=gamma)
-        self.target_updater = HardUpdate(
+        self.target_updater = PeriodicHardUpdate(
             self.value_loss, value_network_update_interval=target_update_interval
         )
         opt = torch.optim.AdamW if weight_decay > 0 else torch.optim.Adam
