@@ -219,10 +219,9 @@ class MixtureReplayBuffer:
         if id(buffer) in self._owned:
             index, _ = buffer.sampler.sample(buffer.storage, n)
             leaves = self._leaves(buffer)
-            if isinstance(index, torch.Tensor) and index.ndim == 1:
-                # index_select: the same rows as ``leaf[index]``, ~1.5x faster on a CPU
-                return {key: torch.index_select(leaves[key], 0, index) for key in keys}
-            return {key: leaves[key][index] for key in keys}  # e.g. a multi-dim storage's tuple
+            # the storages built here are flat, so ``index`` is 1-D; index_select takes the same
+            # rows as ``leaf[index]``, ~1.5x faster on a CPU
+            return {key: torch.index_select(leaves[key], 0, index) for key in keys}
         return buffer.sample(batch_size=n)
 
     def split(self, batch_size: int | None = None) -> tuple[int, int]:
