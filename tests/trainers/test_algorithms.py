@@ -85,3 +85,14 @@ def test_bco_phases(spec):
     with pytest.raises(ValueError, match=r"pretrain_steps=10\) must be shorter than the 10 updates"):
         build_algorithm("bco", OBS, Bounded(-torch.ones(2), torch.ones(2), (2,)), num_cells=(8,),
                         pretrain_steps=10, num_steps=10)
+
+
+@pytest.mark.parametrize("name", list(ALGORITHMS))
+def test_building_an_algorithm_warns_nothing(name, spec):
+    """Every loss declares the names LossModule.convert_to_functional expects (it warns about
+    any attribute it sets that the class does not annotate)."""
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)
+        build_algorithm(name, OBS, spec, num_cells=(8,))

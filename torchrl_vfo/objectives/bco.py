@@ -79,6 +79,9 @@ class BCOLoss(LossModule):
     actor_network_params: TensorDictParams
     inverse_model: ProbabilisticTensorDictSequential
     inverse_model_params: TensorDictParams
+    # declared for LossModule.convert_to_functional, which warns about undeclared names
+    target_actor_network_params: TensorDictParams
+    target_inverse_model_params: TensorDictParams
 
     def __init__(self, actor_network, inverse_model, *, reduction: str | None = None) -> None:
         if reduction not in (None, "mean"):

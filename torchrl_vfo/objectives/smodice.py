@@ -114,6 +114,9 @@ class SMODICELoss(TD0KeysMixin, LossModule):
     actor_network_params: TensorDictParams
     value_network: TensorDictModule
     value_network_params: TensorDictParams
+    # declared for LossModule.convert_to_functional, which warns about undeclared names
+    target_actor_network_params: TensorDictParams
+    target_value_network_params: TensorDictParams
 
     def __init__(
         self,

@@ -108,6 +108,8 @@ class OfflineSQILLoss(TD0KeysMixin, LossModule):
     value_network: TensorDictModule
     value_network_params: TensorDictParams
     target_value_network_params: TensorDictParams
+    # declared for LossModule.convert_to_functional, which warns about undeclared names
+    target_actor_network_params: TensorDictParams
 
     def __init__(
         self,
