@@ -18,7 +18,8 @@ class ActorWeightAverage:
     or export a policy whose return does not swing with its last few updates (the offline
     policies of :class:`~torchrl_vfo.trainers.VfOUpdater` move by several hundred return from
     one checkpoint to the next on HalfCheetah; README). The weights are read in place, so the
-    average follows any optimiser that updates them in place (all of ``torch.optim``).
+    average follows any optimiser that updates them in place (all of ``torch.optim``); build it
+    after the module is on its device (``module.to`` replaces the tensors it reads).
 
     Args:
         module (nn.Module): the policy, e.g. a TorchRL ``ProbabilisticActor``.
@@ -67,7 +68,6 @@ class ActorWeightAverage:
 
     def state_dict(self) -> dict:
         return {"decay": self.decay, "average": self.average.to_dict()}
-
 
     def load_state_dict(self, state: dict) -> None:
         """Loads an average saved by :meth:`state_dict`; one over other weights raises a
