@@ -75,7 +75,6 @@ class PeriodicHardUpdate(HardUpdate):
 
     Examples:
         >>> import torch
-        >>> from torchrl.objectives import ValueEstimators
         >>> from torchrl_vfo._torchrl_fixes import PeriodicHardUpdate
         >>> from torchrl_vfo.modules import make_value_network
         >>> from torchrl_vfo.objectives import StateValueTDLoss

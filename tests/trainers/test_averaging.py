@@ -46,12 +46,18 @@ def test_average_matches_hand_computed_sequence():
         assert torch.equal(value, trained[key]), key  # the trained weights are back
 
 
-def test_swap_restores_weights_on_error():
-    net = nn.Linear(2, 2)
+def stepped_average(net: nn.Module) -> ActorWeightAverage:
+    """An average of ``net`` (decay 0.5) one step after its weight moved by 1."""
     average = ActorWeightAverage(net, decay=0.5)
     with torch.no_grad():
         net.weight.add_(1.0)
     average.step()
+    return average
+
+
+def test_swap_restores_weights_on_error():
+    net = nn.Linear(2, 2)
+    average = stepped_average(net)
     before = net.weight.detach().clone()
     with pytest.raises(RuntimeError, match="boom"), average.swapped_in():
         raise RuntimeError("boom")
@@ -60,11 +66,7 @@ def test_swap_restores_weights_on_error():
 
 
 def test_state_round_trip_and_mismatch():
-    net = nn.Linear(2, 2)
-    average = ActorWeightAverage(net, decay=0.5)
-    with torch.no_grad():
-        net.weight.add_(1.0)
-    average.step()
+    average = stepped_average(nn.Linear(2, 2))
     other = ActorWeightAverage(nn.Linear(2, 2), decay=0.5)
     other.load_state_dict(average.state_dict())
     torch.testing.assert_close(other.average.to_dict(), average.average.to_dict())

@@ -83,20 +83,3 @@ class ActorWeightAverage:
         if shapes:
             raise KeyError(f"the saved weight average has other shapes for {sorted(map(str, shapes))}")
         self.average.update_(average)
-
-
-def evaluation_policy(average: ActorWeightAverage | None, actor: nn.Module):
-    """``average.swapped_in()``, or the actor itself (a no-op context) when there is no average."""
-    return contextlib.nullcontext(actor) if average is None else average.swapped_in()
-
-
-def load_average_state(average: ActorWeightAverage | None, state: dict) -> None:
-    """Loads an updater checkpoint's ``state["actor_average"]`` into ``average`` (its decay is
-    the one ``average`` was built with), or, when the checkpoint holds none (older, or trained
-    without one), restarts the average from the weights just loaded."""
-    if average is None:
-        return
-    if "actor_average" in state:
-        average.load_state_dict(state["actor_average"])
-    else:
-        average.reset()

@@ -1,6 +1,7 @@
 """The VfO update (Algorithm 1) assembled from the loss modules, and an offline training loop."""
 from __future__ import annotations
 
+import contextlib
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -13,7 +14,7 @@ from torchrl_vfo._torchrl_fixes import PeriodicHardUpdate
 from torchrl_vfo.checkpoint import CheckpointError, keep_aside, load_checkpoint, save_checkpoint
 from torchrl_vfo.objectives import AWRPolicyLoss, StateValueTDLoss
 from torchrl_vfo.objectives.common import row_means
-from torchrl_vfo.trainers.averaging import ActorWeightAverage, evaluation_policy, load_average_state
+from torchrl_vfo.trainers.averaging import ActorWeightAverage
 
 
 class VfOUpdater:
@@ -140,7 +141,9 @@ class VfOUpdater:
         """Context giving the actor to evaluate: with ``actor_ema``, the actor holding its
         averaged weights for the duration of the ``with`` block (the trained weights are back
         afterwards); otherwise the actor itself."""
-        return evaluation_policy(self.actor_average, self.actor)
+        if self.actor_average is None:
+            return contextlib.nullcontext(self.actor)
+        return self.actor_average.swapped_in()
 
     def state_dict(self) -> dict:
         state = {
@@ -160,7 +163,11 @@ class VfOUpdater:
         self.value_optim.load_state_dict(state["value_optim"])
         self.actor_optim.load_state_dict(state["actor_optim"])
         self.target_updater.counter = int(state["target_counter"])
-        load_average_state(self.actor_average, state)
+        if self.actor_average is not None:
+            if "actor_average" in state:
+                self.actor_average.load_state_dict(state["actor_average"])
+            else:  # a checkpoint trained without an average: start it from the loaded weights
+                self.actor_average.reset()
 
 
 def fit(
