@@ -6,7 +6,8 @@
 
 A run is grouped with the others of the same config apart from ``env.seed``. ``--last K`` adds
 the mean of each run's last K evaluations during training (a steadier number than the final
-checkpoint's, since returns swing from one checkpoint to the next); ``--plot`` draws every run's
+checkpoint's, since returns swing from one checkpoint to the next). Runs whose final evaluation
+also measured the policy's mode (``eval.final_deterministic``) get a column for it. ``--plot`` draws every run's
 learning curve, one colour per group, with the background and expert returns.
 """
 from __future__ import annotations
@@ -55,6 +56,9 @@ def main() -> None:
         raise SystemExit("No finished run (results.json + config.yaml) among the given paths.")
     cols = [k.split(".")[-1] for k in KEYS]
     extra = [f"last {args.last} evals"] if args.last else []
+    with_mode = any("deterministic_return_mean" in r for r in runs)
+    if with_mode:
+        extra.append("policy mode (improvement)")
     print("| " + " | ".join([*cols, "seeds", "return (mean ± std)", *extra, "background", "improvement"]) + " |")
     print("|" + "---|" * (len(cols) + 4 + len(extra)))
     groups: dict[tuple, list[dict]] = {}
@@ -72,6 +76,12 @@ def main() -> None:
             lasts = [statistics.mean(h["return_mean"] for h in m["history"][-args.last:])
                      for m in members if m.get("history")]
             cells.append(f"{statistics.mean(lasts):.0f}" if lasts else "n/a")
+        if with_mode:
+            modes = [m["deterministic_return_mean"] for m in members if "deterministic_return_mean" in m]
+            cells.append(
+                f"{statistics.mean(modes):.0f} ({statistics.mean(modes) - members[0]['background_return']:+.0f})"
+                if len(modes) == len(members) else "n/a"
+            )
         cells += [f"{members[0]['background_return']:.0f}", f"{statistics.mean(imps):+.0f}"]
         print("| " + " | ".join(cells) + " |")
     if args.plot:

@@ -81,11 +81,19 @@ def main(cfg: DictConfig) -> dict:
         log=lambda m, s: utils.log_metrics(logger, m, s), log_every=cfg.logger.log_every,
         desc=f"VfO-{cfg.loss.reward}",
     )
+    # the paper's protocol evaluates the stochastic policy; its mode (the most likely action) is
+    # often the better controller, so it is reported next to it, on the same episode seeds
+    explorations = [cfg.eval.exploration]
+    if cfg.eval.final_deterministic and cfg.eval.exploration != "deterministic":
+        explorations.append("deterministic")
+    finals = {}
     with updater.evaluation_actor() as policy:
-        final = evaluate_policy(
-            cfg.env.task, policy, cfg.eval.final_episodes, seed=cfg.eval.final_seed,
-            num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration,
-        )
+        for exploration in explorations:
+            finals[exploration] = evaluate_policy(
+                cfg.env.task, policy, cfg.eval.final_episodes, seed=cfg.eval.final_seed,
+                num_envs=cfg.eval.num_envs, exploration=exploration,
+            )
+    final = finals[cfg.eval.exploration]
     summary = {
         "task": cfg.env.task,
         "algorithm": f"vfo-{cfg.loss.reward}" if cfg.loss.reward != "env" else "awr-oracle",
@@ -106,6 +114,13 @@ def main(cfg: DictConfig) -> dict:
         "wall_time_s": round(time.time() - t_start, 1),
         "history": result["history"],
     }
+    if len(finals) > 1:
+        mode = finals["deterministic"]
+        summary.update(
+            deterministic_return_mean=mode["return_mean"],
+            deterministic_return_std=mode["return_std"],
+            deterministic_improvement=mode["return_mean"] - background_return,
+        )
     results_path = out_dir / "results.json"
     if results_path.exists():  # a finished run re-evaluated or extended: keep what it reported
         keep_aside(results_path, out_dir / time.strftime("results.%Y%m%dT%H%M%SZ.json", time.gmtime()))
@@ -113,7 +128,9 @@ def main(cfg: DictConfig) -> dict:
     utils.log_metrics(
         logger,
         {"final/return_mean": final["return_mean"], "final/return_std": final["return_std"],
-         "final/improvement": summary["improvement"]},
+         "final/improvement": summary["improvement"],
+         **{f"final/{k}": summary[k] for k in ("deterministic_return_mean",
+                                                "deterministic_improvement") if k in summary}},
         result["step"],
     )
     plot_learning_curve(
@@ -130,6 +147,12 @@ def main(cfg: DictConfig) -> dict:
         f"  trained policy return:  {final['return_mean']:9.1f} ± {final['return_std']:.1f} "
         f"({final['num_episodes']} episodes, {cfg.eval.exploration})\n"
         f"  improvement:            {summary['improvement']:+9.1f}\n"
+        + (
+            f"  policy mode return:     {summary['deterministic_return_mean']:9.1f} ± "
+            f"{summary['deterministic_return_std']:.1f} (same episodes, deterministic), "
+            f"improvement {summary['deterministic_improvement']:+.1f}\n"
+            if "deterministic_return_mean" in summary else ""
+        ) +
         f"  outputs: {out_dir}/results.json, {out_dir}/learning_curve.png"
     )
     return {k: v for k, v in summary.items() if k != "history"}

@@ -53,6 +53,7 @@ eval:
   final_episodes: 50
   final_seed: 2_000_000        # seeds the final evaluation's environments (the same for every run)
   exploration: random         # random (the paper's stochastic policy) | deterministic
+  final_deterministic: true   # also evaluate the policy's mode at the end (same episode seeds)
   num_envs: 16
 logger:
   backend: csv                # csv | wandb (offline, no account) | tensorboard | ""

@@ -100,6 +100,33 @@ def test_accepts_replay_buffers():
     assert int(rb.sample()["is_expert"].sum()) == 2
 
 
+def test_batches_share_no_tensor():
+    """Every batch is a tensordict of its own: writing into one (its flag, a leaf) changes
+    neither the next batch nor the datasets."""
+    bg = background()
+    rb = MixtureReplayBuffer(expert(), bg, batch_size=6)
+    first = rb.sample()
+    first["is_expert"].fill_(False)
+    first["observation"].fill_(0.0)
+    second = rb.sample()
+    assert int(second["is_expert"].sum()) == 3
+    assert bool((second["observation"] != 0).all()) and bool((bg["observation"] != 0).all())
+    assert second["next"].batch_size == second.batch_size == (6,)
+    assert second.clone().batch_size == (6,)
+
+
+def test_replay_buffer_that_changes_the_row_count_is_refused():
+    class OneRow(TensorDictReplayBuffer):
+        def sample(self, batch_size=None, **kwargs):
+            return super().sample(batch_size, **kwargs)[:1]
+
+    rb_e = OneRow(storage=LazyTensorStorage(50))
+    rb_e.extend(expert())
+    rb = MixtureReplayBuffer(rb_e, background(), batch_size=4)
+    with pytest.raises(ValueError, match="returned a batch of size"):
+        rb.sample()
+
+
 def test_alpha_extremes_accept_missing_member():
     assert int(MixtureReplayBuffer(None, background(), alpha=1.0, batch_size=4).sample()["is_expert"].sum()) == 0
     assert int(MixtureReplayBuffer(expert(), None, alpha=0.0, batch_size=4).sample()["is_expert"].sum()) == 4

@@ -11,7 +11,7 @@ import yaml
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def fake_run(path: Path, seed: int, ret: float, actor_ema=None) -> None:
+def fake_run(path: Path, seed: int, ret: float, actor_ema=None, mode=None) -> None:
     path.mkdir(parents=True)
     cfg = {"loss": {"reward": "bin", "temperature": 1.0}, "optim": {"steps": 10, "actor_ema": actor_ema},
            "env": {"seed": seed}}
@@ -19,6 +19,8 @@ def fake_run(path: Path, seed: int, ret: float, actor_ema=None) -> None:
     res = {"seed": seed, "return_mean": ret, "return_std": 5.0, "background_return": 100.0,
            "improvement": ret - 100.0,
            "history": [{"step": 5, "return_mean": ret - 20}, {"step": 10, "return_mean": ret - 10}]}
+    if mode is not None:
+        res["deterministic_return_mean"] = mode
     (path / "results.json").write_text(json.dumps(res))
 
 
@@ -63,3 +65,15 @@ def test_last_evaluations_and_plot(tmp_path):
         capture_output=True, text=True,
     )
     assert bad.returncode != 0 and "--last must be >= 0" in bad.stderr
+
+
+def test_policy_mode_column(tmp_path):
+    fake_run(tmp_path / "a", 0, 110.0, mode=150.0)
+    fake_run(tmp_path / "b", 1, 130.0, mode=170.0)
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / "summarize_runs.py"), "--group", *map(str, tmp_path.iterdir())],
+        capture_output=True, text=True, check=True,
+    ).stdout
+    assert "policy mode (improvement)" in out
+    row = next(line for line in out.splitlines() if line.startswith("| bin"))
+    assert "| 160 (+60) |" in row

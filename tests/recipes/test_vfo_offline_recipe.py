@@ -48,8 +48,12 @@ def test_vfo_bin_end_to_end_and_resume(tmp_path, expert_dir):
     out = tmp_path / "out"
     res = json.loads((out / "results.json").read_text())
     assert res["steps"] == 20 and res["algorithm"] == "vfo-bin"
-    for key in ("return_mean", "return_std", "background_return", "expert_return", "improvement"):
+    for key in ("return_mean", "return_std", "background_return", "expert_return", "improvement",
+                "deterministic_return_mean", "deterministic_return_std", "deterministic_improvement"):
         assert isinstance(res[key], float)
+    assert res["deterministic_improvement"] == pytest.approx(
+        res["deterministic_return_mean"] - res["background_return"])
+    assert "policy mode return" in proc.stdout
     assert (out / "learning_curve.png").stat().st_size > 1000
     assert list((out / "logs").rglob("*.csv")), "CSV logs written"
     assert "trained policy return" in proc.stdout and "background data return" in proc.stdout
@@ -68,6 +72,7 @@ def test_vfo_bin_end_to_end_and_resume(tmp_path, expert_dir):
         "eval.final_seed=7")
     res = json.loads((out / "results.json").read_text())
     assert res["eval_exploration"] == "deterministic" and res["eval_seed"] == 7 and res["steps"] == 30
+    assert "deterministic_return_mean" not in res  # the primary evaluation is the mode already
     assert (out / "checkpoint.pt").read_bytes() == before
     kept = [json.loads(p.read_text()) for p in out.glob("results.*.json")]
     assert sorted(k["steps"] for k in kept) == [20, 30] and kept[0]["eval_exploration"] == "random"

@@ -190,6 +190,8 @@ class MixtureReplayBuffer:
             return keys - {"index"} if id(buffer) in self._owned else keys
 
         exp_keys, bg_keys = leaves(exp, self.expert), leaves(bg, self.background)
+        # the flag lives where the observations do
+        self._device = (exp if exp is not None else bg).get("observation").device
         if exp is not None and bg is not None:
             common = exp_keys & bg_keys
             for key in sorted(common, key=str):
@@ -222,7 +224,14 @@ class MixtureReplayBuffer:
             # the storages built here are flat, so ``index`` is 1-D; index_select takes the same
             # rows as ``leaf[index]``, ~1.5x faster on a CPU
             return {key: torch.index_select(leaves[key], 0, index) for key in keys}
-        return buffer.sample(batch_size=n)
+        batch = buffer.sample(batch_size=n)
+        if tuple(batch.batch_size) != (n,):
+            raise ValueError(
+                f"A replay buffer given to {type(self).__name__} returned a batch of size "
+                f"{tuple(batch.batch_size)} for {n} rows: its sampler and transforms must keep "
+                "one row per transition."
+            )
+        return batch
 
     def split(self, batch_size: int | None = None) -> tuple[int, int]:
         """``(n_expert, n_background)`` rows of a batch of ``batch_size`` rows."""
@@ -245,11 +254,23 @@ class MixtureReplayBuffer:
             if n_expert:
                 parts.insert(0, self._fill(key, proto, n_expert))
             data[key] = parts[0] if len(parts) == 1 else torch.cat(parts)
-        flag = torch.zeros(n_expert + n_background, 1, dtype=torch.bool)
-        flag[:n_expert] = True
-        data[self.is_expert_key] = flag
-        batch = TensorDict(_nested(data), batch_size=[n_expert + n_background])
+        data[self.is_expert_key] = self._flag(n_expert, n_background)
+        # every entry was just gathered from the checked storages, with this batch's leading
+        # size and one device: TensorDict's per-entry validation has nothing left to catch
+        batch = TensorDict._new_unsafe(
+            _nested(data), batch_size=torch.Size([n_expert + n_background])
+        )
         return batch if self.transform is None else self.transform(batch)
+
+    def _flag(self, n_expert: int, n_background: int) -> torch.Tensor:
+        """A fresh ``[B, 1]`` expert flag, cloned from one template per split (one op, where
+        building it costs three)."""
+        cache = self.__dict__.setdefault("_flag_cache", {})
+        if (n_expert, n_background) not in cache:
+            flag = torch.zeros(n_expert + n_background, 1, dtype=torch.bool, device=self._device)
+            flag[:n_expert] = True
+            cache[(n_expert, n_background)] = flag
+        return cache[(n_expert, n_background)].clone()
 
     def _fill(self, key, proto: torch.Tensor, n: int) -> torch.Tensor:
         """The NaN (or sentinel) block of a background-only entry for ``n`` expert rows, made
