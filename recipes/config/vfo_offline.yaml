@@ -31,7 +31,7 @@ loss:
   reward: bin                 # bin (VfO-bin) | disc (VfO-disc) | env (AWR oracle: the env reward, background only)
   alpha: 0.5                  # background share of each batch
   gamma: 0.99
-  temperature: 3.0           # paper: 1.0; 3.0 with the clip at 10 was the most stable here (README)
+  temperature: 1.0           # the paper's; with the clip at 10 its mode beats the background at 80k (README)
   max_weight: 10.0            # paper: 100
   weight_normalization: none  # none | batch_mean
   terminal_bootstrap: true
@@ -45,12 +45,12 @@ optim:
   lr: 3.0e-4
   weight_decay: 0.0
   batch_size: 256
-  steps: 40_000
+  steps: 80_000              # ~15 min at 2 threads here; the paper's 10^6 ~3 h
   actor_ema: null             # e.g. 0.9999: evaluate an average of the actor's weights (training unchanged)
 eval:
   every: 10_000
   episodes: 10
-  final_episodes: 50
+  final_episodes: 100
   final_seed: 2_000_000        # seeds the final evaluation's environments (the same for every run)
   exploration: random         # random (the paper's stochastic policy) | deterministic
   final_deterministic: true   # also evaluate the policy's mode at the end (same episode seeds)
