@@ -78,10 +78,11 @@ def main() -> None:
             cells.append(f"{statistics.mean(lasts):.0f}" if lasts else "n/a")
         if with_mode:
             modes = [m["deterministic_return_mean"] for m in members if "deterministic_return_mean" in m]
-            cells.append(
-                f"{statistics.mean(modes):.0f} ({statistics.mean(modes) - members[0]['background_return']:+.0f})"
-                if len(modes) == len(members) else "n/a"
-            )
+            if len(modes) == len(members):
+                mode = statistics.mean(modes)
+                cells.append(f"{mode:.0f} ({mode - members[0]['background_return']:+.0f})")
+            else:
+                cells.append("n/a")
         cells += [f"{members[0]['background_return']:.0f}", f"{statistics.mean(imps):+.0f}"]
         print("| " + " | ".join(cells) + " |")
     if args.plot:

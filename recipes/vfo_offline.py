@@ -81,19 +81,19 @@ def main(cfg: DictConfig) -> dict:
         log=lambda m, s: utils.log_metrics(logger, m, s), log_every=cfg.logger.log_every,
         desc=f"VfO-{cfg.loss.reward}",
     )
+
+    def final_evaluation(policy, exploration: str) -> dict:
+        return evaluate_policy(
+            cfg.env.task, policy, cfg.eval.final_episodes, seed=cfg.eval.final_seed,
+            num_envs=cfg.eval.num_envs, exploration=exploration,
+        )
+
     # the paper's protocol evaluates the stochastic policy; its mode (the most likely action) is
     # often the better controller, so it is reported next to it, on the same episode seeds
-    explorations = [cfg.eval.exploration]
-    if cfg.eval.final_deterministic and cfg.eval.exploration != "deterministic":
-        explorations.append("deterministic")
-    finals = {}
     with updater.evaluation_actor() as policy:
-        for exploration in explorations:
-            finals[exploration] = evaluate_policy(
-                cfg.env.task, policy, cfg.eval.final_episodes, seed=cfg.eval.final_seed,
-                num_envs=cfg.eval.num_envs, exploration=exploration,
-            )
-    final = finals[cfg.eval.exploration]
+        final = final_evaluation(policy, cfg.eval.exploration)
+        mode = (final_evaluation(policy, "deterministic")
+                if cfg.eval.final_deterministic and cfg.eval.exploration != "deterministic" else None)
     summary = {
         "task": cfg.env.task,
         "algorithm": f"vfo-{cfg.loss.reward}" if cfg.loss.reward != "env" else "awr-oracle",
@@ -114,8 +114,7 @@ def main(cfg: DictConfig) -> dict:
         "wall_time_s": round(time.time() - t_start, 1),
         "history": result["history"],
     }
-    if len(finals) > 1:
-        mode = finals["deterministic"]
+    if mode is not None:
         summary.update(
             deterministic_return_mean=mode["return_mean"],
             deterministic_return_std=mode["return_std"],
@@ -125,14 +124,12 @@ def main(cfg: DictConfig) -> dict:
     if results_path.exists():  # a finished run re-evaluated or extended: keep what it reported
         keep_aside(results_path, out_dir / time.strftime("results.%Y%m%dT%H%M%SZ.json", time.gmtime()))
     write_json(results_path, summary)
-    utils.log_metrics(
-        logger,
-        {"final/return_mean": final["return_mean"], "final/return_std": final["return_std"],
-         "final/improvement": summary["improvement"],
-         **{f"final/{k}": summary[k] for k in ("deterministic_return_mean",
-                                                "deterministic_improvement") if k in summary}},
-        result["step"],
-    )
+    final_metrics = {"final/return_mean": final["return_mean"], "final/return_std": final["return_std"],
+                     "final/improvement": summary["improvement"]}
+    if mode is not None:
+        final_metrics["final/deterministic_return_mean"] = summary["deterministic_return_mean"]
+        final_metrics["final/deterministic_improvement"] = summary["deterministic_improvement"]
+    utils.log_metrics(logger, final_metrics, result["step"])
     plot_learning_curve(
         result["history"], out_dir / "learning_curve.png",
         background_return=background_return, expert_return=expert_return,
@@ -146,15 +143,14 @@ def main(cfg: DictConfig) -> dict:
         f"  expert return:          {expert_return:9.1f}\n"
         f"  trained policy return:  {final['return_mean']:9.1f} ± {final['return_std']:.1f} "
         f"({final['num_episodes']} episodes, {cfg.eval.exploration})\n"
-        f"  improvement:            {summary['improvement']:+9.1f}\n"
-        + (
-            f"  policy mode return:     {summary['deterministic_return_mean']:9.1f} ± "
-            f"{summary['deterministic_return_std']:.1f} (same episodes, deterministic), "
-            f"improvement {summary['deterministic_improvement']:+.1f}\n"
-            if "deterministic_return_mean" in summary else ""
-        ) +
-        f"  outputs: {out_dir}/results.json, {out_dir}/learning_curve.png"
+        f"  improvement:            {summary['improvement']:+9.1f}"
     )
+    if mode is not None:
+        print(
+            f"  policy mode return:     {mode['return_mean']:9.1f} ± {mode['return_std']:.1f} "
+            f"(same episodes, deterministic), improvement {summary['deterministic_improvement']:+.1f}"
+        )
+    print(f"  outputs: {out_dir}/results.json, {out_dir}/learning_curve.png")
     return {k: v for k, v in summary.items() if k != "history"}
 
 
