@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from torchrl_vfo.data import evaluate_policy, rollout_episodes
+from torchrl_vfo.data import evaluate_policies, evaluate_policy, rollout_episodes
 from torchrl_vfo.data.generation import action_spec_for
 from torchrl_vfo.modules import make_tanh_normal_actor
 
@@ -46,3 +46,38 @@ def test_evaluate_policy_and_errors():
         rollout_episodes("Pong-v5", None, 1)
     with pytest.raises(ValueError, match="exploration"):
         rollout_episodes("Hopper-v5", None, 1, exploration="greedy")
+
+
+def _linear_policies(k, obs_dim, act_dim, seed=0):
+    gen = torch.Generator().manual_seed(seed)
+    return torch.randn(k, obs_dim, act_dim, generator=gen) * 0.3
+
+
+def test_evaluate_policies_matches_one_evaluation_per_policy():
+    """K deterministic policies in one batched call get the returns of K separate
+    evaluations (same episode seeds), and each policy sees only its own environments."""
+    weights = _linear_policies(3, 11, 3)
+
+    def stacked(obs):  # [K, n, 11] -> [K, n, 3]
+        assert obs.shape[:2] == (3, 2)
+        return torch.tanh(torch.bmm(obs, weights))
+
+    together = evaluate_policies("Hopper-v5", stacked, 3, 5, seed=11, num_envs=2, exploration="deterministic")
+    for k in range(3):
+        alone = evaluate_policy("Hopper-v5", lambda o, k=k: torch.tanh(o @ weights[k]), 5, seed=11,
+                                num_envs=2, exploration="deterministic")
+        # bmm and a single matmul may round the actions 1 ulp apart; nothing else differs
+        np.testing.assert_allclose(together[k]["returns"], alone["returns"], rtol=1e-5)
+    assert abs(together[0]["return_mean"] - together[1]["return_mean"]) > 1e-2, "the policies differ"
+
+
+def test_evaluate_policies_errors():
+    zero = lambda obs: torch.zeros(*obs.shape[:2], 3)  # noqa: E731
+    with pytest.raises(ValueError, match="num_policies"):
+        evaluate_policies("Hopper-v5", zero, 0, 2)
+    with pytest.raises(ValueError, match="num_episodes"):
+        evaluate_policies("Hopper-v5", zero, 2, 0)
+    with pytest.raises(TypeError, match="callable"):
+        evaluate_policies("Hopper-v5", None, 2, 2)
+    with pytest.raises(ValueError, match="expected \\[2, 2, A\\]"):
+        evaluate_policies("Hopper-v5", lambda obs: torch.zeros(4, 3), 2, 2, num_envs=2)

@@ -86,51 +86,75 @@ def rollout_episodes(
     """
     if num_episodes <= 0:
         raise ValueError(f"num_episodes must be positive, got {num_episodes}.")
+    episodes, returns = _run_episodes(
+        task, _as_action_fn(policy), 1, num_episodes, num_envs=num_envs, seed=seed,
+        exploration=exploration, action_noise=action_noise, store=store, progress=progress, desc=desc,
+    )
+    if not store:
+        return None, returns[0]
+    return _episodes_to_td(episodes[0]), returns[0]
+
+
+@torch.no_grad()
+def _run_episodes(task, act_fn, num_policies, num_episodes, *, num_envs, seed, exploration,
+                  action_noise=0.0, store=False, progress=False, desc="rollout"):
+    """The stepping loop of :func:`rollout_episodes` (one policy) and
+    :func:`evaluate_policies` (``num_policies`` of them, each with its own ``num_envs``
+    environments and its own episodes ``seed + i``).
+
+    With one policy, ``act_fn`` gets the ``[n_active, O]`` observations of the environments
+    still running; with several, the ``[num_policies, num_envs, O]`` observations of all (a
+    finished environment repeats its last observation and its action is dropped), so that a
+    stacked policy is called on a fixed shape.
+    """
     num_envs = max(1, min(num_envs, num_episodes))
     factory = make_gym_factory(task)
-    envs = [factory() for _ in range(num_envs)]
+    total = num_policies * num_envs
+    envs = [factory() for _ in range(total)]
     low, high = envs[0].action_space.low, envs[0].action_space.high
     rng = np.random.default_rng(seed)
-    act_fn = _as_action_fn(policy)
-    returns = np.zeros(num_episodes)
-    episodes: list[dict | None] = [None] * num_episodes
-    obs = np.zeros((num_envs, envs[0].observation_space.shape[-1]), dtype=np.float32)
-    ep_of_env = [-1] * num_envs
-    buffers: list[dict[str, list]] = [{} for _ in range(num_envs)]
-    next_episode = 0
+    returns = np.zeros((num_policies, num_episodes))
+    episodes = [[None] * num_episodes for _ in range(num_policies)]
+    obs = np.zeros((total, envs[0].observation_space.shape[-1]), dtype=np.float32)
+    ep_of_env = [-1] * total
+    buffers: list[dict[str, list]] = [{} for _ in range(total)]
+    next_episode = [0] * num_policies
 
     def start(k: int) -> None:
-        nonlocal next_episode
-        if next_episode >= num_episodes:
+        group = k // num_envs
+        if next_episode[group] >= num_episodes:
             ep_of_env[k] = -1
             return
-        ep_of_env[k] = next_episode
-        o, _ = envs[k].reset(seed=seed + next_episode)
+        ep_of_env[k] = next_episode[group]
+        o, _ = envs[k].reset(seed=seed + next_episode[group])
         obs[k] = o
         buffers[k] = {n: [] for n in ("obs", "act", "rew", "nobs", "term", "trunc")}
-        next_episode += 1
+        next_episode[group] += 1
 
-    for k in range(num_envs):
+    for k in range(total):
         start(k)
     pbar = None
     if progress:
         import tqdm
 
-        pbar = tqdm.tqdm(total=num_episodes, desc=desc, leave=False)
+        pbar = tqdm.tqdm(total=num_episodes * num_policies, desc=desc, leave=False)
     with set_exploration_type(_exploration(exploration)):
         while any(e >= 0 for e in ep_of_env):
-            active = [k for k in range(num_envs) if ep_of_env[k] >= 0]
+            active = [k for k in range(total) if ep_of_env[k] >= 0]
             if act_fn is None:
                 actions = rng.uniform(low, high, size=(len(active), low.shape[0]))
-            else:
+            elif num_policies == 1:
                 actions = act_fn(torch.from_numpy(obs[active])).numpy().astype(np.float64)
+            else:
+                batched = torch.from_numpy(obs).reshape(num_policies, num_envs, -1)
+                actions = act_fn(batched).reshape(total, -1).numpy().astype(np.float64)[active]
             if action_noise > 0:
                 actions = actions + rng.normal(0.0, action_noise, size=actions.shape)
             actions = np.clip(actions, low, high)
             for a, k in zip(actions, active):
                 o2, r, term, trunc, _ = envs[k].step(a)
-                ep = ep_of_env[k]
-                returns[ep] += r
+                group, ep = k // num_envs, ep_of_env[k]
+                returns[group, ep] += r
                 if store:
                     b = buffers[k]
                     b["obs"].append(obs[k].copy())
@@ -142,7 +166,7 @@ def rollout_episodes(
                 obs[k] = o2
                 if term or trunc:
                     if store:
-                        episodes[ep] = buffers[k]
+                        episodes[group][ep] = buffers[k]
                     if pbar is not None:
                         pbar.update(1)
                     start(k)
@@ -150,9 +174,7 @@ def rollout_episodes(
         pbar.close()
     for env in envs:
         env.close()
-    if not store:
-        return None, returns
-    return _episodes_to_td(episodes), returns
+    return episodes, returns
 
 
 def _episodes_to_td(episodes: list[dict]) -> TensorDict:
@@ -203,6 +225,53 @@ def evaluate_policy(
         task, policy, num_episodes, num_envs=num_envs, seed=seed, exploration=exploration, store=False
     )
     return summarize_returns(returns)
+
+
+def evaluate_policies(
+    task: str,
+    policy: Callable[[torch.Tensor], torch.Tensor],
+    num_policies: int,
+    num_episodes: int,
+    *,
+    seed: int = 1_000_000,
+    num_envs: int = 16,
+    exploration: str = "random",
+) -> list[dict]:
+    """:func:`evaluate_policy` of ``num_policies`` policies at once, one batched call per step.
+
+    ``policy`` maps ``[num_policies, num_envs, O]`` observations to ``[num_policies, num_envs, A]``
+    actions, e.g. a stacked engine's ``policy_action``
+    (:class:`~torchrl_vfo.trainers.StackedVfOUpdater`): policy ``k`` runs on its own
+    ``num_envs`` environments, and its episode ``i`` is reset with seed ``seed + i``, the
+    episodes :func:`evaluate_policy` gives it. A deterministic policy therefore gets the returns
+    of its own evaluation (up to the rounding of a batched product); a stochastic one draws its actions from the shared torch generator in
+    another order (the same distribution, other samples).
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_vfo.data import evaluate_policies
+        >>> zero = lambda obs: torch.zeros(*obs.shape[:2], 6)
+        >>> res = evaluate_policies("HalfCheetah-v5", zero, 3, 2, num_envs=2)
+        >>> len(res), res[0]["num_episodes"], res[0]["return_mean"] == res[2]["return_mean"]
+        (3, 2, True)
+    """
+    if num_episodes <= 0:
+        raise ValueError(f"num_episodes must be positive, got {num_episodes}.")
+    if isinstance(num_policies, bool) or not isinstance(num_policies, int) or num_policies < 1:
+        raise ValueError(f"num_policies must be a positive integer, got {num_policies!r}.")
+    if policy is None or not callable(policy):
+        raise TypeError("evaluate_policies needs a callable obs [K, n, O] -> action [K, n, A].")
+
+    def act(obs: torch.Tensor) -> torch.Tensor:
+        action = policy(obs)
+        if action.shape[:2] != obs.shape[:2]:
+            raise ValueError(f"The policy returned actions of shape {tuple(action.shape)} for "
+                             f"observations {tuple(obs.shape)}: expected [{obs.shape[0]}, {obs.shape[1]}, A].")
+        return action
+
+    _, returns = _run_episodes(task, act, num_policies, num_episodes, num_envs=num_envs, seed=seed,
+                               exploration=exploration)
+    return [summarize_returns(r) for r in returns]
 
 
 def summarize_returns(returns) -> dict:

@@ -206,6 +206,10 @@ def fit(
     quantity; nothing non-finite is applied, logged or checkpointed, and the last checkpoint is
     left as it was. Non-finite diagnostics are not logged. The thread count follows the free
     cores (:func:`~torchrl_vfo.threads.poll_threads`) when a governor is configured.
+
+    A stacked job (:class:`~torchrl_vfo.trainers.multirun.StackedRuns`) is driven the same way:
+    its ``[K]`` diagnostics reach ``log`` as one list of ``K`` floats per name, and ``evaluate``
+    may return such lists (one value per run).
     """
     for name, value, low in (("num_steps", num_steps, 0), ("checkpoint_every", checkpoint_every, 1),
                              ("eval_every", eval_every, 1), ("log_every", log_every, 1)):
@@ -266,22 +270,24 @@ def fit(
         pbar.update(1)
         poll_threads()
         if log is not None and step % log_every == 0:
-            values = {f"train/{k}": float(v) for k, v in metrics.items()}
-            bad = {k for k, v in values.items() if not math.isfinite(v)}
+            values = _metric_values(metrics)
+            bad = {k for k, v in values.items() if not isinstance(v, list) and not math.isfinite(v)}
             for key in bad - warned:
                 torchrl_logger.warning(f"step {step}: {key} is {values[key]}; non-finite diagnostics are not logged.")
             warned |= bad
             log({k: v for k, v in values.items() if k not in bad}, step)
         if evaluate is not None and (step % eval_every == 0 or step == num_steps):
             result = {"step": step, **evaluate(step)}
-            bad = [f"{k}={v}" for k, v in result.items() if isinstance(v, float) and not math.isfinite(v)]
+            bad = [f"{k}={v}" for k, v in result.items() if not all(
+                math.isfinite(x) for x in (v if isinstance(v, list) else [v]) if isinstance(x, float))]
             if bad:
                 pbar.close()
                 raise stop(f"the evaluation returned non-finite {', '.join(bad)}", "evaluation")
             history.append(result)
-            pbar.set_postfix(ret=f"{result.get('return_mean', float('nan')):.0f}")
+            ret = result.get("return_mean", float("nan"))
+            pbar.set_postfix(ret=f"{sum(ret) / len(ret) if isinstance(ret, list) else ret:.0f}")
             if log is not None:
-                log({f"eval/{k}": v for k, v in result.items() if isinstance(v, (int, float))}, step)
+                log({f"eval/{k}": v for k, v in result.items() if isinstance(v, (int, float, list))}, step)
         if step % checkpoint_every == 0 or step == num_steps:
             checkpoint()
     pbar.close()
@@ -291,6 +297,17 @@ def fit(
         "step": step,
         "updates_per_s": (step - start) / elapsed if step > start else None,
     }
+
+
+def _metric_values(metrics) -> dict:
+    """An update's diagnostics as floats, or as one float per run for a stacked job's ``[K]``
+    outputs (whose failed runs are reported by the engine, not here)."""
+    values = {}
+    for key, value in metrics.items():
+        value = torch.as_tensor(value)
+        values[f"train/{key}"] = float(value) if value.numel() == 1 else [
+            float(v) for v in value.reshape(-1)]
+    return values
 
 
 def train_discriminator(
