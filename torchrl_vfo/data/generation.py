@@ -60,11 +60,16 @@ def rollout_into(
     num_envs: int = 16,
     chunk_episodes: int = 100,
     desc: str = "rollout",
+    rollout=rollout_episodes,
 ) -> list[float]:
     """Rolls ``policy`` out into the shards of ``build``, ``chunk_episodes`` episodes per shard,
     skipping the shards already complete (resume). Episode ``i`` is seeded with ``seed + i``
     and the torch RNG is reseeded per shard, so a resumed build equals an uninterrupted one.
-    Returns every episode's return, in order."""
+    Returns every episode's return, in order.
+
+    ``rollout`` collects one shard: a callable with :func:`~torchrl_vfo.data.rollout.rollout_episodes`'
+    signature (``(task, policy, count, *, num_envs, seed, exploration) -> (data, returns)``),
+    e.g. :func:`~torchrl_vfo.data.collect.collect_episodes` with a TorchRL collector."""
     if chunk_episodes <= 0:
         raise ValueError(f"chunk_episodes must be positive, got {chunk_episodes}.")
     starts = list(range(0, num_episodes, chunk_episodes))
@@ -73,11 +78,11 @@ def rollout_into(
         count = min(chunk_episodes, num_episodes - first)
         if not build.has_shard(index):
             torch.manual_seed(seed + first)
-            data, returns = rollout_episodes(
+            data, returns = rollout(
                 task, policy, count, num_envs=num_envs, seed=seed + first, exploration=exploration,
             )
             data["episode"] += first
-            build.write_shard(index, data, {"first_episode": first, "episode_returns": returns.tolist()})
+            build.write_shard(index, data, {"first_episode": first, "episode_returns": [float(r) for r in returns]})
         pbar.update(count)
     pbar.close()
     return [r for index in range(len(starts)) for r in build.shard_meta(index)["episode_returns"]]
