@@ -23,6 +23,7 @@ from torch import nn
 from torchrl._utils import logger as torchrl_logger
 from torchrl.data import RandomSampler
 from torchrl.data.replay_buffers.storages import TensorStorage
+from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives.utils import distance_loss
 
 from torchrl_vfo.objectives._params import is_plain_module, plain_actor_parts
@@ -654,6 +655,16 @@ class StackedVfOUpdater:
         weights)."""
         return self.run_updater(run).actor
 
+    def policy_action(self, obs: torch.Tensor, exploration="deterministic") -> torch.Tensor:
+        """Every run's action at once: ``[K, *batch, obs_dim]`` observations (run ``k``'s at
+        ``obs[k]``) -> ``[K, *batch, act_dim]``, each run's policy under ``exploration``
+        (:func:`stacked_policy_action`); a failed run acts as :meth:`export_actor` (its last
+        finite weights)."""
+        action = stacked_policy_action(self.policy, self._template.actor, obs, exploration)
+        for run in self._frozen:
+            action[run] = _actor_action(self.export_actor(run), obs[run], exploration)
+        return action
+
     def run_updater(self, run: int) -> VfOUpdater:
         """A :class:`~torchrl_vfo.trainers.VfOUpdater` holding run ``run``'s whole state (networks,
         target network, Adam state, target-update counter): training it goes on where the run is."""
@@ -790,6 +801,35 @@ class StackedVfOUpdater:
         self._alive.fill_(True)
         for run in self.failures:
             self._alive[run] = False
+
+
+def stacked_policy_action(policy: nn.Module, actor, obs: torch.Tensor, exploration="deterministic") -> torch.Tensor:
+    """The actions of a stacked policy network (:func:`stack_modules` of the networks of plain
+    TorchRL actors like ``actor``) on ``[K, *batch, obs_dim]`` observations, without gradient, in
+    float32: ``actor``'s distribution module builds the ``[K, *batch]`` distribution and draws
+    from it as a ``ProbabilisticActor`` does under ``set_exploration_type(exploration)``
+    (``"random"``: a sample from the global generator, ``"deterministic"``: the distribution's
+    ``deterministic_sample``; any ``ExplorationType``)."""
+    parts = plain_actor_parts(actor)
+    if parts is None or len(parts[0].in_keys) != 1:
+        raise NotImplementedError("policy_action needs a plain TorchRL actor reading one observation entry.")
+    net, prob = parts
+    interaction = ExplorationType(exploration)
+    with torch.no_grad():
+        outs = policy(obs)
+        outs = dict(zip(net.out_keys, outs if isinstance(outs, tuple) else (outs,)))
+        dist = prob.distribution_class(**{(d[-1] if isinstance(d, tuple) else d): outs[t]
+                                          for d, t in zip(prob.dist_keys, prob.in_keys)},
+                                       **dict(prob.distribution_kwargs))
+        return prob._dist_sample(dist, interaction)
+
+
+def _actor_action(actor, obs: torch.Tensor, exploration) -> torch.Tensor:
+    """A plain TorchRL actor's action on ``[*batch, obs_dim]`` observations."""
+    net, prob = plain_actor_parts(actor)
+    with torch.no_grad(), set_exploration_type(ExplorationType(exploration)):
+        td = actor(TensorDict({net.in_keys[0]: obs}, batch_size=obs.shape[:-1]))
+    return td.get(prob.out_keys[0])
 
 
 def _inner_name(key, prefix: str) -> str:
