@@ -247,6 +247,33 @@ def test_dilo_runs_count_their_own_valid_rows(spec):
     assert out["failed"].tolist() == [False, True] and "no valid expert row" in engine.failures[1]
 
 
+@pytest.mark.parametrize("name", ["sqil", "smodice", "dilo"])
+def test_multi_step_data_discounts_per_row(spec, name):
+    """MultiStep data (``steps_to_next_obs``): the TD targets discount v(s') by gamma ** steps
+    per row, as the single-run losses do (and the result differs from one-step data)."""
+    updaters = [make_updater(name, spec, seed) for seed in range(2)]
+    kwargs = {"seeds": [0, 1]} if name == "sqil" else {}
+    engine = stack_updaters([make_updater(name, spec, seed) for seed in range(2)], **kwargs)
+    one_step = stack_updaters([make_updater(name, spec, seed) for seed in range(2)], **kwargs)
+    stream = make_stream(name, [0, 1])
+    lock = Lockstep(engine, dict(enumerate(updaters)))
+    for i in range(4):
+        batch = stream.sample()
+        plain = batch.clone()
+        steps = torch.randint(1, 4, (2, 16, 1))
+        batch["steps_to_next_obs"] = torch.where(batch["next", "terminated"], 1, steps)
+        out, refs = lock.step(batch)
+        for k, ref in enumerate(refs):
+            for key in ref.keys():
+                torch.testing.assert_close(out[key][k], ref[key], atol=ATOL, rtol=RTOL, msg=key)
+        if i == 0:
+            first = one_step.update(plain)
+            assert not torch.allclose(first["loss_value" if name != "sqil" else "loss_qvalue"],
+                                      out["loss_value" if name != "sqil" else "loss_qvalue"], atol=1e-4)
+    for k, upd in enumerate(updaters):
+        assert_runs_close(engine.run_updater(k), upd)
+
+
 # ----------------------------------------------------------------------------- isolation
 @pytest.mark.parametrize("where", ["observation", "action"])
 @pytest.mark.parametrize("name", ALGORITHMS)

@@ -1,7 +1,8 @@
 """Many independent runs of VfO's baselines in one process: parameters stacked along a run dimension.
 
-The baselines of the VfO paper (Appendix B of https://arxiv.org/abs/2507.06701: BC, BCO, SMODICE,
-DILO; the action-aware SQIL reference of Appendix F) are trained here, as
+The baselines VfO is compared with in https://arxiv.org/abs/2507.06701 (BC, BCO, SMODICE and DILO,
+Section 4, detailed in Appendix B; offline SQIL with privileged expert actions, Appendix F) are
+trained here, as
 :func:`~torchrl_vfo.trainers.algorithms.build_algorithm` builds them, by a
 :class:`~torchrl_vfo.trainers.algorithms.LossUpdater` (one Adam per ``loss_*`` output). ``K``
 such runs that differ only in values that do not change shapes (seed, learning rate, and the
@@ -170,6 +171,22 @@ class StackedLossUpdater:
         optimizer (str): ``"fused"`` (default), ``"foreach"`` or ``"for-loop"``.
         compile (bool): ``torch.compile`` the losses (forward and backward) on the first
             :meth:`update`. Defaults to ``False``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl.data import Bounded
+        >>> from torchrl_vfo.trainers.algorithms import build_algorithm
+        >>> from torchrl_vfo.trainers.stacked_baselines import StackedBCUpdater
+        >>> spec = Bounded(-torch.ones(2), torch.ones(2), (2,))
+        >>> engine = StackedBCUpdater.from_updaters(
+        ...     [build_algorithm("bc", 3, spec, num_cells=(16,), lr=lr)[0] for lr in (1e-3, 3e-4)])
+        >>> batch = TensorDict(observation=torch.randn(2, 8, 3), action=spec.rand((2, 8)), batch_size=[2, 8])
+        >>> _ = engine.update(batch)
+        >>> single, _ = build_algorithm("bc", 3, spec, num_cells=(16,), lr=3e-4)
+        >>> single.load_state_dict(engine.run_state_dict(1))  # a single-run job resumes run 1
+        >>> single.step_count, float(single.optimizers["loss_bc"].param_groups[0]["lr"])
+        (1, 0.0003)
     """
 
     #: the single-run loss type (``type(updater.loss)``)
