@@ -9,7 +9,7 @@
   ``other.pickle``) and D4RL's own HDF5 files (``observations``, ``actions``, ``rewards``,
   ``terminals``, ``timeouts``, ``next_observations``): :func:`read_d4rl`.
 * **robomimic** HDF5 (``data/demo_<i>/obs/<key>``, ``next_obs/<key>``, ``actions``,
-  ``rewards``, ``dones``): :func:`read_robomimic`.
+  ``rewards``, ``dones``): :func:`read_robomimic`, :func:`write_robomimic`.
 
 Every reader returns a flat TED ``TensorDict`` (``observation``, ``action``, ``episode``,
 ``step``, ``("next", "observation" | "reward" | "terminated" | "truncated" | "done")``) with
@@ -361,6 +361,120 @@ def _robomimic_demo(path: Path, name: str, demo, keys) -> tuple:
     trunc = np.zeros(t, bool)
     term[-1], trunc[-1] = dones[-1], not dones[-1]
     return obs, actions.reshape(t, -1), rewards, term, trunc, nobs
+
+
+# robomimic's environment types (robomimic/envs/env_base.py, EnvType)
+_ROBOMIMIC_ROBOSUITE_TYPE = 1
+# TED bookkeeping entries, never written as observations
+_TED_ENTRIES = {"action", "episode", "step", "next", "is_expert", "success"}
+
+
+def write_robomimic(
+    data: TensorDictBase,
+    path: str | Path,
+    *,
+    obs_keys=None,
+    env_name: str | None = None,
+    env_kwargs: dict | None = None,
+    overwrite: bool = False,
+) -> Path:
+    """Writes a TED dataset as a robomimic HDF5 file, the layout of robomimic's released
+    datasets (``data/demo_<i>/obs/<key>``, ``next_obs/<key>``, ``actions``, ``rewards``,
+    ``dones``; attributes ``data.attrs["total"]``, ``data.attrs["env_args"]`` and
+    ``demo_<i>.attrs["num_samples"]``), one demo per ``"episode"`` in episode order.
+
+    ``obs_keys`` are the entries written under ``obs/`` (and, from ``("next", key)``, under
+    ``next_obs/``). By default: robomimic's low-dimensional keys
+    (:data:`~torchrl_vfo.envs.robosuite.LOW_DIM_KEYS`) when the data has them all (the
+    recordings of :func:`~torchrl_vfo.envs.robosuite_demos.record_demos` do), plus any
+    image entries (``"<camera>_image"``, stored ``uint8`` ``[N, H, W, C]`` as robomimic
+    wants them); otherwise ``"observation"`` itself. Reading the file back with
+    :func:`read_robomimic` (default keys) gives the same ``observation`` vector, since both
+    concatenate in sorted order.
+
+    ``dones`` is 1 where the next state is terminal (robomimic's ``done_mode=0``); for demos
+    that end at their first success this is also robomimic's ``done_mode=2`` (the released
+    files), and a demo cut by the horizon keeps ``dones=0`` at its end so that it reads back
+    as truncated. ``env_args`` records ``env_name`` and ``env_kwargs`` with robomimic's
+    robosuite env type.
+
+    Args:
+        data (TensorDictBase): flat TED transitions with ``"action"`` and ``"episode"``.
+        path (path): the ``.hdf5`` file to write.
+
+    Keyword Args:
+        obs_keys (sequence of str, optional): the observation entries to write.
+        env_name (str, optional): the robosuite env name recorded in ``env_args``.
+        env_kwargs (dict, optional): the env's keyword arguments recorded in ``env_args``.
+        overwrite (bool): replace an existing file. Defaults to ``False``.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_vfo.data.interop import read_robomimic, write_robomimic
+        >>> obs = torch.randn(5, 3)
+        >>> data = TensorDict({"observation": obs, "action": torch.zeros(5, 2),
+        ...     "episode": torch.tensor([0, 0, 0, 1, 1]), ("next", "observation"): obs + 1,
+        ...     ("next", "reward"): torch.zeros(5, 1),
+        ...     ("next", "terminated"): torch.tensor([[0], [0], [1], [0], [0]]).bool(),
+        ...     ("next", "truncated"): torch.tensor([[0], [0], [0], [0], [1]]).bool()}, [5])
+        >>> path = write_robomimic(data, tempfile.mkdtemp() + "/demo.hdf5", env_name="Lift")
+        >>> back = read_robomimic(path)
+        >>> torch.equal(back["observation"], obs), back["next", "truncated"].reshape(-1).tolist()
+        (True, [False, False, False, False, True])
+    """
+    import json
+
+    h5py = _require("h5py")
+    from torchrl_vfo.envs.robosuite import IMAGE_KEYS, LOW_DIM_KEYS
+
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} exists (pass overwrite=True to replace it).")
+    for key in ("action", "episode", ("next", "reward"), ("next", "terminated")):
+        if key not in data.keys(include_nested=True):
+            raise KeyError(f"write_robomimic needs the entry {key!r} (robomimic stores actions, rewards and dones).")
+    roots = [k for k in data.keys() if k not in _TED_ENTRIES]
+    if obs_keys is None:
+        low_dim = list(LOW_DIM_KEYS) if all(k in roots for k in LOW_DIM_KEYS) else ["observation"]
+        obs_keys = low_dim + [k for k in IMAGE_KEYS if k in roots]
+    obs_keys = list(obs_keys)
+    missing = [k for k in obs_keys if k not in roots]
+    if missing:
+        raise KeyError(f"write_robomimic: the data has no observation entries {missing}.")
+    has_next = {k: ("next", k) in data.keys(include_nested=True) for k in obs_keys}
+    episodes = data["episode"].reshape(-1)
+    order = torch.unique(episodes, sorted=True).tolist()
+    env_args = {"env_name": env_name or "", "type": _ROBOMIMIC_ROBOSUITE_TYPE,
+                "env_kwargs": dict(env_kwargs or {})}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.incomplete-{os.getpid()}")
+    try:
+        with h5py.File(tmp, "w") as f:
+            group = f.create_group("data")
+            for i, e in enumerate(order):
+                ep = data[episodes == e]
+                demo = group.create_group(f"demo_{i}")
+                demo.attrs["num_samples"] = len(ep)
+                demo.create_dataset("actions", data=ep["action"].double().numpy())
+                demo.create_dataset("rewards", data=ep["next", "reward"].reshape(-1).double().numpy())
+                dones = ep["next", "terminated"].reshape(-1).to(torch.int64).numpy()
+                demo.create_dataset("dones", data=dones)
+                for key in obs_keys:
+                    value = ep[key]
+                    value = value.numpy() if value.dtype == torch.uint8 else value.double().numpy()
+                    demo.create_dataset(f"obs/{key}", data=value)
+                    if has_next[key]:
+                        nxt = ep["next", key]
+                        nxt = nxt.numpy() if nxt.dtype == torch.uint8 else nxt.double().numpy()
+                        demo.create_dataset(f"next_obs/{key}", data=nxt)
+            group.attrs["total"] = int(len(data))
+            group.attrs["env_args"] = json.dumps(env_args)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
 
 
 # -------------------------------------------------------------------------------- import / export
