@@ -225,3 +225,63 @@ def plot_benchmark(
     path = _save(fig, path)
     plt.close(fig)
     return path
+
+
+def plot_self_improvement(
+    rows: list[dict],
+    path: str | Path,
+    *,
+    labels: dict | None = None,
+    title: str = "",
+) -> Path:
+    """The paper's Figures 6 and 7: policy return against self-improvement iteration, one panel
+    per task, one curve per algorithm (mean ± std over seeds), with the seed dataset's return
+    (dashed) and the expert's (dotted) as reference lines; from the rows of a self-improvement
+    table (:class:`~torchrl_vfo.trainers.self_improvement.IterationTable`: ``task``,
+    ``algorithm``, ``seed``, ``iteration``, ``policy_return_mean``, ``dataset_return``,
+    ``expert_return``). Saved as a PNG.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_vfo.evaluation.plots import plot_self_improvement
+        >>> rows = [{"task": "Hopper-v5", "algorithm": "vfo_bin", "seed": s, "iteration": k,
+        ...          "policy_return_mean": 100.0 * k + s, "dataset_return": 50.0 * k, "expert_return": 2000.0}
+        ...         for s in (0, 1) for k in (0, 1, 2)]
+        >>> plot_self_improvement(rows, tempfile.mkdtemp() + "/si.png").suffix
+        '.png'
+    """
+    import numpy as np
+
+    plt = _pyplot()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tasks = sorted({r["task"] for r in rows})
+    fig, axes = plt.subplots(1, max(len(tasks), 1), figsize=(4.8 * max(len(tasks), 1), 3.8), squeeze=False)
+    for ax, task in zip(axes[0], tasks):
+        mine = [r for r in rows if r["task"] == task]
+        for i, algorithm in enumerate(sorted({r["algorithm"] for r in mine})):
+            runs = [r for r in mine if r["algorithm"] == algorithm]
+            iterations = sorted({int(float(r["iteration"])) for r in runs})
+            per = [[float(r["policy_return_mean"]) for r in runs if int(float(r["iteration"])) == k] for k in iterations]
+            mean, std = np.array([np.mean(p) for p in per]), np.array([np.std(p) for p in per])
+            seeds = len({r["seed"] for r in runs})
+            ax.plot(iterations, mean, marker="o", color=f"C{i}",
+                    label=f"{(labels or {}).get(algorithm, algorithm)} ({seeds} seed{'s' * (seeds > 1)})")
+            ax.fill_between(iterations, mean - std, mean + std, color=f"C{i}", alpha=0.2)
+        seed_data = [float(r["dataset_return"]) for r in mine if int(float(r["iteration"])) == 0]
+        experts = [float(r["expert_return"]) for r in mine if r.get("expert_return") not in (None, "")]
+        if seed_data:
+            ax.axhline(float(np.mean(seed_data)), color="tab:gray", ls="--", label="seed data")
+        if experts:
+            ax.axhline(float(np.mean(experts)), color="tab:green", ls=":", label="expert")
+        ax.set_title(task)
+        ax.set_xlabel("self-improvement iteration")
+        ax.set_ylabel("policy return")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7, loc="best")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = _save(fig, path)
+    plt.close(fig)
+    return path

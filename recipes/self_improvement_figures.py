@@ -1,0 +1,40 @@
+"""The self-improvement figure and table from an ``iterations.csv`` (recipes/self_improvement.py):
+
+    python recipes/self_improvement_figures.py results/self_improvement/iterations.csv [out.png]
+
+Policy return against iteration per algorithm (mean ± std over seeds), with the seed data's and
+the expert's returns as lines; prints the mean return per algorithm and iteration.
+"""
+from __future__ import annotations
+
+import sys
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+from torchrl_vfo.evaluation.plots import plot_self_improvement
+from torchrl_vfo.trainers import ALGORITHMS
+from torchrl_vfo.trainers.self_improvement import IterationTable
+
+
+def main(argv: list[str]) -> None:
+    if not argv:
+        raise SystemExit(__doc__)
+    table = Path(argv[0])
+    rows = IterationTable(table).rows()
+    if not rows:
+        raise SystemExit(f"{table} holds no rows.")
+    out = Path(argv[1]) if len(argv) > 1 else table.with_name("self_improvement.png")
+    plot_self_improvement(rows, out, labels={k: v.label for k, v in ALGORITHMS.items()})
+    groups = defaultdict(list)
+    for r in rows:
+        groups[(r["task"], r["algorithm"], int(r["iteration"]))].append(r["policy_return_mean"])
+    print("| task | algorithm | iteration | seeds | policy return |\n|---|---|---|---|---|")
+    for (task, algorithm, k), values in sorted(groups.items()):
+        print(f"| {task} | {algorithm} | {k} | {len(values)} | {np.mean(values):.1f} ± {np.std(values):.1f} |")
+    print(f"figure: {out}")
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

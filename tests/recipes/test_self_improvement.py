@@ -1,0 +1,184 @@
+"""recipes/self_improvement.py: the loop end to end (every algorithm, 2 iterations), kill and
+resume, bad input refused before any work, the figure, and the Ray launcher and collector."""
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from torchrl_vfo.data.store import load_dataset
+from torchrl_vfo.trainers.self_improvement import ITERATION_COLUMNS, IterationTable
+
+ROOT = Path(__file__).resolve().parents[2]
+RUN = "Hopper-v5_{}_sibench_bc1_scratch_s{}"
+
+
+def tiny_loop(root, results, *overrides, timeout=600):
+    cmd = [sys.executable, str(ROOT / "recipes" / "self_improvement.py"), f"root={root}", f"results_dir={results}",
+           "task=Hopper-v5", "datasets.demos_episodes=3", "datasets.ladder_episodes=3", "network.num_cells=[8]",
+           "updates=4", "optim.batch_size=8", "eval.episodes=2", "eval.num_envs=2", "episodes=3",
+           "collect.num_envs=2", "collect.chunk_episodes=2", "discriminator.steps=2", "bco.pretrain_steps=2",
+           "checkpoint.every=2", "iterations=2", *overrides]
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory, tiny_experts):
+    root = tmp_path_factory.mktemp("si_data")
+    out = subprocess.run([sys.executable, str(ROOT / "recipes" / "sibench.py"), f"root={root}",
+                          f"expert_dir={tiny_experts}", f"hydra.run.dir={root / 'hydra'}", "task=Hopper-v5",
+                          "demos.episodes=3", "ladder.levels=[1]", "ladder.episodes=3", "ladder.bc_steps=3",
+                          "ladder.num_cells=[8]", "bimodal.enabled=false", "num_envs=2"],
+                         capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    return root
+
+
+def test_every_algorithm_two_iterations_table_cards_figure(tmp_path, data_root):
+    results = tmp_path / "results"
+    algorithms = ["vfo_bin", "vfo_disc", "awr", "bc", "bco", "smodice", "dilo"]
+    out = tiny_loop(data_root, results, f"algorithm=[{','.join(algorithms)}]")
+    assert out.returncode == 0, out.stderr[-4000:]
+    rows = IterationTable(results / "iterations.csv").rows()
+    assert len(rows) == 2 * len(algorithms) and list(rows[0]) == list(ITERATION_COLUMNS)
+    assert {(r["algorithm"], r["iteration"]) for r in rows} == {(a, k) for a in algorithms for k in (0.0, 1.0)}
+    seed_return = load_dataset(data_root / "Hopper-v5" / "background_bc1_discrete_n3_s0")[1]["return_mean"]
+    for algorithm in algorithms:
+        run = results / "runs" / RUN.format(algorithm, 0)
+        first, second = sorted((r for r in rows if r["algorithm"] == algorithm), key=lambda r: r["iteration"])
+        assert first["dataset_return"] == pytest.approx(seed_return)  # D_0: the seed rung
+        assert first["updates"] == 4 and first["episodes"] == 3 and first["init"] == "scratch"
+        data, card = load_dataset(run / "iter_001" / "data", required_keys=("action", ("next", "imitation_reward")))
+        assert card["kind"] == "self_collected" and card["iteration"] == 1 and card["episodes"] == 3
+        assert card["collector"] == "rollout" and card["algorithm"] == algorithm
+        assert second["dataset_return"] == pytest.approx(card["return_mean"])  # D_1: what pi_0 collected
+        assert (run / "iter_000" / "evaluation.json").exists() and (run / "iter_001" / "checkpoint.pt").exists()
+        assert not (run / "iter_002").exists()  # the last iteration collects nothing
+        if algorithm in ("vfo_disc", "smodice"):  # the env transform gave d(s') of iteration 0's discriminator
+            assert (run / "iter_000" / "discriminator.pt").exists() and data["next", "imitation_reward"].ne(0).all()
+        else:
+            assert data["next", "imitation_reward"].abs().sum() == 0
+    assert (results / "self_improvement.png").stat().st_size > 0
+    figs = subprocess.run([sys.executable, str(ROOT / "recipes" / "self_improvement_figures.py"),
+                           str(results / "iterations.csv"), str(tmp_path / "again.png")],
+                          capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert figs.returncode == 0, figs.stderr[-3000:]
+    assert (tmp_path / "again.png").stat().st_size > 0 and "| vfo_bin | 0 |" in figs.stdout
+
+
+def test_stopped_loop_resumes_without_redoing_iterations(tmp_path, data_root):
+    results = tmp_path / "results"
+    args = ("algorithm=vfo_bin", "collector=torchrl", "iterations=3")
+    out = tiny_loop(data_root, results, *args, "stop_after=0")
+    assert out.returncode == 0, out.stderr[-4000:]
+    table = IterationTable(results / "iterations.csv")
+    assert [r["iteration"] for r in table.rows()] == [0.0]
+    run = results / "runs" / RUN.format("vfo_bin", 0)
+    kept = {p: p.stat().st_mtime_ns for p in [run / "iter_000" / "checkpoint.pt", run / "iter_000" / "evaluation.json",
+                                                run / "iter_001" / "data" / "card.json"]}
+    assert load_dataset(run / "iter_001" / "data")[1]["collector"] == "torchrl"
+    out = tiny_loop(data_root, results, *args)
+    assert out.returncode == 0, out.stderr[-4000:]
+    assert [r["iteration"] for r in table.rows()] == [0.0, 1.0, 2.0]
+    assert {p: p.stat().st_mtime_ns for p in kept} == kept  # iteration 0 and D_1 were not redone
+    again = tiny_loop(data_root, results, *args)
+    assert again.returncode == 0 and len(table.rows()) == 3  # no duplicate rows
+    assert "iteration 0" not in again.stderr  # nothing trained (fit's progress bar names the iteration)
+
+
+def test_killed_loop_continues_at_its_step(tmp_path, data_root):
+    """SIGKILL during iteration 0's training: the re-run resumes from its checkpoint's step."""
+    import signal
+    import time
+
+    results = tmp_path / "results"
+    cmd = [sys.executable, str(ROOT / "recipes" / "self_improvement.py"), f"root={data_root}",
+           f"results_dir={results}", "task=Hopper-v5", "datasets.demos_episodes=3", "datasets.ladder_episodes=3",
+           "network.num_cells=[8]", "updates=100000", "optim.batch_size=8", "checkpoint.every=50",
+           "algorithm=bc", "iterations=2"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+    checkpoint = results / "runs" / RUN.format("bc", 0) / "iter_000" / "checkpoint.pt"
+    deadline = time.time() + 120
+    while not checkpoint.exists() and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert checkpoint.exists()
+    import torch
+
+    step = torch.load(checkpoint, weights_only=True)["step"]
+    assert 0 < step < 100000
+    out = tiny_loop(data_root, results, "algorithm=bc", f"updates={step + 4}", "checkpoint.every=50")
+    assert out.returncode == 0, out.stderr[-4000:]
+    assert [r["updates"] for r in IterationTable(results / "iterations.csv").rows()] == [step + 4] * 2
+    assert f"{step}/{step + 4}" in out.stderr  # iteration 0 continued from its step
+
+
+def cfg_with(root, results, *overrides):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        return compose("self_improvement", overrides=[f"root={root}", f"results_dir={results}",
+                                                      "datasets.demos_episodes=3", "datasets.ladder_episodes=3",
+                                                      "iterations=2", *overrides])
+
+
+@pytest.mark.parametrize("override,error,message", [
+    ("algorithm=gail", "ConfigError", "algorithm='gail': expected a registered algorithm"),
+    ("algorithm=[vfo_bin,vfo_bin]", "ConfigError", "or a list of distinct ones"),
+    ("iterations=0", "ConfigError", "iterations=0: expected an integer >= 1"),
+    ("seed_level=7", "FileNotFoundError", "missing datasets"),
+    ("collector=gym", "ConfigError", "collector='gym': expected one of"),
+    ("init=warm", "ConfigError", "init='warm': expected one of 'scratch', 'previous'"),
+    ("stop_after=2", "ConfigError", "stop_after=2: expected fewer than iterations=2"),
+])
+def test_bad_input_is_refused_before_any_work(tmp_path, data_root, override, error, message):
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import self_improvement
+
+    with pytest.raises(Exception, match=re.escape(message)) as info:
+        self_improvement.check(cfg_with(data_root, tmp_path / "results", override))
+    assert type(info.value).__name__ == error
+    assert not (tmp_path / "results").exists()
+
+
+def test_defaults_are_valid_and_the_command_refuses_bad_input(tmp_path, data_root):
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import validation
+
+    validation.check_self_improvement(cfg_with(data_root, tmp_path / "results"))
+    out = tiny_loop(data_root, tmp_path / "results", "seed_level=7")  # the real command, before any work
+    assert out.returncode != 0 and "missing datasets" in out.stderr, out.stderr[-3000:]
+    assert not (tmp_path / "results" / "runs").exists()  # (Hydra's own log directory is there)
+
+
+def test_corrupt_iteration_checkpoint_is_refused(tmp_path, data_root):
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import self_improvement
+
+    from torchrl_vfo.checkpoint import CheckpointError
+
+    results = tmp_path / "results"
+    run = results / "runs" / RUN.format("bc", 0)
+    (run / "iter_001").mkdir(parents=True)
+    (run / "iter_001" / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="iter_001/checkpoint.pt is corrupt"):
+        self_improvement.check(cfg_with(data_root, results, "algorithm=bc"))
+    assert not (run / "iter_000").exists() and not (results / "iterations.csv").exists()
+
+
+def test_ray_launcher_and_collector(tmp_path, data_root):
+    pytest.importorskip("ray", reason="ray is not installed (pip install 'ray[default]')")
+    results = tmp_path / "results"
+    out = tiny_loop(data_root, results, "algorithm=bc", "seed=[0,1]", "launcher=ray", "collector=ray",
+                    "ray.num_cpus=2", "ray.cpus_per_task=0.5", "collect.ray_workers=1", "collect.ray_worker_cpus=0.5",
+                    "collect.num_envs=1")
+    assert out.returncode == 0, out.stderr[-4000:]
+    rows = IterationTable(results / "iterations.csv").rows()
+    assert sorted((r["seed"], r["iteration"]) for r in rows) == [(0, 0), (0, 1), (1, 0), (1, 1)]
+    for seed in (0, 1):
+        card = load_dataset(results / "runs" / RUN.format("bc", seed) / "iter_001" / "data")[1]
+        assert card["collector"] == "ray" and card["episodes"] == 3

@@ -1,0 +1,350 @@
+"""Iterative self-improvement (Bloesch et al., 2025, Section 5.3, https://arxiv.org/abs/2507.06701).
+
+"After learning an initial policy from a seed dataset, we collect 1,000 episodes to form a new
+dataset for the next iteration (and then repeat this process in an improvement loop). We
+perform 20 iterations in total and seed with data with bad but non-zero performance."
+
+Iteration ``k`` trains any registered algorithm on the background dataset ``D_k`` (``D_0``: the
+seed dataset, a SIBench rung) and the expert demonstrations (the same observations throughout),
+evaluates the policy ``pi_k``, and, unless it is the last iteration, lets ``pi_k`` collect
+``D_{k+1}`` through a TorchRL env pipeline (:func:`~torchrl_vfo.data.collect.collect_dataset`).
+Each iteration is a resumable unit under ``run_dir/iter_<k>/``::
+
+    data/              D_k (k >= 1): the dataset pi_{k-1} collected, with its card
+    discriminator.pt   VfO-disc / SMODICE: the frozen discriminator trained on D_k
+    checkpoint.pt      the training checkpoint (resumed at its step)
+    evaluation.json    pi_k's evaluation
+
+and one row of the loop's table (:class:`IterationTable`, ``iterations.csv``). Every stage is
+skipped when its output exists, so a killed loop continues at the iteration, stage and step it
+reached, and nothing finished is redone.
+"""
+from __future__ import annotations
+
+import csv
+import fcntl
+import io
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from torchrl._utils import logger as torchrl_logger
+
+from torchrl_vfo.checkpoint import (
+    CheckpointError,
+    atomic_write,
+    exclusive_lock,
+    load_checkpoint,
+    remove_temporaries,
+    write_json,
+)
+from torchrl_vfo.data.collect import COLLECTORS, collect_dataset
+from torchrl_vfo.data.rollout import evaluate_policy
+from torchrl_vfo.data.store import DatasetError, dataset_exists, load_dataset
+from torchrl_vfo.trainers.algorithms import algorithm_spec, make_sampler
+from torchrl_vfo.trainers.vfo import fit, pretrained_discriminator
+
+# how iteration k's networks start: fresh weights (the paper's SIBench proxy, see
+# SelfImprovementLoop) or the weights iteration k-1 ended with
+INITS = ("scratch", "previous")
+ITERATION_COLUMNS = (
+    "task", "algorithm", "seed", "iteration", "dataset_return", "dataset_return_std", "policy_return_mean",
+    "policy_return_std", "updates", "episodes", "eval_episodes", "expert_return", "seed_data", "init",
+    "wall_time_s",
+)
+ITERATION_KEY = ("task", "algorithm", "seed", "seed_data", "init", "iteration")
+
+
+class IterationTable:
+    """The loop's table (``iterations.csv``): one row per finished iteration, appended
+    atomically (the whole file rewritten to a temporary file and renamed, under an exclusive
+    ``flock``, so that parallel loops can share one table and a killed writer never leaves half
+    a row), and never twice (a row whose :data:`ITERATION_KEY` is there is not appended again).
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_vfo.trainers.self_improvement import IterationTable
+        >>> table = IterationTable(tempfile.mkdtemp() + "/iterations.csv")
+        >>> row = {"task": "Hopper-v5", "algorithm": "bc", "seed": 0, "seed_data": "bc1", "init": "scratch",
+        ...        "iteration": 0, "policy_return_mean": 12.5}
+        >>> table.append(row), table.append(row), len(table.rows())
+        (True, False, 1)
+        >>> table.rows()[0]["policy_return_mean"]
+        12.5
+    """
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+
+    @staticmethod
+    def key(row: dict) -> tuple:
+        def norm(v):
+            try:
+                return f"{float(v):.6g}"
+            except (TypeError, ValueError):
+                return str(v)
+
+        return tuple(norm(row.get(k)) for k in ITERATION_KEY)
+
+    def rows(self) -> list[dict]:
+        """Every row; numeric columns as floats."""
+        if not self.path.exists():
+            return []
+        with self.path.open(newline="") as f:
+            rows = list(csv.DictReader(f))
+        for row in rows:
+            for k, v in row.items():
+                if k not in ("task", "algorithm", "seed_data", "init") and v not in ("", None):
+                    try:
+                        row[k] = float(v)
+                    except ValueError:
+                        pass
+        return rows
+
+    def has(self, row: dict) -> bool:
+        key = self.key(row)
+        return any(self.key(r) == key for r in self.rows())
+
+    def append(self, row: dict) -> bool:
+        """Appends ``row``; ``False`` (nothing written) when its iteration is already there."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.path.with_suffix(".lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            if self.has(row):
+                return False
+            old = self.path.read_text() if self.path.exists() else ""
+            out = io.StringIO()
+            writer = csv.DictWriter(out, fieldnames=ITERATION_COLUMNS, extrasaction="ignore")
+            if not old:
+                writer.writeheader()
+            writer.writerow({k: row.get(k, "") for k in ITERATION_COLUMNS})
+            text = old + out.getvalue()
+            atomic_write(self.path, lambda tmp: tmp.write_text(text))
+        return True
+
+
+@dataclass
+class SelfImprovementLoop:
+    """The self-improvement loop of one (task, algorithm, seed).
+
+    The paper's choices are the defaults: 20 iterations of 1000 collected episodes (Section
+    5.3), 1M updates per iteration (Appendix A, "All algorithms are trained for 1e6 learning
+    steps"), and ``init="scratch"``: the paper does not say that an iteration starts from the
+    previous one's weights, and it reads its self-improvement curves against SIBench, where
+    every run starts from fresh weights on a fixed dataset ("for Hopper VfO-bin converges
+    roughly where the zero-crossing of the performance lies in SIBench"): that correspondence
+    holds when iteration ``k`` *is* a SIBench run on ``D_k``. ``init="previous"`` starts from
+    the weights (and optimiser state) iteration ``k-1`` ended with. Iteration ``k`` trains on
+    ``D_k`` alone ("a new dataset for the next iteration"), not on the union of the datasets.
+
+    Args:
+        task (str): the locomotion task.
+        algorithm (str): a registered algorithm (:data:`~torchrl_vfo.trainers.algorithms.ALGORITHMS`).
+        seed (int): the run's seed (initial weights, batches, episode seeds).
+        expert (dict): ``{"observations": path, "actions": path}`` of the expert demonstrations
+            (the actions only for algorithms with privileged expert actions).
+        seed_dataset (path): ``D_0``, e.g. a SIBench rung.
+        run_dir (path): the loop's directory.
+        build (callable): ``build() -> (updater, actor)`` with fresh weights (drawn from the torch
+            generator, which the loop seeds per iteration), e.g. a partial of
+            :func:`~torchrl_vfo.trainers.algorithms.build_algorithm`.
+
+    Keyword Args:
+        make_discriminator (callable, optional): ``() -> TensorDictModule``, a fresh state
+            discriminator, for the algorithms whose reward is one (VfO-disc, SMODICE).
+        table (path): the table rows go to. Defaults to ``run_dir.parent / "iterations.csv"``.
+        stop_after (int, optional): stop once this iteration is finished (the loop resumes from
+            there when run again with ``stop_after=None``).
+        Everything else: see the attributes.
+
+    Examples:
+        >>> from torchrl_vfo.trainers.self_improvement import SelfImprovementLoop
+        >>> loop = SelfImprovementLoop("Hopper-v5", "gail", 0, {}, "missing", "run", build=None)
+        >>> loop.check()
+        Traceback (most recent call last):
+        ...
+        ValueError: Unknown algorithm 'gail': expected one of vfo_bin, vfo_disc, awr, bc, bco, smodice, dilo, sqil.
+    """
+
+    task: str
+    algorithm: str
+    seed: int
+    expert: dict
+    seed_dataset: str | Path
+    run_dir: str | Path
+    build: Callable | None
+    iterations: int = 20
+    episodes: int = 1000
+    updates: int = 1_000_000
+    init: str = "scratch"
+    alpha: float | None = None
+    batch_size: int = 256
+    make_discriminator: Callable | None = None
+    discriminator_steps: int = 10_000
+    lr: float = 3e-4
+    checkpoint_every: int = 5_000
+    eval_episodes: int = 100
+    eval_num_envs: int = 16
+    eval_seed: int = 2_000_000
+    exploration: str = "random"
+    collector: str = "rollout"
+    collect_num_envs: int = 16
+    chunk_episodes: int = 100
+    collect_kwargs: dict = field(default_factory=dict)
+    seed_data_name: str | None = None
+    table: str | Path | None = None
+    stop_after: int | None = None
+
+    def __post_init__(self):
+        self.run_dir = Path(self.run_dir)
+        self.seed_dataset = Path(self.seed_dataset)
+        self.table = IterationTable(self.table if self.table is not None else self.run_dir.parent / "iterations.csv")
+        if self.seed_data_name is None:
+            self.seed_data_name = self.seed_dataset.name
+
+    # ------------------------------------------------------------------ layout
+    def iteration_dir(self, k: int) -> Path:
+        return self.run_dir / f"iter_{k:03d}"
+
+    def dataset_path(self, k: int) -> Path:
+        """``D_k``: the seed dataset for ``k = 0``, else what ``pi_{k-1}`` collected."""
+        return self.seed_dataset if k == 0 else self.iteration_dir(k) / "data"
+
+    def row_of(self, k: int) -> dict:
+        return {"task": self.task, "algorithm": self.algorithm, "seed": self.seed, "seed_data": self.seed_data_name,
+                "init": self.init, "iteration": k}
+
+    def done(self, k: int) -> bool:
+        """Iteration ``k`` is finished: its row is in the table and, unless it is the last, ``D_{k+1}``
+        is complete."""
+        return self.table.has(self.row_of(k)) and (k + 1 >= self.iterations or dataset_exists(self.dataset_path(k + 1)))
+
+    # ------------------------------------------------------------------ checks
+    def check(self) -> None:
+        """Every setting and every file the loop would read, checked before any work: raises
+        ``ValueError`` (settings), :class:`~torchrl_vfo.data.store.DatasetError` (a missing or
+        corrupt dataset) or :class:`~torchrl_vfo.checkpoint.CheckpointError` (a corrupt iteration
+        checkpoint, naming it)."""
+        spec = algorithm_spec(self.algorithm)
+        for name in ("iterations", "episodes", "updates", "batch_size", "checkpoint_every", "eval_episodes",
+                     "eval_num_envs", "collect_num_envs", "chunk_episodes"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name}={value!r}: expected an integer >= 1.")
+        if self.init not in INITS:
+            raise ValueError(f"init={self.init!r}: expected one of {', '.join(INITS)}.")
+        if self.collector not in COLLECTORS:
+            raise ValueError(f"collector={self.collector!r}: expected one of {', '.join(COLLECTORS)}.")
+        if self.stop_after is not None and not 0 <= self.stop_after:
+            raise ValueError(f"stop_after={self.stop_after!r}: expected an iteration >= 0, or None.")
+        if spec.reward in ("disc", "log_ratio") and self.make_discriminator is None:
+            raise ValueError(f"{spec.label} needs make_discriminator (its reward is a discriminator's).")
+        if not dataset_exists(self.seed_dataset):
+            raise DatasetError(f"The seed dataset {self.seed_dataset} does not exist (build it with recipes/sibench.py).")
+        load_dataset(self.seed_dataset, check_values=False, required_keys=("action", ("next", "reward")))
+        needed = ["observations"] + (["actions"] if spec.expert_actions else [])
+        for name in needed:
+            if name not in self.expert or not dataset_exists(self.expert[name]):
+                raise DatasetError(f"The expert {name} dataset {self.expert.get(name)} does not exist.")
+        for k in range(self.iterations):
+            for name in ("checkpoint.pt", "discriminator.pt"):
+                path = self.iteration_dir(k) / name
+                if path.exists():
+                    state = load_checkpoint(path)  # CheckpointError names a corrupt one
+                    if name == "checkpoint.pt" and not {"updater", "step"} <= set(state):
+                        raise CheckpointError(f"Checkpoint {path} is not a training checkpoint (no updater/step).")
+            if (self.iteration_dir(k) / "evaluation.json").exists():
+                load_json(self.iteration_dir(k) / "evaluation.json")
+            if k > 0 and dataset_exists(self.dataset_path(k)):
+                load_dataset(self.dataset_path(k), check_values=False)
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> list[dict]:
+        """Runs (or resumes) the loop; returns its rows of the table, in iteration order."""
+        self.check()
+        with exclusive_lock(self.run_dir, what="self-improvement run directory"):
+            remove_temporaries(self.run_dir)
+            for k in range(self.iterations):
+                if not self.done(k):
+                    self._iteration(k)
+                if self.stop_after is not None and k >= self.stop_after:
+                    break
+        mine = {self.table.key(self.row_of(k)) for k in range(self.iterations)}
+        rows = [r for r in self.table.rows() if self.table.key(r) in mine]
+        return sorted(rows, key=lambda r: r["iteration"])
+
+    def _data(self, k: int):
+        background, card = load_dataset(self.dataset_path(k), required_keys=("action",))
+        return background, card
+
+    def _iteration(self, k: int) -> None:
+        t0 = time.time()
+        spec = algorithm_spec(self.algorithm)
+        it_dir = self.iteration_dir(k)
+        it_dir.mkdir(parents=True, exist_ok=True)
+        remove_temporaries(it_dir)
+        expert, expert_card = load_dataset(self.expert["observations"])
+        actions = load_dataset(self.expert["actions"])[0] if spec.expert_actions else None
+        background, card = self._data(k)
+        torch.manual_seed(self.seed + 7919 * k)  # iteration k's initial weights and batches
+        updater, actor = self.build()
+        checkpoint = it_dir / "checkpoint.pt"
+        if self.init == "previous" and k > 0 and not checkpoint.exists():
+            updater.load_state_dict(load_checkpoint(self.iteration_dir(k - 1) / "checkpoint.pt")["updater"])
+        discriminator = None
+        if spec.reward in ("disc", "log_ratio"):
+            discriminator = self.make_discriminator()
+            plain = make_sampler(algorithm_spec("vfo_disc"), expert, background, alpha=0.5, batch_size=self.batch_size)
+            pretrained_discriminator(discriminator, it_dir / "discriminator.pt", plain.sample,
+                                     self.discriminator_steps, lr=self.lr)
+        rb = make_sampler(spec, expert, background, alpha=self.alpha, batch_size=self.batch_size,
+                          expert_actions=actions, discriminator=discriminator)
+        result = fit(updater, rb.sample, self.updates, checkpoint_path=checkpoint,
+                     checkpoint_every=self.checkpoint_every, eval_every=self.updates,
+                     desc=f"{spec.label} {self.task} s{self.seed} iteration {k}")
+        evaluation_file = it_dir / "evaluation.json"
+        if evaluation_file.exists():
+            evaluation = load_json(evaluation_file)
+        else:
+            evaluation = evaluate_policy(self.task, actor, self.eval_episodes, seed=self.eval_seed,
+                                         num_envs=self.eval_num_envs, exploration=self.exploration)
+            evaluation.update(iteration=k, updates=result["step"], updates_per_s=result["updates_per_s"])
+            write_json(evaluation_file, evaluation)
+        row = {**self.row_of(k), "dataset_return": card["return_mean"], "dataset_return_std": card["return_std"],
+               "policy_return_mean": evaluation["return_mean"], "policy_return_std": evaluation["return_std"],
+               "updates": result["step"], "episodes": card["episodes"], "eval_episodes": evaluation["num_episodes"],
+               "expert_return": expert_card.get("return_mean"), "wall_time_s": round(time.time() - t0, 1)}
+        if self.table.append(row):
+            torchrl_logger.info(f"{spec.label} {self.task} seed {self.seed} iteration {k}: policy "
+                                f"{row['policy_return_mean']:.1f} ± {row['policy_return_std']:.1f} "
+                                f"(data {row['dataset_return']:.1f})")
+        if k + 1 < self.iterations:
+            transform = None
+            if discriminator is not None:
+                from torchrl_vfo.transforms import ObservationRewardTransform
+
+                form = "probability" if spec.reward == "disc" else "log_ratio"
+                transform = ObservationRewardTransform(discriminator, disc_reward=form)
+            collect_dataset(
+                self.dataset_path(k + 1), self.task, actor, self.episodes,
+                card={"source_policy": f"{spec.label} iteration {k} (seed {self.seed}, init {self.init})",
+                      "iteration": k + 1, "algorithm": self.algorithm, "run_seed": self.seed,
+                      "seed_data": self.seed_data_name},
+                seed=self.seed * 1_000_003 + 104_729 * (k + 1), collector=self.collector,
+                exploration=self.exploration, num_envs=self.collect_num_envs, chunk_episodes=self.chunk_episodes,
+                reward_transform=transform, desc=f"collect D_{k + 1}", **self.collect_kwargs,
+            )
+
+
+def load_json(path: str | Path) -> dict:
+    """A JSON file this loop wrote; a corrupt one raises :class:`~torchrl_vfo.checkpoint.CheckpointError`."""
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise CheckpointError(f"{path} is corrupt ({err}); delete it to evaluate the iteration again.") from err
+
+
+__all__ = ["INITS", "ITERATION_COLUMNS", "IterationTable", "SelfImprovementLoop"]
