@@ -119,3 +119,15 @@ def test_ray_collector_path(actor):
     assert layout(data) == layout(reference)
     check_complete_episodes(data, returns, 3)
     assert data["next", "imitation_reward"].abs().sum() == 0
+
+
+def test_speed_benchmark_prints_its_ratio_last():
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "collect_speed.py"
+    out = subprocess.run([sys.executable, str(script), "--task", "Hopper-v5", "--episodes", "2", "--num-envs", "2",
+                          "--blocks", "1", "--num-cells", "8"], capture_output=True, text=True, check=True,
+                         timeout=300).stdout.strip().splitlines()
+    assert out[-1].startswith("speed ratio rollout / torchrl") and float(out[-1].split()[-1]) > 0
