@@ -247,3 +247,33 @@ def test_robomimic_round_trip_of_demos(robosuite, tmp_path):
     torch.testing.assert_close(back["observation"], data["observation"])
     torch.testing.assert_close(back["next", "observation"], data["next", "observation"])
     assert back["next", "terminated"].reshape(-1).tolist() == data["next", "terminated"].reshape(-1).tolist()
+
+
+# ----------------------------------------------------------------------------- the store recipe
+def test_scripted_demos_into_the_store(robosuite, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from torchrl_vfo.data.generation import load_demos
+    from torchrl_vfo.data.store import load_dataset
+    from torchrl_vfo.envs.robosuite_demos import build_scripted_demos, scripted_demos_path
+
+    paths = build_scripted_demos(tmp_path, "Lift", 2, chunk_episodes=1)
+    obs, card = load_dataset(paths["observations"])
+    act, act_card = load_dataset(paths["actions"], required_keys=("action",))
+    assert "action" not in obs.keys() and ("next", "reward") not in obs.keys(True)
+    assert card["kind"] == "expert" and act_card["kind"] == "expert_actions"
+    assert card["episodes"] == 2 and card["attempt_seeds"] == [0, 100_000] and card["return_mean"] == 1.0
+    assert card["env"]["horizon"] == 400 and card["env"]["controller"] == "OSC_POSE"
+    assert load_demos(paths)["action"].shape == (len(obs), 7)
+    assert build_scripted_demos(tmp_path, "Lift", 2, chunk_episodes=1) == paths  # cached
+    # the recipe wires the same builder (reusing the cache) and writes robomimic's HDF5
+    root = Path(__file__).resolve().parents[2]
+    out = subprocess.run(
+        [sys.executable, str(root / "recipes" / "robosuite_demos.py"), "tasks=[Lift]", "episodes=2",
+         "chunk_episodes=1", f"root={tmp_path}", "robomimic_hdf5=true", f"hydra.run.dir={tmp_path / 'hydra'}"],
+        capture_output=True, text=True, check=True, timeout=300,
+    ).stdout.strip().splitlines()
+    assert out[-1].startswith("Lift: 2 demonstrations from 2 attempts")
+    assert (scripted_demos_path(tmp_path, "Lift", 2) / "demo.hdf5").exists()

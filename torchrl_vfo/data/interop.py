@@ -409,7 +409,8 @@ def write_robomimic(
         overwrite (bool): replace an existing file. Defaults to ``False``.
 
     Examples:
-        >>> import tempfile, torch
+        >>> import pytest, tempfile, torch
+        >>> _ = pytest.importorskip("h5py")
         >>> from tensordict import TensorDict
         >>> from torchrl_vfo.data.interop import read_robomimic, write_robomimic
         >>> obs = torch.randn(5, 3)

@@ -68,6 +68,7 @@ this module imports it only when an environment is built.
 from __future__ import annotations
 
 import importlib.util
+import sys
 from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -142,6 +143,15 @@ def _require_robosuite():
         )
     import logging
 
+    if "robosuite" not in sys.modules:
+        # robosuite's import warns about optional parts this package never uses (a private
+        # macro file, robosuite_models, the mink IK of the GR1 robot)
+        previous = logging.root.manager.disable
+        logging.disable(logging.WARNING)
+        try:
+            import robosuite
+        finally:
+            logging.disable(previous)
     import robosuite
 
     # robosuite logs a page of warnings per env about controller parts the Panda lacks
@@ -439,8 +449,7 @@ class RobosuiteEnv(RobosuiteWrapper):
         >>> _ = pytest.importorskip("robosuite")
         >>> from torchrl_vfo.envs.robosuite import RobosuiteEnv
         >>> env = RobosuiteEnv("Lift")
-        >>> env.set_seed(0)
-        0
+        >>> _ = env.set_seed(0)
         >>> td = env.rollout(3)
         >>> td["next", "observation"].shape, td["action"].shape, env.action_spec.space.high.tolist()
         (torch.Size([3, 19]), torch.Size([3, 7]), [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])

@@ -1,0 +1,17 @@
+# Scripted demonstrations of the robosuite tasks of the paper's robomimic experiments
+# (Lift, PickPlaceCan, NutAssemblySquare; 200 demonstrations per task, as robomimic's PH sets),
+# recorded into the dataset store: <root>/<task>/scripted_n<episodes>_s<seed>/{observations,actions}.
+# To use robomimic's own HDF5 files instead, point a recipe's expert source at them:
+# data.expert_source=robomimic:/path/to/lift/ph/low_dim_v15.hdf5 (read with obs_keys=LOW_DIM_KEYS).
+tasks: [Lift, PickPlaceCan, NutAssemblySquare]
+root: ${oc.env:TORCHRL_VFO_DATA,data_cache}
+episodes: 200                 # successful demonstrations per task (failed attempts are dropped)
+seed: 0
+noise: 1.0                    # scale of the demonstrator's action noise (0: noiseless)
+chunk_episodes: 50            # demonstrations per shard (resume granularity)
+robomimic_hdf5: false         # also write <dir>/demo.hdf5 in robomimic's layout (needs h5py)
+hydra:
+  run:
+    dir: outputs/robosuite_demos/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false
