@@ -182,3 +182,16 @@ def test_ray_launcher_and_collector(tmp_path, data_root):
     for seed in (0, 1):
         card = load_dataset(results / "runs" / RUN.format("bc", seed) / "iter_001" / "data")[1]
         assert card["collector"] == "ray" and card["episodes"] == 3
+
+
+def test_previous_init_starts_from_the_last_iteration(tmp_path, data_root):
+    import torch
+
+    results = tmp_path / "results"
+    out = tiny_loop(data_root, results, "algorithm=bc", "init=previous")
+    assert out.returncode == 0, out.stderr[-4000:]
+    run = results / "runs" / "Hopper-v5_bc_sibench_bc1_previous_s0"
+    counts = [torch.load(run / f"iter_{k:03d}" / "checkpoint.pt", weights_only=True)["updater"]["step_count"]
+              for k in (0, 1)]
+    assert counts == [4, 8]  # iteration 1 continued iteration 0's updater (weights, optimiser, counter)
+    assert {r["init"] for r in IterationTable(results / "iterations.csv").rows()} == {"previous"}
