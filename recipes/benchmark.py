@@ -8,6 +8,14 @@
 Each run appends its final evaluation to ``results/<name>/runs.csv`` (one row per run) and is
 skipped when that row exists, so an interrupted grid re-run continues where it stopped (an
 interrupted cell resumes from its checkpoint). Every cell is checked before any run starts.
+
+Cells that differ only in their seed are trained together in one process (``stack=true``, the
+default): a ``-m`` sweep ``seed=0,1,2`` becomes one job per other combination with
+``seeds=[0,1,2]``, whose networks are stacked (:mod:`torchrl_vfo.trainers.stacked`,
+``precision=bf16`` for bf16 autocast). Such a job still writes one row per seed and one
+directory per cell (``result.json`` and a single-run ``checkpoint.pt``), checkpoints the whole
+job under ``runs/<cell with seed=0-1-2>/`` and resumes from it; seeds whose rows exist are not
+trained again.
 For clusters, the same grid runs with ``hydra/launcher=submitit_slurm`` (or ``submitit_local``).
 """
 from __future__ import annotations
@@ -20,9 +28,16 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
+from tensordict.nn import TensorDictModule
 
-from torchrl_vfo.checkpoint import atomic_write, exclusive_lock, remove_temporaries, write_json
-from torchrl_vfo.data import evaluate_policy
+from torchrl_vfo.checkpoint import (
+    atomic_write,
+    exclusive_lock,
+    remove_temporaries,
+    save_checkpoint,
+    write_json,
+)
+from torchrl_vfo.data import evaluate_policies, evaluate_policy
 from torchrl_vfo.data.generation import action_spec_for
 from torchrl_vfo.data.sibench import cell_datasets
 from torchrl_vfo.data.store import load_dataset
@@ -30,7 +45,12 @@ from torchrl_vfo.envs import task_spec
 from torchrl_vfo.evaluation.results import append_run, has_run
 from torchrl_vfo.modules import make_discriminator
 from torchrl_vfo.threads import configure_threads, poll_threads
-from torchrl_vfo.trainers import algorithm_spec, build_algorithm, fit, pretrained_discriminator
+from torchrl_vfo.trainers import (
+    algorithm_spec,
+    build_algorithm,
+    fit,
+    pretrained_discriminator,
+)
 from torchrl_vfo.trainers.algorithms import make_sampler
 
 
@@ -50,54 +70,108 @@ def cell_row(cfg: DictConfig, spec) -> dict:
             "steps": cfg.optim.steps}
 
 
+RUN_NAME_KEYS = ("task", "data", "level", "algorithm", "seed", "temperature", "alpha", "steps")
+
+
+def run_name(row: dict) -> str:
+    return "_".join(f"{k}={row[k]}" for k in RUN_NAME_KEYS)
+
+
 @hydra.main(version_base="1.3", config_path="config", config_name="benchmark")
-def main(cfg: DictConfig) -> dict | None:
+def main(cfg: DictConfig) -> dict | list | None:
     t0 = time.time()
     _recipe_module("validation").check_benchmark(cfg)  # every setting, before any work
     spec = algorithm_spec(cfg.algorithm)
     paths = cell_datasets(cfg.root, cfg.task, cfg.data, cfg.level, **cfg.datasets)
     runs_csv = Path(cfg.runs_csv)
-    row = cell_row(cfg, spec)
-    if has_run(runs_csv, row):
-        print(f"skipped (already in {runs_csv}): {row}")
+    seeds = [cfg.seed] if cfg.seeds is None else [int(s) for s in cfg.seeds]
+    rows = [cell_row(cfg, spec) | {"seed": seed} for seed in seeds]
+    todo = [row for row in rows if not has_run(runs_csv, row)]
+    for row in rows:
+        if row not in todo:
+            print(f"skipped (already in {runs_csv}): {row}")
+    if not todo:
         return None
-    run_dir = Path(cfg.results_dir) / "runs" / "_".join(
-        f"{k}={row[k]}" for k in ("task", "data", "level", "algorithm", "seed", "temperature", "alpha", "steps"))
-    with exclusive_lock(run_dir):  # one writer per run directory
-        return run_cell(cfg, spec, paths, row, run_dir, t0)
+    if cfg.seeds is None:
+        run_dir = Path(cfg.results_dir) / "runs" / run_name(todo[0])
+        with exclusive_lock(run_dir):  # one writer per run directory
+            return run_cell(cfg, spec, paths, todo[0], run_dir, t0)
+    # the job trains the seeds it was given (its checkpoint's), and records the missing rows
+    job_dir = Path(cfg.results_dir) / "runs" / run_name(rows[0] | {"seed": "-".join(map(str, seeds))})
+    with exclusive_lock(job_dir):
+        return run_stacked_cells(cfg, spec, paths, rows, job_dir, t0)
 
 
-def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: float) -> dict:
-    remove_temporaries(run_dir)  # left by a writer killed mid-write (we hold the lock)
-    configure_threads(int(cfg.threads))
-    torch.set_flush_denormal(True)
-    text = OmegaConf.to_yaml(cfg, resolve=True)
-    atomic_write(run_dir / "config.yaml", lambda tmp: tmp.write_text(text))
-    runs_csv = Path(cfg.runs_csv)
-
+def load_cell_data(cfg: DictConfig, paths: dict) -> dict:
     expert, expert_card = load_dataset(paths["observations"])
     actions, _ = load_dataset(paths["actions"])
     background, background_card = load_dataset(paths["background"], required_keys=("action",))
     obs_dim = task_spec(cfg.task).obs_dim
     _recipe_module("validation").check_observation_width({f"expert ({paths['observations']})": expert,
                                         f"background ({paths['background']})": background}, cfg.task, obs_dim)
-    torch.manual_seed(cfg.seed)  # after the data: the same weights and batches however it was obtained
-    updater, actor = build_algorithm(
-        cfg.algorithm, obs_dim, action_spec_for(cfg.task), head=cfg.network.head,
+    return {"expert": expert, "expert_card": expert_card, "actions": actions, "background": background,
+            "background_card": background_card, "obs_dim": obs_dim}
+
+
+def build_cell(cfg: DictConfig, seed: int):
+    """``(updater, actor)`` of one cell, its initial weights drawn from ``seed``."""
+    torch.manual_seed(seed)  # after the data: the same weights and batches however it was obtained
+    return build_algorithm(
+        cfg.algorithm, task_spec(cfg.task).obs_dim, action_spec_for(cfg.task), head=cfg.network.head,
         num_cells=tuple(cfg.network.num_cells), encoder=cfg.network.encoder, gamma=cfg.loss.gamma,
         lr=cfg.optim.lr, temperature=cfg.loss.temperature, max_weight=cfg.loss.max_weight,
         target_update_interval=cfg.loss.target_update_interval, pretrain_steps=cfg.bco.pretrain_steps,
         num_steps=cfg.optim.steps,
     )
+
+
+def cell_discriminator(cfg: DictConfig, spec, data: dict, run_dir: Path):
+    """The frozen discriminator of a VfO-disc or SMODICE cell (``None`` for the others):
+    pre-trained on a 50/50 mixture with no reward transform (the discriminator gives the reward)."""
+    if spec.reward not in ("disc", "log_ratio"):
+        return None
+    discriminator = make_discriminator(data["obs_dim"], tuple(cfg.network.num_cells), encoder=cfg.network.encoder)
+    plain = make_sampler(algorithm_spec("vfo_disc"), data["expert"], data["background"], alpha=0.5,
+                         batch_size=cfg.optim.batch_size)
+    pretrained_discriminator(discriminator, run_dir / "discriminator.pt", plain.sample,
+                             cfg.discriminator.steps, lr=cfg.optim.lr)
+    return discriminator
+
+
+def start_job(cfg: DictConfig, run_dir: Path) -> None:
+    remove_temporaries(run_dir)  # left by a writer killed mid-write (we hold the lock)
+    configure_threads(int(cfg.threads))
+    torch.set_flush_denormal(True)
+    text = OmegaConf.to_yaml(cfg, resolve=True)
+    atomic_write(run_dir / "config.yaml", lambda tmp: tmp.write_text(text))
+
+
+def record(cfg: DictConfig, spec, data: dict, row: dict, final: dict, run_dir: Path, history: list,
+           updates_per_s, t0: float, **extra) -> dict:
+    """Writes a finished cell's ``result.json`` and appends its row to ``runs.csv``."""
+    row = dict(row)
+    row.update({
+        "return_mean": final["return_mean"], "return_std": final["return_std"],
+        "background_return": data["background_card"]["return_mean"],
+        "expert_return": data["expert_card"]["return_mean"],
+        "improvement": final["return_mean"] - data["background_card"]["return_mean"],
+        "eval_episodes": final["num_episodes"], "wall_time_s": round(time.time() - t0, 1),
+    })
+    write_json(run_dir / "result.json", {**row, "history": history, "updates_per_s": updates_per_s, **extra})
+    append_run(Path(cfg.runs_csv), row)
+    print(f"{spec.label} on {cfg.task} {cfg.data}={cfg.level} seed {row['seed']}: "
+          f"{final['return_mean']:.1f} ± {final['return_std']:.1f} (background {row['background_return']:.1f}, "
+          f"improvement {row['improvement']:+.1f}) -> {cfg.runs_csv}")
+    return row
+
+
+def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: float) -> dict:
+    start_job(cfg, run_dir)
+    data = load_cell_data(cfg, paths)
+    expert, background, actions = data["expert"], data["background"], data["actions"]
+    updater, actor = build_cell(cfg, row["seed"])
     kwargs = {"alpha": row["alpha"], "batch_size": cfg.optim.batch_size, "expert_actions": actions}
-    discriminator = None
-    if spec.reward in ("disc", "log_ratio"):
-        discriminator = make_discriminator(obs_dim, tuple(cfg.network.num_cells), encoder=cfg.network.encoder)
-        # pre-trained on a 50/50 mixture with no reward transform (the discriminator gives the reward)
-        plain = make_sampler(algorithm_spec("vfo_disc"), expert, background, alpha=0.5,
-                             batch_size=cfg.optim.batch_size)
-        pretrained_discriminator(discriminator, run_dir / "discriminator.pt", plain.sample,
-                                 cfg.discriminator.steps, lr=cfg.optim.lr)
+    discriminator = cell_discriminator(cfg, spec, data, run_dir)
     rb = make_sampler(spec, expert, background, discriminator=discriminator, **kwargs)
 
     def evaluate(step: int) -> dict:
@@ -109,26 +183,82 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
 
     result = fit(updater, rb.sample, cfg.optim.steps, checkpoint_path=run_dir / "checkpoint.pt",
                  checkpoint_every=cfg.checkpoint.every, eval_every=cfg.eval.every, evaluate=evaluate,
-                 desc=f"{spec.label} {cfg.task} {cfg.data}={cfg.level} s{cfg.seed}")
+                 desc=f"{spec.label} {cfg.task} {cfg.data}={cfg.level} s{row['seed']}")
     poll_threads()
-    final = evaluate_policy(cfg.task, actor, cfg.eval.final_episodes, seed=2_000_000,
+    final = evaluate_policy(cfg.task, actor, cfg.eval.final_episodes, seed=FINAL_SEED,
                             num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration)
-    row.update({
-        "return_mean": final["return_mean"], "return_std": final["return_std"],
-        "background_return": background_card["return_mean"], "expert_return": expert_card["return_mean"],
-        "improvement": final["return_mean"] - background_card["return_mean"],
-        "eval_episodes": final["num_episodes"], "wall_time_s": round(time.time() - t0, 1),
-    })
-    write_json(run_dir / "result.json", {**row, "history": result["history"],
-                                         "updates_per_s": result["updates_per_s"]})
-    append_run(runs_csv, row)
-    print(f"{spec.label} on {cfg.task} {cfg.data}={cfg.level} seed {cfg.seed}: "
-          f"{final['return_mean']:.1f} ± {final['return_std']:.1f} (background {row['background_return']:.1f}, "
-          f"improvement {row['improvement']:+.1f}) -> {runs_csv}")
-    return row
+    return record(cfg, spec, data, row, final, run_dir, result["history"], result["updates_per_s"], t0)
+
+
+FINAL_SEED = 2_000_000  # the final evaluation's episode seeds, the same for every cell
+
+
+def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_dir: Path, t0: float) -> list:
+    """The cells ``rows`` (one per seed) trained as one stacked job: each seed starts from the
+    weights its one-seed cell starts from and draws its batches from a generator seeded with it.
+    Algorithms without a stacked engine train their seeds one after the other in this process."""
+    from torchrl_vfo.trainers.multirun import StackedRuns, split_runs
+    from torchrl_vfo.trainers.stacked import stack_modules
+    from torchrl_vfo.trainers.stacked_baselines import StackedBaselineSampler, stack_updaters
+
+    start_job(cfg, job_dir)
+    data = load_cell_data(cfg, paths)
+    seeds = [row["seed"] for row in rows]
+    k = len(seeds)
+    run_dirs = [Path(cfg.results_dir) / "runs" / run_name(row) for row in rows]
+    updaters, discs = [], []
+    for seed, run_dir in zip(seeds, run_dirs):  # in the order of a one-seed cell: weights, discriminator
+        updaters.append(build_cell(cfg, seed)[0])
+        discs.append(cell_discriminator(cfg, spec, data, run_dir))
+    try:
+        # SQIL's policy samples come from a generator per run (seeded like its batches)
+        engine = stack_updaters(updaters, precision=cfg.precision, **({"seeds": seeds} if spec.name == "sqil" else {}))
+    except NotImplementedError as err:
+        print(f"{spec.label} has no stacked engine ({err}): its {k} seeds train one after the other")
+        done = []
+        for row, run_dir in zip(rows, run_dirs):
+            if not has_run(Path(cfg.runs_csv), row):
+                with exclusive_lock(run_dir):
+                    done.append(run_cell(cfg, spec, paths, row, run_dir, time.time()))
+        return done
+    del updaters
+    discriminator = None
+    if discs[0] is not None:
+        discriminator = TensorDictModule(stack_modules([d.module for d in discs]).requires_grad_(False),
+                                         in_keys=discs[0].in_keys, out_keys=discs[0].out_keys)
+    rb = make_sampler(spec, data["expert"], data["background"], discriminator=discriminator,
+                      alpha=rows[0]["alpha"], batch_size=cfg.optim.batch_size, expert_actions=data["actions"])
+    job = StackedRuns(engine, StackedBaselineSampler(rb, seeds=seeds), names=[f"seed {s}" for s in seeds])
+
+    def evaluate_all(episodes: int, seed: int) -> list[dict]:
+        poll_threads()
+        return evaluate_policies(cfg.task, job.policy_action(cfg.eval.exploration), k, episodes, seed=seed,
+                                 num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration)
+
+    def evaluate(step: int) -> dict:
+        res = evaluate_all(cfg.eval.episodes, 10_000 + step)
+        return {name: [r[name] for r in res] for name in res[0] if name != "returns"}
+
+    result = fit(job, job.sample, cfg.optim.steps, checkpoint_path=job_dir / "checkpoint.pt",
+                 checkpoint_every=cfg.checkpoint.every, eval_every=cfg.eval.every, evaluate=evaluate,
+                 desc=f"{spec.label} x{k} {cfg.task} {cfg.data}={cfg.level}")
+    finals = evaluate_all(cfg.eval.final_episodes, FINAL_SEED)
+    histories = list(zip(*[split_runs(h, k) for h in result["history"]])) or [[] for _ in range(k)]
+    out = []
+    for run, (row, run_dir) in enumerate(zip(rows, run_dirs)):
+        if has_run(Path(cfg.runs_csv), row):
+            continue
+        history = list(histories[run])
+        run_dir.mkdir(parents=True, exist_ok=True)
+        save_checkpoint(run_dir / "checkpoint.pt", job.run_checkpoint(run, step=result["step"], history=history))
+        out.append(record(cfg, spec, data, row, finals[run], run_dir, history, result["updates_per_s"], t0,
+                          stacked_runs=k, precision=cfg.precision, failed=engine.failures.get(run)))
+    return out
 
 
 if __name__ == "__main__":
     # checked here, in the launching process: Hydra callbacks cannot stop a sweep
+    # a sweep over seeds becomes one stacked job per other combination (stack=false: one job per seed)
+    sys.argv[1:] = _recipe_module("utils").group_seed_sweep(sys.argv[1:])
     _recipe_module("utils").check_benchmark_grid(sys.argv[1:], Path(__file__).parent / "config")
     main()

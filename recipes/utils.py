@@ -20,8 +20,15 @@ from torchrl_vfo.envs import task_spec
 from torchrl_vfo.modules import make_actor, make_discriminator, make_value_network
 from torchrl_vfo.threads import configure_threads
 from torchrl_vfo.trainers import VfOUpdater
+from torchrl_vfo.trainers.multirun import seed_tag
 
 REWARDS = validation.REWARDS
+
+
+# the resolver is the library's function: Hydra's launchers pickle the registered resolvers,
+# and a job process can import torchrl_vfo but not recipes/utils.py
+if not OmegaConf.has_resolver("seed_tag"):
+    OmegaConf.register_new_resolver("seed_tag", seed_tag)
 
 
 def check_config(cfg: DictConfig) -> None:
@@ -214,7 +221,7 @@ def set_runtime(cfg: DictConfig) -> None:
 # settings that may change between an interrupted run and its resumption (the actor's weight
 # average only changes which weights are evaluated, never the updates)
 RESUMABLE_CHANGES = ("optim.steps", "optim.actor_ema", "eval", "logger", "checkpoint", "resume",
-                     "threads", "flush_denormal", "compile")
+                     "threads", "flush_denormal", "compile", "precision")
 
 
 def check_resumable(cfg: DictConfig, previous_config_path: Path) -> None:
@@ -281,4 +288,33 @@ def check_benchmark_grid(argv: list[str], config_dir: Path, config_name: str = "
         raise SystemExit("The benchmark grid has bad cells; nothing was run:\n" + "\n".join(errors))
 
 
-CELL_KEYS = ("algorithm", "task", "data", "level", "seed")
+CELL_KEYS = ("algorithm", "task", "data", "level", "seed", "seeds")
+
+
+def group_seed_sweep(argv: list[str]) -> list[str]:
+    """A ``-m`` command line whose ``seed=`` sweeps several values, with that sweep replaced by
+    ``seeds=[...]`` (one stacked job per combination of the other settings), unless
+    ``stack=false`` is given; any other command line unchanged.
+
+    Examples:
+        >>> group_seed_sweep(["-m", "algorithm=bc,dilo", "seed=0,1,2"])
+        ['-m', 'algorithm=bc,dilo', 'seeds=[0,1,2]']
+        >>> group_seed_sweep(["-m", "seed=range(3)", "stack=false"])
+        ['-m', 'seed=range(3)', 'stack=false']
+    """
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    if not ({"-m", "--multirun"} & set(argv)) or "stack=false" in argv:
+        return list(argv)
+    parser = OverridesParser.create()
+    out = []
+    for arg in argv:
+        if arg.startswith("seed=") and not arg.startswith("seeds="):
+            override = parser.parse_override(arg)
+            if override.is_sweep_override():
+                values = [int(v) for v in override.sweep_string_iterator()]
+                if len(values) > 1:
+                    out.append(f"seeds=[{','.join(map(str, values))}]")
+                    continue
+        out.append(arg)
+    return out

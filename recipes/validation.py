@@ -113,6 +113,16 @@ def string(*, optional: bool = False) -> Rule:
     return Rule("a non-empty string", lambda v: isinstance(v, str) and v != "", optional)
 
 
+def seed_list(*, optional: bool = True) -> Rule:
+    """A non-empty list of distinct integers ``>= 0`` (the seeds of a stacked job)."""
+    return Rule("a non-empty list of distinct integers >= 0, e.g. [0, 1, 2]",
+                lambda v: isinstance(v, (list, tuple, ListConfig)) and len(v) > 0
+                and all(_is_int(x) and x >= 0 for x in v) and len(set(v)) == len(v), optional)
+
+
+PRECISIONS = ("fp32", "bf16")  # torchrl_vfo.trainers.stacked.PRECISIONS
+
+
 def int_list(low: int = 1) -> Rule:
     """A non-empty list of integers ``>= low`` (e.g. layer widths)."""
     return Rule(f"a non-empty list of integers >= {low}, e.g. [256, 256]",
@@ -163,6 +173,8 @@ EVAL = {
 VFO_OFFLINE = {
     "env.task": TASK,
     "env.seed": NON_NEGATIVE,
+    "env.seeds": seed_list(),
+    "precision": choice(*PRECISIONS),
     "data.root": string(),
     "data.expert_dir": OPTIONAL_PATH,
     "data.expert_source": OPTIONAL_PATH,
@@ -222,6 +234,13 @@ def check_vfo_offline(cfg: DictConfig) -> None:
             and cfg.data.bc_demos > cfg.data.expert_episodes:
         extra.append(f"data.bc_demos={cfg.data.bc_demos}: expected at most data.expert_episodes="
                      f"{cfg.data.expert_episodes} (the background policy is BC on that many of the demos)")
+    if _get(cfg, "env.seeds") is None:
+        if _get(cfg, "precision") == "bf16":
+            extra.append("precision=bf16 needs the stacked engine: give the seeds as a list, e.g. "
+                         f"env.seeds=[{_get(cfg, 'env.seed')}]")
+    elif _get(cfg, "optim.actor_ema") is not None:
+        extra.append(f"optim.actor_ema={cfg.optim.actor_ema} with env.seeds: the stacked engine does "
+                     "not average the actor's weights; train those seeds one per process")
     validate(cfg, VFO_OFFLINE, extra)
 
 
@@ -233,6 +252,9 @@ BENCHMARK = {
     "data": choice(*DATA_KINDS),
     "level": number(0),
     "seed": NON_NEGATIVE,
+    "seeds": seed_list(),
+    "stack": boolean(),
+    "precision": choice(*PRECISIONS),
     "root": string(),
     **{f"datasets.{k}": POSITIVE for k in ("demos_episodes", "ladder_episodes", "bimodal_episodes")},
     **{f"datasets.{k}": NON_NEGATIVE for k in ("demos_seed", "ladder_seed", "bimodal_seed")},
@@ -378,3 +400,81 @@ def check_observation_width(datasets: Mapping[str, Any], task: str, obs_dim: int
     if errors:
         raise ConfigError(f"{task} observations are {obs_dim} wide, but the " + "; the ".join(errors)
                           + ". Was the dataset built for another task?")
+
+
+def _names_or_list(values: Callable[[], Any]) -> Callable[[Any], bool]:
+    """One of ``values()`` or a non-empty list of distinct ones."""
+    return lambda v: v in values() or (isinstance(v, (list, ListConfig)) and len(v) > 0
+                                       and all(x in values() for x in v) and len(set(v)) == len(v))
+
+
+SELF_IMPROVEMENT = {
+    "name": string(),
+    "algorithm": Rule("a registered algorithm (torchrl_vfo.trainers.ALGORITHMS) or a list of distinct ones",
+                      _names_or_list(_algorithms)),
+    "seed": Rule("an integer >= 0 or a list of distinct ones",
+                 lambda v: (_is_int(v) and v >= 0) or (isinstance(v, (list, ListConfig)) and len(v) > 0
+                                                        and all(_is_int(x) and x >= 0 for x in v)
+                                                        and len(set(v)) == len(v))),
+    "task": TASK,
+    "seed_level": POSITIVE,
+    "iterations": POSITIVE,
+    "episodes": POSITIVE,
+    "updates": POSITIVE,
+    "init": choice("scratch", "previous"),
+    "stop_after": integer(0, optional=True),
+    "collector": choice("rollout", "torchrl", "ray"),
+    "root": string(),
+    **{f"datasets.{k}": POSITIVE for k in ("demos_episodes", "ladder_episodes")},
+    **{f"datasets.{k}": NON_NEGATIVE for k in ("demos_seed", "ladder_seed")},
+    "datasets.demos_exploration": choice(*EXPLORATIONS),
+    "datasets.ladder_head": choice(*HEADS),
+    "network.head": choice(*HEADS),
+    "network.num_cells": int_list(),
+    "network.encoder": choice(*ENCODERS),
+    "loss.alpha": number(0, 1, optional=True),
+    "loss.gamma": GAMMA,
+    "loss.temperature": number(0, low_open=True),
+    "loss.max_weight": number(0, low_open=True, optional=True),
+    "loss.target_update_interval": POSITIVE,
+    "optim.lr": LEARNING_RATE,
+    "optim.batch_size": POSITIVE,
+    "discriminator.steps": POSITIVE,
+    "bco.pretrain_steps": NON_NEGATIVE,
+    "eval.episodes": POSITIVE,
+    "eval.num_envs": POSITIVE,
+    "eval.exploration": choice(*EXPLORATIONS),
+    "collect.num_envs": POSITIVE,
+    "collect.chunk_episodes": POSITIVE,
+    "collect.exploration": choice(*EXPLORATIONS),
+    "collect.parallel": boolean(),
+    "collect.ray_workers": POSITIVE,
+    "collect.ray_worker_cpus": number(0, low_open=True),
+    "checkpoint.every": POSITIVE,
+    "launcher": choice("local", "ray"),
+    "ray.address": OPTIONAL_PATH,
+    "ray.num_cpus": integer(1, optional=True),
+    "ray.cpus_per_task": number(0, low_open=True),
+    "results_dir": string(),
+    "table": Rule("a path ending in .csv", lambda v: isinstance(v, str) and v.endswith(".csv")),
+    "figure": Rule("a path ending in .png", lambda v: isinstance(v, str) and v.endswith(".png")),
+    "threads": NON_NEGATIVE,
+}
+
+
+def check_self_improvement(cfg: DictConfig) -> None:
+    """recipes/self_improvement.py's settings (the grid's algorithms against the schedule too)."""
+    from torchrl_vfo.trainers.algorithms import check_schedule
+
+    extra = []
+    if _valid(cfg, SELF_IMPROVEMENT, "algorithm", "bco.pretrain_steps", "updates"):
+        algorithms = [cfg.algorithm] if isinstance(cfg.algorithm, str) else list(cfg.algorithm)
+        if "bco" in algorithms:
+            try:
+                check_schedule("bco", cfg.updates, cfg.bco.pretrain_steps)
+            except ValueError as err:
+                extra.append(f"bco.pretrain_steps={cfg.bco.pretrain_steps} with updates={cfg.updates}: {err}")
+    if _valid(cfg, SELF_IMPROVEMENT, "stop_after", "iterations") and cfg.stop_after is not None \
+            and cfg.stop_after >= cfg.iterations:
+        extra.append(f"stop_after={cfg.stop_after}: expected fewer than iterations={cfg.iterations}")
+    validate(cfg, SELF_IMPROVEMENT, extra)

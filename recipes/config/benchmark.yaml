@@ -10,6 +10,9 @@ task: HalfCheetah-v5
 data: sibench             # sibench (ladder level = d) | bimodal (level = expert fraction)
 level: 2
 seed: 0
+seeds: null               # e.g. [0,1,2]: these seeds' cells in one stacked job (a -m sweep seed=0,1,2 becomes this when stack=true)
+stack: true               # group a -m sweep over seed into stacked jobs (false: one job per seed)
+precision: fp32           # fp32 | bf16: the stacked jobs' forward passes (bf16 autocast, fp32 master weights)
 root: ${oc.env:TORCHRL_VFO_DATA,data_cache}
 datasets:                 # how recipes/sibench.py built them (defaults = its defaults)
   demos_episodes: 100

@@ -3,6 +3,8 @@
 env:
   task: HalfCheetah-v5
   seed: 0
+  seeds: null                 # e.g. [0, 1, 2]: train these seeds together in one process (stacked
+                              # engine, one output directory per seed under output_dir); null: env.seed alone
 data:
   root: ${oc.env:TORCHRL_VFO_DATA,data_cache}
   expert_dir: null            # null: the expert shipped in torchrl_vfo/data/experts
@@ -63,11 +65,12 @@ checkpoint:
   every: 5_000
 resume: true
 threads: 0                    # 0: one thread per core other processes leave free, re-measured every 2 s (docs/speed.md); N: N threads (bitwise reproducible)
+precision: fp32               # fp32 | bf16 (autocast, fp32 master weights; needs env.seeds, docs/speed.md)
 flush_denormal: true          # flush denormal floats to zero (2x faster late in training on CPU)
 compile:
   enabled: false              # torch.compile the update step
   mode: null                  # e.g. reduce-overhead, max-autotune
-exp_name: ${env.task}_vfo-${loss.reward}_bc${data.bc_demos}_s${env.seed}
+exp_name: ${env.task}_vfo-${loss.reward}_bc${data.bc_demos}_${seed_tag:${env.seed},${env.seeds}}
 output_dir: outputs/vfo_offline/${exp_name}
 hydra:
   run:

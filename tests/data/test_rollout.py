@@ -69,6 +69,9 @@ def test_evaluate_policies_matches_one_evaluation_per_policy():
         # bmm and a single matmul may round the actions 1 ulp apart; nothing else differs
         np.testing.assert_allclose(together[k]["returns"], alone["returns"], rtol=1e-5)
     assert abs(together[0]["return_mean"] - together[1]["return_mean"]) > 1e-2, "the policies differ"
+    one = evaluate_policies("Hopper-v5", lambda o: torch.tanh(torch.bmm(o, weights[:1])), 1, 5, seed=11,
+                            num_envs=2, exploration="deterministic")
+    np.testing.assert_allclose(one[0]["returns"], together[0]["returns"], rtol=1e-5)
 
 
 def test_evaluate_policies_errors():

@@ -137,3 +137,38 @@ def test_datasets_of_another_task_are_refused_before_any_network(tmp_path, data_
     assert "HalfCheetah-v5 observations are 17 wide, but the expert (" in out.stderr, out.stderr[-3000:]
     assert "dataset: 'observation' is 11 wide" in out.stderr
     assert not list(results.rglob("checkpoint.pt"))
+
+
+def test_a_seed_sweep_becomes_stacked_jobs_with_one_row_per_cell(tmp_path, data_root):
+    """-m seed=0,1 (stack=true): one stacked job per algorithm, one runs.csv row and one cell
+    directory (result.json + a single-run checkpoint) per seed; a re-run skips every cell, and
+    an added seed trains only the new cell's job."""
+    from torchrl_vfo.checkpoint import load_checkpoint
+
+    results = tmp_path / "results"
+    algorithms = ("vfo_disc", "bco", "smodice", "dilo", "sqil", "bc", "awr")
+    out = tiny_run(data_root, results, f"algorithm={','.join(algorithms)}",
+                   "seed=0,1", "level=1")
+    assert out.returncode == 0, out.stderr[-4000:]
+    rows = read_runs(results / "runs.csv")
+    assert sorted((r["algorithm"], r["seed"]) for r in rows) == sorted((a, s) for a in algorithms for s in (0, 1))
+    for algorithm in algorithms:
+        assert len(list((results / "runs").glob(f"*algorithm={algorithm}_seed=0-1_*"))) == 1, "one job"
+        for seed in (0, 1):
+            cell = next((results / "runs").glob(f"*algorithm={algorithm}_seed={seed}_*"))
+            assert load_checkpoint(cell / "checkpoint.pt")["step"] == 6
+            assert (cell / "result.json").exists()
+    by = {(r["algorithm"], r["seed"]): r["return_mean"] for r in rows}
+    assert any(by[(a, 0)] != by[(a, 1)] for a in algorithms), "two seeds, two policies"
+    again = tiny_run(data_root, results, f"algorithm={','.join(algorithms)}", "seed=0,1", "level=1")
+    assert again.returncode == 0 and again.stdout.count("skipped") == 2 * len(algorithms)
+
+
+def test_stacked_and_unstacked_seed_sweeps_give_the_same_cells(tmp_path, data_root):
+    """stack=false keeps one job per seed; the cells' identities are the same either way."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    assert tiny_run(data_root, a, "algorithm=vfo_bin", "seed=0,1", "level=2").returncode == 0
+    assert tiny_run(data_root, b, "algorithm=vfo_bin", "seed=0,1", "level=2", "stack=false").returncode == 0
+    key = lambda r: (r["algorithm"], r["seed"], r["level"], r["steps"])  # noqa: E731
+    assert sorted(map(key, read_runs(a / "runs.csv"))) == sorted(map(key, read_runs(b / "runs.csv")))
+    assert not list((b / "runs").glob("*seed=0-1*")) and list((a / "runs").glob("*seed=0-1*"))

@@ -143,6 +143,11 @@ def cfg_with(*overrides):
         ("optim.steps=0", "optim.steps"),
         ("data.bc_demos=100", "bc_demos"),
         ("env.task=Pong-v5", "env.task='Pong-v5': expected a known task"),
+        ("env.seeds=[1,1]", "env.seeds=\\[1, 1\\]: expected a non-empty list of distinct integers"),
+        ("env.seeds=[]", "env.seeds"),
+        ("precision=bf16", "precision=bf16 needs the stacked engine"),
+        ("precision=fp16", "precision='fp16': expected one of 'fp32', 'bf16'"),
+        ("env.seeds=[0,1] optim.actor_ema=0.9", "the stacked engine does not average"),
     ],
 )
 def test_bad_config_fails_before_any_work(override, match):
@@ -150,7 +155,7 @@ def test_bad_config_fails_before_any_work(override, match):
     import utils
 
     with pytest.raises(ValueError, match=match):
-        utils.check_config(cfg_with(override))
+        utils.check_config(cfg_with(*override.split()))
 
 
 def test_a_cold_and_a_warm_data_cache_give_the_same_run(tmp_path, expert_dir):
@@ -209,3 +214,42 @@ def test_a_second_writer_of_a_run_directory_is_refused(tmp_path, expert_dir):
     assert f"is in use by another process (PID {os.getpid()}" in proc.stderr, proc.stderr[-2000:]
     assert not (out / "config.yaml").exists() and not (tmp_path / "data").exists()
     run(tmp_path, expert_dir, "optim.steps=10", "eval.every=10")  # once it is released
+
+
+@pytest.mark.parametrize("reward", ["bin", "disc", "env"])
+def test_seeds_train_stacked_in_one_process_and_each_resumes_alone(tmp_path, expert_dir, reward):
+    """env.seeds: one stacked job, one directory per seed (results, curve, logs, a single-run
+    checkpoint + config that a one-seed run resumes), and a summary over the seeds."""
+    from torchrl_vfo.checkpoint import load_checkpoint
+
+    proc = run(tmp_path, expert_dir, "env.seeds=[3,5]", "optim.steps=10", "eval.every=5",
+               f"loss.reward={reward}")
+    out = tmp_path / "out"
+    group = json.loads((out / "results.json").read_text())
+    assert group["seeds"] == [3, 5] and group["return_mean_over_seeds"]["n"] == 2
+    for seed in (3, 5):
+        res = json.loads((out / f"seed_{seed}" / "results.json").read_text())
+        assert res["seed"] == seed and res["steps"] == 10 and res["stacked_runs"] == 2
+        assert [h["step"] for h in res["history"]] == [5, 10]
+        assert isinstance(res["history"][0]["return_mean"], float)
+        assert (out / f"seed_{seed}" / "learning_curve.png").stat().st_size > 1000
+        assert list((out / f"seed_{seed}" / "logs").rglob("*.csv"))
+        assert load_checkpoint(out / f"seed_{seed}" / "checkpoint.pt")["step"] == 10
+    assert "2 seeds: policy return" in proc.stdout
+    rows = [r["return_mean"] for r in group["runs"]]
+    assert rows[0] != rows[1], "two seeds, two policies"
+    # the job resumes from its own checkpoint ...
+    run(tmp_path, expert_dir, "env.seeds=[3,5]", "optim.steps=15", "eval.every=5", f"loss.reward={reward}")
+    res = json.loads((out / "seed_5" / "results.json").read_text())
+    assert [h["step"] for h in res["history"]] == [5, 10, 15]
+    # ... and one seed's directory resumes as a one-seed run
+    if reward == "bin":
+        run(tmp_path, expert_dir, "env.seed=5", "optim.steps=20", "eval.every=5", out="out/seed_5")
+        res = json.loads((out / "seed_5" / "results.json").read_text())
+        assert res["steps"] == 20 and [h["step"] for h in res["history"]] == [5, 10, 15, 20]
+
+
+def test_stacked_bf16_and_one_seed_stacked(tmp_path, expert_dir):
+    run(tmp_path, expert_dir, "env.seeds=[0]", "precision=bf16", "optim.steps=6", "eval.every=6")
+    res = json.loads((tmp_path / "out" / "seed_0" / "results.json").read_text())
+    assert res["precision"] == "bf16" and res["steps"] == 6 and res["stacked_runs"] == 1

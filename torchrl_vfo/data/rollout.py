@@ -262,12 +262,17 @@ def evaluate_policies(
     if policy is None or not callable(policy):
         raise TypeError("evaluate_policies needs a callable obs [K, n, O] -> action [K, n, A].")
 
-    def act(obs: torch.Tensor) -> torch.Tensor:
+    def checked(obs: torch.Tensor) -> torch.Tensor:
         action = policy(obs)
         if action.shape[:2] != obs.shape[:2]:
             raise ValueError(f"The policy returned actions of shape {tuple(action.shape)} for "
                              f"observations {tuple(obs.shape)}: expected [{obs.shape[0]}, {obs.shape[1]}, A].")
         return action
+
+    def act(obs: torch.Tensor) -> torch.Tensor:
+        if num_policies == 1:  # the loop gives one policy its active envs' [n, O] observations
+            return checked(obs.unsqueeze(0)).squeeze(0)
+        return checked(obs)
 
     _, returns = _run_episodes(task, act, num_policies, num_episodes, num_envs=num_envs, seed=seed,
                                exploration=exploration)

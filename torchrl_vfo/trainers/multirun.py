@@ -124,3 +124,15 @@ def split_runs(values: dict, num_runs: int) -> list[dict]:
         for k in range(num_runs):
             out[k][name] = value[k] if per_run else value
     return out
+
+
+def seed_tag(seed, seeds=None) -> str:
+    """``s0`` for one seed, ``s0-1-2`` for a stacked job's seeds (the recipes' ``${seed_tag:...}``
+    in run names).
+
+    Examples:
+        >>> from torchrl_vfo.trainers.multirun import seed_tag
+        >>> seed_tag(0), seed_tag(0, [3, 5])
+        ('s0', 's3-5')
+    """
+    return f"s{seed}" if seeds is None else "s" + "-".join(str(s) for s in seeds)
