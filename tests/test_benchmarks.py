@@ -16,3 +16,13 @@ def test_update_speed_prints_the_ratio_last():
     ).stdout.strip().splitlines()
     assert out[-1].startswith("overhead ratio")
     assert float(out[-1].split()[-1]) > 0
+
+
+def test_eval_speed_prints_the_speedup_last():
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "eval_speed.py"), "--runs", "2", "--episodes", "1",
+         "--envs", "1", "--num-cells", "16"],
+        capture_output=True, text=True, check=True, timeout=300,
+    ).stdout.strip().splitlines()
+    assert out[-1].startswith("speed-up of the batched evaluation")
+    assert float(out[-1].split()[-1]) > 0
