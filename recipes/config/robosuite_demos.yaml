@@ -2,7 +2,9 @@
 # (Lift, PickPlaceCan, NutAssemblySquare; 200 demonstrations per task, as robomimic's PH sets),
 # recorded into the dataset store: <root>/<task>/scripted_n<episodes>_s<seed>/{observations,actions}.
 # To use robomimic's own HDF5 files instead, point a recipe's expert source at them:
-# data.expert_source=robomimic:/path/to/lift/ph/low_dim_v15.hdf5 (read with obs_keys=LOW_DIM_KEYS).
+# data.expert_source=robomimic:/path/to/lift/ph/low_dim_v15.hdf5 with
+# 'data.robomimic_obs_keys=[object,robot0_eef_pos,robot0_eef_quat,robot0_gripper_qpos]'
+# (robomimic's files hold more keys; these are the env's "observation", in this order).
 tasks: [Lift, PickPlaceCan, NutAssemblySquare]
 root: ${oc.env:TORCHRL_VFO_DATA,data_cache}
 episodes: 200                 # successful demonstrations per task (failed attempts are dropped)

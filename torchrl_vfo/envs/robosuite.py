@@ -428,6 +428,13 @@ class RobosuiteEnv(RobosuiteWrapper):
     See :mod:`torchrl_vfo.envs.robosuite` for the sources of the settings and
     :class:`RobosuiteWrapper` for the TensorDict schema.
 
+    .. note::
+        One env hosts one MuJoCo simulation (about 100 steps/s on one CPU core with
+        low-dimensional observations). For parallel collection use
+        ``ParallelEnv(n, functools.partial(RobosuiteEnv, "Lift"))``, which spawns worker
+        processes: a script that builds it must guard its entry point with
+        ``if __name__ == "__main__":``.
+
     Args:
         env_name (str): a robosuite environment name; the tasks of the paper are
             :data:`ROBOSUITE_TASKS` (``"Lift"``, ``"PickPlaceCan"``, ``"NutAssemblySquare"``).

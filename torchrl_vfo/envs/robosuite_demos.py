@@ -8,9 +8,11 @@ target bin, the peg):
 * **Lift**: above the cube (gripper yawed onto a pair of faces), down, close, lift.
 * **PickPlaceCan**: above the can, down, close, up over the bin wall, across to the can's
   bin, down, open, back up.
-* **NutAssemblySquare**: above the nut's handle (fingers across it), down, close, up above
-  the peg while turning the nut square to it, steered by the nut's own position, down onto
-  the peg, open, back up.
+* **NutAssemblySquare**: above the outer part of the nut's handle (fingers across it), down,
+  close (and grasp again if the fingers closed on nothing), up above the peg while turning
+  the nut square to it with the handle sideways or towards the robot (a handle beyond the peg
+  is out of the arm's reach), steered by the nut's own position, slid down the peg while
+  centred, open, back up.
 
 Demonstrations vary the way human ones do: each episode draws its own speed, heights, grasp
 offsets, pauses and an intermediate via-point, and the actions carry smooth
@@ -29,7 +31,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS, RobosuiteGymEnv
+from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS, RobosuiteGymEnv, _low_dim
 
 __all__ = [
     "ScriptedDemonstrator",
@@ -76,6 +78,12 @@ def _axis_angle(r: np.ndarray) -> np.ndarray:
 def _yaw(q: np.ndarray) -> float:
     r = _quat_to_mat(q)
     return math.atan2(r[1, 0], r[0, 0])
+
+
+def _gap(obs: dict) -> float:
+    """The opening of the Panda's fingers (m)."""
+    qpos = np.asarray(obs["robot0_gripper_qpos"])
+    return float(qpos[0] - qpos[1])
 
 
 def _wrap(angle: float, period: float) -> float:
@@ -171,11 +179,12 @@ class ScriptedDemonstrator:
         if self._phase >= len(self._phases):
             action, _ = self._wait(obs, OPEN, 0)
         else:
+            self._goto = None
             action, done = self._phases[self._phase](obs)
             self._count += 1
-            if done:
+            if done or self._goto is not None:
                 self._trace.append(self._count)
-                self._phase += 1
+                self._phase = self._phase + 1 if self._goto is None else self._goto
                 self._count = 0
                 self._hold = None
                 self._path = []
@@ -283,14 +292,26 @@ class ScriptedDemonstrator:
         # fingers across the handle (the handle runs along the nut's x axis)
         grip_yaw = _wrap(nut_yaw, math.pi)
         self._rot = _rot_z(grip_yaw) @ _DOWN
-        # turning the gripper by -wrap(nut_yaw, pi/2) squares the nut to the peg
-        self._carry_rot = _rot_z(grip_yaw - _wrap(nut_yaw, math.pi / 2)) @ _DOWN
+        # turn the nut square to the peg with its handle sideways or towards the robot (a
+        # handle beyond the peg puts the gripper out of reach), by the smallest turn that
+        # keeps the wrist within +-100 degrees of its home yaw
+        options = []
+        for final in (math.pi / 2, math.pi, -math.pi / 2):
+            turn = _wrap(final - nut_yaw, 2 * math.pi)
+            if abs(_wrap(grip_yaw + turn, 2 * math.pi)) <= math.radians(100):
+                options.append((abs(turn), turn))
+        turn = min(options)[1] if options else -_wrap(nut_yaw, math.pi / 2)
+        self._carry_rot = _rot_z(grip_yaw + turn) @ _DOWN
         carry_z = peg[2] + self._rng.uniform(0.17, 0.22)
+        s["handle_dx"] = self._rng.uniform(0.004, 0.012)
+        self._regrasps = 0
 
         def handle(o):
             nut = np.asarray(o["SquareNut_pos"])
             yaw = _yaw(np.asarray(o["SquareNut_quat"]))
-            return nut + handle_offset * np.array([math.cos(yaw), math.sin(yaw), 0.0])
+            # the outer part of the handle: clear of the nut's frame
+            reach = handle_offset + s["handle_dx"]
+            return nut + reach * np.array([math.cos(yaw), math.sin(yaw), 0.0])
 
         def above(o):
             return self._move(o, handle(o) + [0, 0, s["hover"] + 0.02], self._rot, OPEN, tol=0.015)
@@ -306,6 +327,11 @@ class ScriptedDemonstrator:
             return self._wait(o, CLOSE, s["pause"] + 5)
 
         def up(o):
+            if self._count == 0 and _gap(o) < 0.01 and self._regrasps < 2:
+                # the fingers closed on nothing: open and grasp again, as a person would
+                self._goto = 0
+                self._regrasps += 1
+                return self._wait(o, OPEN, 0)
             target = np.asarray(o["robot0_eef_pos"]).copy()
             target[2] = carry_z
             return self._move(o, target, self._rot, CLOSE, tol=0.02)
@@ -329,10 +355,15 @@ class ScriptedDemonstrator:
             return action, done
 
         def lower(o):
-            action, _ = self._move(o, steer(o, peg[2] + 0.1), self._carry_rot, CLOSE, tol=0.01,
-                                   speed=0.35, fine=True)
+            # slide the nut down the peg while holding it, descending only while it is centred
             nut = np.asarray(o["SquareNut_pos"])
-            return action, nut[2] < peg[2] + 0.09 + s["release_dz"] or self._count >= 60
+            eef = np.asarray(o["robot0_eef_pos"])
+            goal = peg[2] + 0.05 + s["release_dz"]
+            centred = np.linalg.norm(nut[:2] - peg[:2]) < 0.004
+            target = steer(o, eef[2] + (goal - nut[2] if centred else 0.0))
+            action, stalled = self._move(o, target, self._carry_rot, CLOSE, tol=0.004, speed=0.35,
+                                         fine=True, timeout=80)
+            return action, nut[2] < goal + 0.005 or (stalled and centred) or self._count >= 80
 
         def release(o):
             return self._wait(o, OPEN, s["pause"] + 2)
@@ -458,8 +489,6 @@ def _run_episode(env: RobosuiteGymEnv, demo: ScriptedDemonstrator, seed: int) ->
     rows = {k: [] for k in ("obs", "action", "reward", "next_obs", "terminated", "truncated", "success")}
     parts = {k: [] for k in keys}
     next_parts = {k: [] for k in keys}
-    from torchrl_vfo.envs.robosuite import _low_dim
-
     low = _low_dim(raw, keys)
     success = False
     while True:
