@@ -161,6 +161,42 @@ def _per_run(name: str, value, num_runs: int, check) -> list:
     return [check(v) for v in values]
 
 
+def clip_groups(max_weights: Sequence[float | None], device=None) -> list[tuple[float | None, torch.Tensor]]:
+    """``[(clip, runs)]``: the runs (a tensor of indices) that share each AWR clip, in the order
+    the clips first appear (what :func:`per_run_advantage_weights` vmaps over)."""
+    groups: dict = {}
+    for run, clip in enumerate(max_weights):
+        groups.setdefault(clip, []).append(run)
+    return [(clip, torch.tensor(runs, device=device)) for clip, runs in groups.items()]
+
+
+def per_run_advantage_weights(advantage: torch.Tensor, temperatures: torch.Tensor, groups: Sequence,
+                              normalization: str = "none") -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`~torchrl_vfo.objectives.advantage_weights` of each run's ``[n]`` advantages
+    (``advantage`` is ``[K, n]``) with its own temperature (``temperatures[k]``), clip, batch
+    maximum and mean: vmapped over the runs that share a clip (``groups``, from
+    :func:`clip_groups`). Returns ``(weights, clipped)``, both ``[K, n]``.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_vfo.objectives import advantage_weights
+        >>> from torchrl_vfo.trainers.stacked import clip_groups, per_run_advantage_weights
+        >>> a = torch.tensor([[0.0, 1.0, 5.0], [0.0, 2.0, 4.0]])
+        >>> w, _ = per_run_advantage_weights(a, torch.tensor([1.0, 2.0]), clip_groups([None, 3.0]))
+        >>> torch.allclose(w[1], advantage_weights(a[1], 2.0, max_weight=3.0)[0])
+        True
+    """
+    if len(groups) == 1:
+        fn = functools.partial(advantage_weights, max_weight=groups[0][0], normalization=normalization)
+        return torch.vmap(fn)(advantage, temperatures)
+    weights = torch.empty_like(advantage)
+    clipped = torch.empty_like(advantage, dtype=torch.bool)
+    for clip, runs in groups:
+        fn = functools.partial(advantage_weights, max_weight=clip, normalization=normalization)
+        weights[runs], clipped[runs] = torch.vmap(fn)(advantage[runs], temperatures[runs])
+    return weights, clipped
+
+
 class StackedVfOUpdater:
     r"""``K`` independent VfO runs updated as one stacked computation (one step of Algorithm 1 of
     https://arxiv.org/abs/2507.06701 per run per :meth:`update`).
@@ -368,10 +404,7 @@ class StackedVfOUpdater:
         flags = {"fused": {"fused": True}, "foreach": {"foreach": True}, "for-loop": {"foreach": False}}
         self.optim = opt(self._params, lr=max(self.lr), weight_decay=float(weight_decay), **flags[optimizer])
         self.temperatures = torch.tensor(self.temperature, device=device)
-        groups: dict = {}
-        for run, clip in enumerate(self.max_weight):
-            groups.setdefault(clip, []).append(run)
-        self._weight_groups = [(clip, torch.tensor(runs, device=device)) for clip, runs in groups.items()]
+        self._weight_groups = clip_groups(self.max_weight, device)
         self.num_updates = 0  # Adam steps taken by every run (one count for all: see above)
         self._phase = [0] * k  # target-update counter of each run at num_updates == 0
         self._copy_plan()
@@ -534,20 +567,9 @@ class StackedVfOUpdater:
         return as_rows(~first.squeeze(-1))
 
     def _weights(self, advantage: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """``advantage_weights`` of each run (its own temperature, clip, batch maximum and mean):
-        vmapped over the runs that share a clip."""
-        norm = self.weight_normalization
-        if len(self._weight_groups) == 1:
-            clip = self._weight_groups[0][0]
-            fn = functools.partial(advantage_weights, max_weight=clip, normalization=norm)
-            return torch.vmap(fn)(advantage, self.temperatures)
-        weights = torch.empty_like(advantage)
-        clipped = torch.empty_like(advantage, dtype=torch.bool)
-        for clip, runs in self._weight_groups:
-            fn = functools.partial(advantage_weights, max_weight=clip, normalization=norm)
-            w, c = torch.vmap(fn)(advantage[runs], self.temperatures[runs])
-            weights[runs], clipped[runs] = w, c
-        return weights, clipped
+        """``advantage_weights`` of each run (its own temperature, clip, batch maximum and mean)."""
+        return per_run_advantage_weights(advantage, self.temperatures, self._weight_groups,
+                                         self.weight_normalization)
 
     def _check_runs(self, loss_value, loss_actor, action_ok) -> None:
         """Finds the runs whose losses, gradients or actions are not finite (one reduction per

@@ -38,7 +38,6 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
-import functools
 import math
 from collections.abc import Sequence
 
@@ -53,7 +52,6 @@ from torchrl_vfo._torchrl_fixes import SingleForwardBCLoss
 from torchrl_vfo.objectives import BCOLoss, DILOLoss, OfflineSQILLoss, SMODICELoss
 from torchrl_vfo.objectives._params import holds_module_tensors, is_plain_module, plain_actor_parts
 from torchrl_vfo.objectives.common import (
-    advantage_weights,
     as_rows,
     check_max_weight,
     next_key,
@@ -68,6 +66,8 @@ from torchrl_vfo.trainers.stacked import (
     StackedMixtureSampler,
     StackedVfOUpdater,
     _per_run,
+    clip_groups,
+    per_run_advantage_weights,
     run_view,
     stack_modules,
     stacked_policy_action,
@@ -417,25 +417,13 @@ class StackedLossUpdater:
 
     def _per_run_weights(self, advantage: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """:func:`~torchrl_vfo.objectives.advantage_weights` of each run's ``[n]`` advantages with
-        its own temperature and clip (vmapped over the runs that share a clip)."""
-        if len(self._weight_groups) == 1:
-            fn = functools.partial(advantage_weights, max_weight=self._weight_groups[0][0])
-            return torch.vmap(fn)(advantage, self._temperatures)
-        weights = torch.empty_like(advantage)
-        clipped = torch.empty_like(advantage, dtype=torch.bool)
-        for clip, runs in self._weight_groups:
-            fn = functools.partial(advantage_weights, max_weight=clip)
-            weights[runs], clipped[runs] = torch.vmap(fn)(advantage[runs], self._temperatures[runs])
-        return weights, clipped
+        its own temperature and clip (:func:`~torchrl_vfo.trainers.stacked.per_run_advantage_weights`)."""
+        return per_run_advantage_weights(advantage, self._temperatures, self._weight_groups)
 
     def _setup_weights(self) -> None:
         """The per-run temperatures and clip groups :meth:`_per_run_weights` reads."""
-        clips = [check_max_weight(c) for c in self.settings["max_weight"]]
         self._temperatures = torch.tensor(self.settings["temperature"], device=self._device)
-        groups: dict = {}
-        for run, clip in enumerate(clips):
-            groups.setdefault(clip, []).append(run)
-        self._weight_groups = [(clip, torch.tensor(runs, device=self._device)) for clip, runs in groups.items()]
+        self._weight_groups = clip_groups([check_max_weight(c) for c in self.settings["max_weight"]], self._device)
 
     # -------------------------------------------------------------------------------- update
     def _compute(self, batch: TensorDictBase) -> tuple[dict, dict, list]:
