@@ -425,6 +425,26 @@ class StackedLossUpdater:
         self._temperatures = torch.tensor(self.settings["temperature"], device=self._device)
         self._weight_groups = clip_groups([check_max_weight(c) for c in self.settings["max_weight"]], self._device)
 
+    def _td_settings(self, loss) -> dict:
+        """The settings of a loss's TD estimator, which the runs share: ``gamma``, the key of the
+        multi-step counts and the loss's terminal convention (where it has one)."""
+        out = {"gamma": float(loss.value_estimator.gamma),
+               "steps_key": loss.value_estimator.tensor_keys.steps_to_next_obs}
+        if hasattr(loss, "terminal_bootstrap"):
+            out["terminal_bootstrap"] = bool(loss.terminal_bootstrap)
+        return out
+
+    def _setup_td(self) -> None:
+        """``gamma`` (and ``terminal_bootstrap``, where the loss has one) of the runs' formulas."""
+        loss = self._template_loss
+        self.gamma = float(loss.value_estimator.gamma)
+        if hasattr(loss, "terminal_bootstrap"):
+            self.terminal_bootstrap = bool(loss.terminal_bootstrap)
+
+    def _steps(self, batch: TensorDictBase) -> torch.Tensor | None:
+        """The batch's multi-step counts (the estimator's ``steps_to_next_obs`` entry), or ``None``."""
+        return batch.get(self._template_loss.value_estimator.tensor_keys.steps_to_next_obs, None)
+
     # -------------------------------------------------------------------------------- update
     def _compute(self, batch: TensorDictBase) -> tuple[dict, dict, list]:
         """``(losses, diagnostics, checks)`` of a step: ``[K]`` losses on the graph (the loss's
@@ -927,9 +947,7 @@ class StackedSQILUpdater(StackedLossUpdater):
         return cls(updaters, seeds=seeds, precision=precision, optimizer=optimizer, compile=compile)
 
     def _loss_settings(self, loss) -> dict:
-        return {"gamma": float(loss.value_estimator.gamma), "terminal_bootstrap": bool(loss.terminal_bootstrap),
-                "temperature": float(loss.temperature), "max_weight": loss.max_weight,
-                "steps_key": loss.value_estimator.tensor_keys.steps_to_next_obs}
+        return {**self._td_settings(loss), "temperature": float(loss.temperature), "max_weight": loss.max_weight}
 
     def _setup(self, updaters) -> None:
         loss = self._template_loss
@@ -940,8 +958,7 @@ class StackedSQILUpdater(StackedLossUpdater):
         if self._dists["actor_network"][0] != [obs_key]:
             raise NotImplementedError(f"The stacked SQIL needs a policy reading {obs_key!r} only, as the "
                                       "Q-function's observation.")
-        self.gamma = float(loss.value_estimator.gamma)
-        self.terminal_bootstrap = bool(loss.terminal_bootstrap)
+        self._setup_td()
         self._setup_weights()
 
     def _sample(self, obs: torch.Tensor, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -971,7 +988,7 @@ class StackedSQILUpdater(StackedLossUpdater):
         ok, action = _finite_rows(batch.get(keys.action))
         ok_next, next_action = self._sample(next_obs, action)
         ok_now, sampled = self._sample(obs, action)
-        steps = batch.get(self._template_loss.value_estimator.tensor_keys.steps_to_next_obs, None)
+        steps = self._steps(batch)
         loss_q, loss_actor, diag, td_error = self._losses_fn(
             obs, action, next_obs, next_action, sampled, batch.get(next_key(keys.reward)),
             batch.get(next_key(keys.terminated)), steps)
@@ -1050,15 +1067,11 @@ class StackedSMODICEUpdater(StackedLossUpdater):
     per_run = ("max_weight",)
 
     def _loss_settings(self, loss) -> dict:
-        return {"gamma": float(loss.value_estimator.gamma), "terminal_bootstrap": bool(loss.terminal_bootstrap),
-                "divergence": loss.divergence, "max_weight": loss.max_weight,
-                "steps_key": loss.value_estimator.tensor_keys.steps_to_next_obs}
+        return {**self._td_settings(loss), "divergence": loss.divergence, "max_weight": loss.max_weight}
 
     def _setup(self, updaters) -> None:
-        loss = self._template_loss
-        self.gamma = float(loss.value_estimator.gamma)
-        self.terminal_bootstrap = bool(loss.terminal_bootstrap)
-        self.divergence = loss.divergence
+        self._setup_td()
+        self.divergence = self._template_loss.divergence
         clips = [check_max_weight(c) for c in self.settings["max_weight"]]
         self._clip = None if all(c is None for c in clips) else torch.tensor(
             [math.inf if c is None else c for c in clips], device=self._device).unsqueeze(-1)
@@ -1074,7 +1087,7 @@ class StackedSMODICEUpdater(StackedLossUpdater):
         sel = {name: batch.get(key)[:, rows] for name, key in (
             ("obs", obs_key), ("next_obs", next_key(obs_key)), ("initial", keys.initial_observation),
             ("reward", next_key(keys.reward)), ("terminated", next_key(keys.terminated)))}
-        steps = batch.get(self._template_loss.value_estimator.tensor_keys.steps_to_next_obs, None)
+        steps = self._steps(batch)
         ok, action = _finite_rows(batch.get(keys.action)[:, rows])
         loss_value, loss_actor, diag = self._losses_fn(
             sel["obs"], sel["next_obs"], sel["initial"], sel["reward"], sel["terminated"],
@@ -1145,14 +1158,12 @@ class StackedDILOUpdater(StackedLossUpdater):
     per_run = ("temperature", "max_weight")
 
     def _loss_settings(self, loss) -> dict:
-        return {"gamma": float(loss.value_estimator.gamma), "lamda": loss.lamda, "beta": loss.beta,
-                "temperature": float(loss.temperature), "max_weight": loss.max_weight,
-                "steps_key": loss.value_estimator.tensor_keys.steps_to_next_obs}
+        return {**self._td_settings(loss), "lamda": loss.lamda, "beta": loss.beta,
+                "temperature": float(loss.temperature), "max_weight": loss.max_weight}
 
     def _setup(self, updaters) -> None:
-        loss = self._template_loss
-        self.gamma = float(loss.value_estimator.gamma)
-        self.lamda, self.beta = loss.lamda, loss.beta
+        self._setup_td()
+        self.lamda, self.beta = self._template_loss.lamda, self._template_loss.beta
         self._setup_weights()
 
     def _compute(self, batch):
@@ -1168,7 +1179,7 @@ class StackedDILOUpdater(StackedLossUpdater):
         background = ~flag & valid
         bg = as_rows(~flag)
         ok, action = _finite_rows(batch.get(keys.action)[:, bg])
-        steps = batch.get(self._template_loss.value_estimator.tensor_keys.steps_to_next_obs, None)
+        steps = self._steps(batch)
         loss_value, loss_actor, diag = self._losses_fn(
             batch.get(s_key), batch.get(next_s_key), batch.get(next_key(keys.next_next_observation)),
             batch.get(next_key(keys.terminated)), None if steps is None else steps.reshape(k, n), valid, expert,
