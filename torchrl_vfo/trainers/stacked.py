@@ -161,6 +161,46 @@ def _per_run(name: str, value, num_runs: int, check) -> list:
     return [check(v) for v in values]
 
 
+def check_engine_options(precision: str, optimizer: str) -> None:
+    """Refuses a stacked engine's ``precision`` or ``optimizer`` that is not one of
+    :data:`PRECISIONS` / :data:`OPTIMIZERS`."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}.")
+    if optimizer not in OPTIMIZERS:
+        raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}.")
+
+
+def check_run_index(run: int, num_runs: int) -> int:
+    """``int(run)``, or an ``IndexError`` where it is not a run of a ``num_runs``-run engine."""
+    if not 0 <= int(run) < num_runs:
+        raise IndexError(f"Run {run} out of range: this engine has {num_runs} runs.")
+    return int(run)
+
+
+def check_stacked_batch(batch: TensorDictBase, num_runs: int) -> None:
+    """Refuses a batch that is not ``[num_runs, B]`` (run ``k``'s batch at ``batch[k]``)."""
+    if batch.batch_dims != 2 or batch.batch_size[0] != num_runs:
+        raise ValueError(f"Expected a [{num_runs}, B] batch (one row of batches per run), got "
+                         f"{tuple(batch.batch_size)}.")
+
+
+def shared_expert_flag(batch: TensorDictBase, key, num_runs: int, sampler: str) -> torch.Tensor | None:
+    """The ``[B]`` expert flag of a ``[K, B]`` batch (``batch[key]``, ``[K, B, 1]`` bool, which
+    must flag the same rows in every run's batch: the runs share one computation), or ``None``
+    where the batch has none. ``sampler`` is named in the error (what draws such batches)."""
+    flag = batch.get(key, None)
+    if flag is None:
+        return None
+    if flag.dtype != torch.bool or flag.shape != (*batch.batch_size, 1):
+        raise ValueError(f"{key!r} must be a bool tensor of shape {(*batch.batch_size, 1)}, got {flag.dtype} "
+                         f"{tuple(flag.shape)}.")
+    first = flag[0]
+    if num_runs > 1 and not torch.equal(flag, first.expand_as(flag)):
+        raise ValueError("Every run's batch must flag the same rows as expert rows (the runs share one "
+                         f"computation): sample with {sampler}.")
+    return first.squeeze(-1)
+
+
 def clip_groups(max_weights: Sequence[float | None], device=None) -> list[tuple[float | None, torch.Tensor]]:
     """``[(clip, runs)]``: the runs (a tensor of indices) that share each AWR clip, in the order
     the clips first appear (what :func:`per_run_advantage_weights` vmaps over)."""
@@ -335,10 +375,7 @@ class StackedVfOUpdater:
         if not actors or len(actors) != len(value_networks):
             raise ValueError(f"Got {len(actors)} actors and {len(value_networks)} value networks: "
                              "give one of each per run (at least one run).")
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}.")
-        if optimizer not in OPTIMIZERS:
-            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}.")
+        check_engine_options(precision, optimizer)
         if target_update_interval < 1:
             raise ValueError(f"target_update_interval must be >= 1, got {target_update_interval}.")
         self.num_runs = k = len(actors)
@@ -467,9 +504,7 @@ class StackedVfOUpdater:
         ``k``'s mixed batch); returns a ``[K]`` tensordict of detached per-run losses and
         diagnostics (the entries of ``VfOUpdater.update``) and ``"failed"``."""
         k = self.num_runs
-        if batch.batch_dims != 2 or batch.batch_size[0] != k:
-            raise ValueError(f"Expected a [{k}, B] batch (one row of batches per run), got "
-                             f"{tuple(batch.batch_size)}.")
+        check_stacked_batch(batch, k)
         for key in _MASK_KEYS:
             if batch.get(key, None) is not None:
                 raise NotImplementedError(f"The stacked updater does not support validity masks ({key!r}).")
@@ -554,17 +589,8 @@ class StackedVfOUpdater:
     def _background_rows(self, batch: TensorDictBase):
         """The background rows (the same in every run's batch), as ``as_rows`` gives them, or
         ``None`` without an expert flag."""
-        flag = batch.get(self._keys["is_expert"], None)
-        if flag is None:
-            return None
-        if flag.dtype != torch.bool or flag.shape != (*batch.batch_size, 1):
-            raise ValueError(f"{self._keys['is_expert']!r} must be a bool tensor of shape "
-                             f"{(*batch.batch_size, 1)}, got {flag.dtype} {tuple(flag.shape)}.")
-        first = flag[0]
-        if self.num_runs > 1 and not torch.equal(flag, first.expand_as(flag)):
-            raise ValueError("Every run's batch must flag the same rows as expert rows (the runs share "
-                             "one computation): sample with StackedMixtureSampler.")
-        return as_rows(~first.squeeze(-1))
+        flag = shared_expert_flag(batch, self._keys["is_expert"], self.num_runs, "StackedMixtureSampler")
+        return None if flag is None else as_rows(~flag)
 
     def _weights(self, advantage: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """``advantage_weights`` of each run (its own temperature, clip, batch maximum and mean)."""
@@ -792,9 +818,7 @@ class StackedVfOUpdater:
         return names
 
     def _check_run(self, run: int) -> int:
-        if not 0 <= int(run) < self.num_runs:
-            raise IndexError(f"Run {run} out of range: this engine has {self.num_runs} runs.")
-        return int(run)
+        return check_run_index(run, self.num_runs)
 
     def state_dict(self) -> dict:
         """The whole engine: stacked networks, target networks, Adam, counters, failed runs."""

@@ -61,14 +61,16 @@ from torchrl_vfo.objectives.common import (
 from torchrl_vfo.objectives.dilo import chi_square_conjugate
 from torchrl_vfo.trainers.algorithms import LossUpdater
 from torchrl_vfo.trainers.stacked import (
-    OPTIMIZERS,
-    PRECISIONS,
     StackedMixtureSampler,
     StackedVfOUpdater,
     _per_run,
+    check_engine_options,
+    check_run_index,
+    check_stacked_batch,
     clip_groups,
     per_run_advantage_weights,
     run_view,
+    shared_expert_flag,
     stack_modules,
     stacked_policy_action,
 )
@@ -206,10 +208,7 @@ class StackedLossUpdater:
             if type(upd) is not LossUpdater or type(upd.loss) is not self.loss_class:
                 raise TypeError(f"{name} stacks LossUpdaters of {self.loss_class.__name__}; updater {i} is a "
                                 f"{type(upd).__name__} of {type(getattr(upd, 'loss', None)).__name__}.")
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}.")
-        if optimizer not in OPTIMIZERS:
-            raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}.")
+        check_engine_options(precision, optimizer)
         self.num_runs = k = len(updaters)
         self.precision = precision
         self.optimizer_impl = optimizer
@@ -401,19 +400,10 @@ class StackedLossUpdater:
     def _expert_flag(self, batch: TensorDictBase, required: bool = False) -> torch.Tensor | None:
         """The ``[B]`` expert flag (the same in every run's batch), or ``None`` without one."""
         key = self._keys.is_expert
-        flag = batch.get(key, None)
-        if flag is None:
-            if required:
-                raise KeyError(f"{type(self).__name__} needs the bool expert flag {key!r} on every row.")
-            return None
-        if flag.dtype != torch.bool or flag.shape != (*batch.batch_size, 1):
-            raise ValueError(f"{key!r} must be a bool tensor of shape {(*batch.batch_size, 1)}, got {flag.dtype} "
-                             f"{tuple(flag.shape)}.")
-        first = flag[0]
-        if self.num_runs > 1 and not torch.equal(flag, first.expand_as(flag)):
-            raise ValueError("Every run's batch must flag the same rows as expert rows (the runs share one "
-                             "computation): sample with StackedBaselineSampler.")
-        return first.squeeze(-1)
+        flag = shared_expert_flag(batch, key, self.num_runs, "StackedBaselineSampler")
+        if flag is None and required:
+            raise KeyError(f"{type(self).__name__} needs the bool expert flag {key!r} on every row.")
+        return flag
 
     def _per_run_weights(self, advantage: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """:func:`~torchrl_vfo.objectives.advantage_weights` of each run's ``[n]`` advantages with
@@ -467,9 +457,7 @@ class StackedLossUpdater:
         ``[K]`` tensordict of the detached per-run losses and diagnostics (the entries of the
         single-run ``LossUpdater.update``) and ``"failed"``."""
         k = self.num_runs
-        if batch.batch_dims != 2 or batch.batch_size[0] != k:
-            raise ValueError(f"Expected a [{k}, B] batch (one row of batches per run), got "
-                             f"{tuple(batch.batch_size)}.")
+        check_stacked_batch(batch, k)
         for key in self._mask_keys:
             if batch.get(key, None) is not None:
                 raise NotImplementedError(f"The stacked updaters do not support validity masks ({key!r}).")
@@ -721,9 +709,7 @@ class StackedLossUpdater:
         self._alive[run] = True
 
     def _check_run(self, run: int) -> int:
-        if not 0 <= int(run) < self.num_runs:
-            raise IndexError(f"Run {run} out of range: this engine has {self.num_runs} runs.")
-        return int(run)
+        return check_run_index(run, self.num_runs)
 
     def state_dict(self) -> dict:
         """The whole engine: stacked networks, target networks, Adam states, counters, failed runs."""
