@@ -244,6 +244,37 @@ def check_vfo_offline(cfg: DictConfig) -> None:
     validate(cfg, VFO_OFFLINE, extra)
 
 
+def _datasets(*kinds: str) -> dict:
+    """The ``datasets.*`` rules of a recipe that builds the SIBench datasets of ``kinds``
+    (``"demos"``, ``"ladder"``, ``"bimodal"``) itself."""
+    return {
+        **{f"datasets.{k}_episodes": POSITIVE for k in kinds},
+        **{f"datasets.{k}_seed": NON_NEGATIVE for k in kinds},
+        "datasets.demos_exploration": choice(*EXPLORATIONS),
+        "datasets.ladder_head": choice(*HEADS),
+    }
+
+
+# the settings of build_algorithm's networks, losses and optimiser, shared by the recipes that
+# train any registered algorithm (benchmark, self_improvement)
+ALGORITHM_SETTINGS = {
+    "network.head": choice(*HEADS),
+    "network.num_cells": int_list(),
+    "network.encoder": choice(*ENCODERS),
+    "loss.alpha": number(0, 1, optional=True),
+    "loss.gamma": GAMMA,
+    "loss.temperature": number(0, low_open=True),
+    "loss.max_weight": number(0, low_open=True, optional=True),
+    "loss.target_update_interval": POSITIVE,
+    "optim.lr": LEARNING_RATE,
+    "optim.batch_size": POSITIVE,
+}
+# the pretraining stages of the algorithms that have one (VfO-disc's discriminator, BCO's inverse model)
+PRETRAINING = {
+    "discriminator.steps": POSITIVE,
+    "bco.pretrain_steps": NON_NEGATIVE,
+}
+
 BENCHMARK = {
     "name": string(),
     "algorithm": Rule("one of the benchmark's algorithms (torchrl_vfo.trainers.ALGORITHMS)",
@@ -256,23 +287,10 @@ BENCHMARK = {
     "stack": boolean(),
     "precision": choice(*PRECISIONS),
     "root": string(),
-    **{f"datasets.{k}": POSITIVE for k in ("demos_episodes", "ladder_episodes", "bimodal_episodes")},
-    **{f"datasets.{k}": NON_NEGATIVE for k in ("demos_seed", "ladder_seed", "bimodal_seed")},
-    "datasets.demos_exploration": choice(*EXPLORATIONS),
-    "datasets.ladder_head": choice(*HEADS),
-    "network.head": choice(*HEADS),
-    "network.num_cells": int_list(),
-    "network.encoder": choice(*ENCODERS),
-    "loss.alpha": number(0, 1, optional=True),
-    "loss.gamma": GAMMA,
-    "loss.temperature": number(0, low_open=True),
-    "loss.max_weight": number(0, low_open=True, optional=True),
-    "loss.target_update_interval": POSITIVE,
-    "optim.lr": LEARNING_RATE,
-    "optim.batch_size": POSITIVE,
+    **_datasets("demos", "ladder", "bimodal"),
+    **ALGORITHM_SETTINGS,
     "optim.steps": POSITIVE,
-    "discriminator.steps": POSITIVE,
-    "bco.pretrain_steps": NON_NEGATIVE,
+    **PRETRAINING,
     **EVAL,
     "checkpoint.every": POSITIVE,
     "results_dir": string(),
@@ -425,22 +443,9 @@ SELF_IMPROVEMENT = {
     "stop_after": integer(0, optional=True),
     "collector": choice("rollout", "torchrl", "ray"),
     "root": string(),
-    **{f"datasets.{k}": POSITIVE for k in ("demos_episodes", "ladder_episodes")},
-    **{f"datasets.{k}": NON_NEGATIVE for k in ("demos_seed", "ladder_seed")},
-    "datasets.demos_exploration": choice(*EXPLORATIONS),
-    "datasets.ladder_head": choice(*HEADS),
-    "network.head": choice(*HEADS),
-    "network.num_cells": int_list(),
-    "network.encoder": choice(*ENCODERS),
-    "loss.alpha": number(0, 1, optional=True),
-    "loss.gamma": GAMMA,
-    "loss.temperature": number(0, low_open=True),
-    "loss.max_weight": number(0, low_open=True, optional=True),
-    "loss.target_update_interval": POSITIVE,
-    "optim.lr": LEARNING_RATE,
-    "optim.batch_size": POSITIVE,
-    "discriminator.steps": POSITIVE,
-    "bco.pretrain_steps": NON_NEGATIVE,
+    **_datasets("demos", "ladder"),
+    **ALGORITHM_SETTINGS,
+    **PRETRAINING,
     "eval.episodes": POSITIVE,
     "eval.num_envs": POSITIVE,
     "eval.exploration": choice(*EXPLORATIONS),
