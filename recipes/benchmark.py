@@ -9,6 +9,17 @@ Each run appends its final evaluation to ``results/<name>/runs.csv`` (one row pe
 skipped when that row exists, so an interrupted grid re-run continues where it stopped (an
 interrupted cell resumes from its checkpoint). Every cell is checked before any run starts.
 
+robosuite tasks (``task=Lift``, ``PickPlaceCan``, ``NutAssemblySquare``) run on the ladders
+``recipes/sibench.py task=Lift`` builds from scripted demonstrations; their return is the
+success (sparse reward, success ends the episode), so ``return_mean`` in ``runs.csv`` is the
+success rate, also written to its ``success_rate`` column (empty for the locomotion tasks).
+The paper's robomimic hyperparameters::
+
+    python recipes/benchmark.py +preset=robomimic task=Lift algorithm=vfo_bin level=5 name=robomimic
+
+(``network.num_cells=[1024,1024] loss.temperature=0.1 optim.weight_decay=0.1``, the file
+``config/preset/robomimic.yaml``).
+
 Cells that differ only in their seed are trained together in one process (``stack=true``, the
 default): a ``-m`` sweep ``seed=0,1,2`` becomes one job per other combination with
 ``seeds=[0,1,2]``, whose networks are stacked (:mod:`torchrl_vfo.trainers.stacked`,
@@ -39,7 +50,7 @@ from torchrl_vfo.checkpoint import (
 )
 from torchrl_vfo.data import evaluate_policies, evaluate_policy
 from torchrl_vfo.data.generation import action_spec_for
-from torchrl_vfo.data.sibench import cell_datasets
+from torchrl_vfo.data.sibench import cell_datasets, is_success_task
 from torchrl_vfo.data.store import load_dataset
 from torchrl_vfo.envs import task_spec
 from torchrl_vfo.evaluation.results import append_run, has_run
@@ -119,7 +130,8 @@ def build_cell(cfg: DictConfig, seed: int):
     return build_algorithm(
         cfg.algorithm, task_spec(cfg.task).obs_dim, action_spec_for(cfg.task), head=cfg.network.head,
         num_cells=tuple(cfg.network.num_cells), encoder=cfg.network.encoder, gamma=cfg.loss.gamma,
-        lr=cfg.optim.lr, temperature=cfg.loss.temperature, max_weight=cfg.loss.max_weight,
+        lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay, temperature=cfg.loss.temperature,
+        max_weight=cfg.loss.max_weight,
         target_update_interval=cfg.loss.target_update_interval, pretrain_steps=cfg.bco.pretrain_steps,
         num_steps=cfg.optim.steps,
     )
@@ -157,11 +169,15 @@ def record(cfg: DictConfig, spec, data: dict, row: dict, final: dict, run_dir: P
         "improvement": final["return_mean"] - data["background_card"]["return_mean"],
         "eval_episodes": final["num_episodes"], "wall_time_s": round(time.time() - t0, 1),
     })
+    if is_success_task(cfg.task):  # the return is the success (0/1): its mean is the success rate
+        row["success_rate"] = final["return_mean"]
+        extra = {"return_is_success": True, **extra}
     write_json(run_dir / "result.json", {**row, "history": history, "updates_per_s": updates_per_s, **extra})
     append_run(Path(cfg.runs_csv), row)
-    print(f"{spec.label} on {cfg.task} {cfg.data}={cfg.level} seed {row['seed']}: "
-          f"{final['return_mean']:.1f} ± {final['return_std']:.1f} (background {row['background_return']:.1f}, "
-          f"improvement {row['improvement']:+.1f}) -> {cfg.runs_csv}")
+    what, f = ("success rate ", ".2f") if is_success_task(cfg.task) else ("", ".1f")
+    print(f"{spec.label} on {cfg.task} {cfg.data}={cfg.level} seed {row['seed']}: {what}"
+          f"{final['return_mean']:{f}} ± {final['return_std']:{f}} (background {row['background_return']:{f}}, "
+          f"improvement {row['improvement']:+{f}}) -> {cfg.runs_csv}")
     return row
 
 
@@ -211,6 +227,10 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
         updaters.append(build_cell(cfg, seed)[0])
         discs.append(cell_discriminator(cfg, spec, data, run_dir))
     try:
+        if cfg.optim.weight_decay > 0 and spec.name not in ("vfo_bin", "vfo_disc", "awr"):
+            # the stacked baselines rebuild torch.optim.Adam (coupled L2) from the template's
+            # settings: AdamW's decoupled decay would silently become another regulariser
+            raise NotImplementedError("its stacked engine has no AdamW weight decay")
         # SQIL's policy samples come from a generator per run (seeded like its batches)
         engine = stack_updaters(updaters, precision=cfg.precision, **({"seeds": seeds} if spec.name == "sqil" else {}))
     except NotImplementedError as err:

@@ -2,6 +2,8 @@
 
     python recipes/sibench.py                       # HalfCheetah-v5 ladder at CPU scale
     python recipes/sibench.py task=all              # the four locomotion tasks
+    MUJOCO_GL=egl python recipes/sibench.py task=Lift   # a robosuite task: scripted demos, d = 1..200
+    python recipes/sibench.py task=robomimic        # Lift, PickPlaceCan, NutAssemblySquare
     python recipes/sibench.py ladder.episodes=1000 demos.episodes=1000 \
         'ladder.levels=[1,2,5,10,20,50,100,200,500,1000]' bimodal.episodes=1000 bimodal.points=11
 
@@ -9,6 +11,15 @@ Everything is cached under ``root`` (``$TORCHRL_VFO_DATA`` or ``data_cache``); r
 skips finished datasets and resumes interrupted ones from their last complete shard. Prints
 one table per task and ladder seed, writes ``<root>/<task>/ladder_s<seed>.json`` and draws
 the return distributions (the paper's Figure 1) as a PNG.
+
+A robosuite task has no shipped expert: its expert set is ``demos.episodes`` scripted
+demonstrations (:func:`~torchrl_vfo.envs.robosuite_demos.build_scripted_demos`, the same
+directory ``recipes/robosuite_demos.py`` writes, so demonstrations recorded there are reused),
+and the defaults ``demos.episodes=null`` / ``ladder.levels=null`` mean 200 demonstrations and
+``d in {1, 2, 5, 10, 20, 50, 100, 200}`` (100 and ``{1, ..., 100}`` for a locomotion task).
+The expert half of its bimodal mixtures is scripted-demonstrator episodes, the other half
+uniform-random actions. Its return is the success (sparse reward, success ends the episode):
+the tables show the success rate, which is the return mean.
 """
 from __future__ import annotations
 
@@ -27,12 +38,16 @@ from torchrl_vfo.data.sibench import (
     build_bimodal,
     build_ladder,
     check_levels,
+    default_demos_episodes,
+    default_levels,
     format_table,
+    is_success_task,
     non_monotonic_levels,
     resolve_tasks,
 )
 from torchrl_vfo.data.store import load_dataset
 from torchrl_vfo.envs import task_spec
+from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS
 from torchrl_vfo.evaluation import plot_return_distributions
 from torchrl_vfo.threads import configure_threads, poll_threads
 
@@ -40,13 +55,45 @@ sys.path.insert(0, str(Path(__file__).parent))
 import validation  # noqa: E402
 
 
+def task_settings(cfg: DictConfig, task: str) -> tuple[int, list[int]]:
+    """``(demos.episodes, ladder.levels)`` of ``task``, a null setting replaced by the task's
+    default (:func:`~torchrl_vfo.data.sibench.default_demos_episodes`,
+    :func:`~torchrl_vfo.data.sibench.default_levels`)."""
+    episodes = default_demos_episodes(task) if cfg.demos.episodes is None else int(cfg.demos.episodes)
+    levels = default_levels(task) if cfg.ladder.levels is None else [int(d) for d in cfg.ladder.levels]
+    return episodes, levels
+
+
 def check_config(cfg: DictConfig) -> list[str]:
     """Fails before any build with a message naming every bad setting, its value and what is
     allowed (:func:`validation.check_sibench`); returns the tasks."""
     validation.check_sibench(cfg)
     tasks = resolve_tasks(cfg.task)
-    check_levels(cfg.ladder.levels, cfg.demos.episodes)
+    for task in tasks:
+        episodes, levels = task_settings(cfg, task)
+        check_levels(levels, episodes)
+        if task in ROBOSUITE_TASKS and cfg.demos.source is None and cfg.expert_dir is not None:
+            raise ValueError(f"expert_dir={cfg.expert_dir} with task {task}: a robosuite task has no expert "
+                             "policy (its expert set is the scripted demonstrations); drop expert_dir.")
     return tasks
+
+
+def expert_demos(cfg: DictConfig, task: str, episodes: int, **kw) -> dict:
+    """The expert demonstrations of ``task``: ``demos.source``'s dataset, the scripted
+    demonstrations of a robosuite task, or the shipped expert's rollouts."""
+    if cfg.demos.source:  # an external expert dataset instead of the shipped expert
+        return expert_demos_from_source(
+            cfg.demos.source, cfg.root, task_spec(task).obs_dim, episodes,
+            minari_root=cfg.demos.minari_root, d4rl_root=cfg.demos.d4rl_root,
+        )
+    if task in ROBOSUITE_TASKS:
+        from torchrl_vfo.envs.robosuite_demos import build_scripted_demos
+
+        return build_scripted_demos(cfg.root, task, episodes, seed=cfg.demos.seed, progress=True)
+    return build_expert_demos(
+        cfg.root, task, episodes, seed=cfg.demos.seed, expert_dir=cfg.expert_dir,
+        exploration=cfg.demos.exploration, **kw,
+    )
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="sibench")
@@ -58,29 +105,24 @@ def main(cfg: DictConfig) -> None:
     ladders, bimodals, expert_returns = {}, {}, {}
     for task in tasks:
         t0 = time.time()
-        if cfg.demos.source:  # an external expert dataset instead of the shipped expert
-            demos = expert_demos_from_source(
-                cfg.demos.source, cfg.root, task_spec(task).obs_dim, cfg.demos.episodes,
-                minari_root=cfg.demos.minari_root, d4rl_root=cfg.demos.d4rl_root,
-            )
-        else:
-            demos = build_expert_demos(
-                cfg.root, task, cfg.demos.episodes, seed=cfg.demos.seed, expert_dir=cfg.expert_dir,
-                exploration=cfg.demos.exploration, **kw,
-            )
+        episodes, levels = task_settings(cfg, task)
+        demos = expert_demos(cfg, task, episodes, **kw)
         expert_returns[task] = load_dataset(demos["observations"], check_values=False)[1]["return_mean"]
+        what = "success rate and return" if is_success_task(task) else "return"
         for seed in cfg.ladder.seeds:
             poll_threads()
             rows = build_ladder(
-                cfg.root, task, demos, cfg.ladder.levels, cfg.ladder.episodes, seed=seed,
+                cfg.root, task, demos, levels, cfg.ladder.episodes, seed=seed,
                 head=cfg.ladder.head, num_cells=tuple(cfg.ladder.num_cells),
                 bc_steps=cfg.ladder.bc_steps, exploration=cfg.ladder.exploration, **kw,
             )
             ladders[f"{task} (seed {seed})"] = rows
-            print(f"\n## {task} ladder, seed {seed} ({cfg.ladder.episodes} episodes per level)\n")
+            print(f"\n## {task} ladder, seed {seed} ({cfg.ladder.episodes} episodes per level, "
+                  f"BC on d of {episodes} demos; {what})\n")
             print(format_table(rows, expert_return=expert_returns[task]))
+            fmt = ".2f" if is_success_task(task) else ".0f"
             for a, b, ra, rb in non_monotonic_levels(rows):
-                print(f"note: the return falls from d={a} ({ra:.0f}) to d={b} ({rb:.0f})")
+                print(f"note: the return falls from d={a} ({ra:{fmt}}) to d={b} ({rb:{fmt}})")
         if cfg.bimodal.enabled:
             poll_threads()
             rows = build_bimodal(
@@ -89,7 +131,7 @@ def main(cfg: DictConfig) -> None:
                 exploration=cfg.bimodal.exploration, **kw,
             )
             bimodals[f"{task} bimodal"] = rows
-            print(f"\n## {task} bimodal sweep ({cfg.bimodal.episodes} episodes per point)\n")
+            print(f"\n## {task} bimodal sweep ({cfg.bimodal.episodes} episodes per point; {what})\n")
             print(format_table(rows, level_name="expert fraction"))
         print(f"\n{task}: built or verified in {time.time() - t0:.0f} s")
     expert_by_panel = {name: expert_returns[name.split(" ")[0]] for name in ladders}

@@ -4,9 +4,13 @@
 #   python recipes/benchmark.py -m hydra/launcher=joblib algorithm=vfo_bin,bc,dilo level=1,5,20 seed=0,1
 # The datasets come from recipes/sibench.py with the same `datasets` settings; every cell of a
 # grid is checked before any run starts.
+# robosuite tasks (Lift, PickPlaceCan, NutAssemblySquare; the return is the success, 0/1): the
+# paper's robomimic hyperparameters are the preset `+preset=robomimic` (config/preset/robomimic.yaml:
+# network.num_cells=[1024,1024] loss.temperature=0.1 optim.weight_decay=0.1), e.g.
+#   python recipes/benchmark.py +preset=robomimic task=Lift algorithm=vfo_bin level=5
 name: cpu_small
 algorithm: vfo_bin        # vfo_bin | vfo_disc | awr | bc | bco | smodice | dilo | sqil
-task: HalfCheetah-v5
+task: HalfCheetah-v5      # a locomotion task, or Lift | PickPlaceCan | NutAssemblySquare (scripted demos)
 data: sibench             # sibench (ladder level = d) | bimodal (level = expert fraction)
 level: 2
 seed: 0
@@ -15,7 +19,7 @@ stack: true               # group a -m sweep over seed into stacked jobs (false:
 precision: fp32           # fp32 | bf16: the stacked jobs' forward passes (bf16 autocast, fp32 master weights)
 root: ${oc.env:TORCHRL_VFO_DATA,data_cache}
 datasets:                 # how recipes/sibench.py built them (defaults = its defaults)
-  demos_episodes: 100
+  demos_episodes: null    # null: the task's default (100; 200 scripted demos on a robosuite task)
   demos_seed: 0
   demos_exploration: deterministic
   ladder_episodes: 50
@@ -35,6 +39,7 @@ loss:
   target_update_interval: 200
 optim:
   lr: 3.0e-4
+  weight_decay: 0.0       # AdamW's decoupled weight decay when > 0 (paper: 0 on D4RL, 0.1 on robomimic)
   batch_size: 256
   steps: 20_000
 discriminator:

@@ -3,18 +3,20 @@
 # Defaults build one task's ladder on a 2-core CPU in minutes; the paper's scale is
 # demos.episodes=1000 ladder.levels=[1,2,5,10,20,50,100,200,500,1000] ladder.episodes=1000
 # bimodal.episodes=1000 (README: measured time and disk size).
-task: HalfCheetah-v5          # a task name, or "all" (HalfCheetah, Hopper, Walker2d, Ant v5)
+# a task name, "all" (HalfCheetah, Hopper, Walker2d, Ant v5) or "robomimic" (Lift, PickPlaceCan,
+# NutAssemblySquare: robosuite, no expert policy: the expert set is scripted demonstrations)
+task: HalfCheetah-v5
 root: ${oc.env:TORCHRL_VFO_DATA,data_cache}
 expert_dir: null              # null: the experts shipped in torchrl_vfo/data/experts
 demos:
-  episodes: 100               # expert demonstrations rolled out (observations-only + actions apart)
+  episodes: null              # expert demonstrations (observations-only + actions apart); null: 100, or 200 scripted ones on a robosuite task
   seed: 0
-  exploration: deterministic
+  exploration: deterministic   # the shipped expert's (a robosuite task's demonstrator has its own noise)
   source: null                # null: roll out the expert; or minari:<id> | d4rl:<id or .hdf5> | dataset:<dir>
   minari_root: null
   d4rl_root: null
 ladder:
-  levels: [1, 2, 5, 10, 20, 50, 100]   # d; levels above demos.episodes are refused
+  levels: null                # d; null: [1, 2, 5, 10, 20, 50, 100], or up to 200 on a robosuite task; levels above demos.episodes are refused
   episodes: 50                # background episodes per level (paper: 1000)
   seeds: [0]                  # one ladder per seed (BC training + rollouts)
   head: discrete              # BC policy head: discrete (101 bins) | tanh_normal
@@ -27,7 +29,8 @@ bimodal:
   episodes: 50                # episodes per point (paper: 1000)
   seed: 0
   # the expert half is expert demonstrations, as in the paper ("expert demonstrations and
-  # trajectories generated with a random policy"): rolled out like demos.* (other episodes)
+  # trajectories generated with a random policy"): rolled out like demos.* (other episodes);
+  # on a robosuite task, scripted-demonstrator episodes (failures kept)
   exploration: ${demos.exploration}
 num_envs: 16                  # environments stepped in lockstep per batched policy call
 chunk_episodes: 100           # episodes per shard (resume granularity, memory bound)

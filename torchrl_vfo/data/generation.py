@@ -29,6 +29,7 @@ from torchrl_vfo.data.store import (
     spec_bounds,
 )
 from torchrl_vfo.envs.gym import task_spec
+from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS
 from torchrl_vfo.modules import make_actor
 
 EXPERT_KEYS = ("observation", "episode", "step", ("next", "observation"), ("next", "terminated"),
@@ -36,9 +37,26 @@ EXPERT_KEYS = ("observation", "episode", "step", ("next", "observation"), ("next
 
 
 def action_spec_for(task: str) -> Bounded:
-    """The ``[-1, 1]^A`` action box of a locomotion task."""
+    """The ``[-1, 1]^A`` action box of a task (locomotion, or robosuite's ``OSC_POSE`` + gripper)."""
     dim = task_spec(task).action_dim
     return Bounded(-torch.ones(dim), torch.ones(dim), (dim,))
+
+
+def success_stats(task: str, returns) -> dict:
+    """``{"success_rate": ...}`` for a task whose return is its success (the robosuite tasks:
+    sparse reward 1 on success, and a success ends the episode, so each return is 0 or 1), the
+    fraction of episodes with a positive return; ``{}`` for any other task, whose cards keep
+    their return statistics only.
+
+    Examples:
+        >>> from torchrl_vfo.data.generation import success_stats
+        >>> success_stats("Lift", [1.0, 0.0, 0.0, 1.0]), success_stats("Hopper-v5", [3000.0])
+        ({'success_rate': 0.5}, {})
+    """
+    if task not in ROBOSUITE_TASKS:
+        return {}
+    returns = [float(r) for r in returns]
+    return {"success_rate": sum(r > 0 for r in returns) / max(len(returns), 1)}
 
 
 def select_episodes(data: TensorDictBase, num_episodes: int) -> TensorDictBase:
@@ -245,6 +263,7 @@ def build_bc_background(
         "episodes": num_episodes,
         "seed": seed,
         **return_stats(returns),
+        **success_stats(task, returns),
         "episode_returns": returns,
         "action_spec": spec_bounds(action_spec_for(task)),
     }

@@ -14,6 +14,7 @@ Layout under ``root/<task>/``::
 
     expert_n{N}_s{seed}_{exploration}/observations   expert demos, no action key
     expert_n{N}_s{seed}_{exploration}/actions        their actions (privileged baselines only)
+    scripted_n{N}_s{seed}/{observations,actions}     the same for a robosuite task (scripted)
     background_bc{d}_{head}_n{M}_s{seed}/            ladder level d (+ policy.pt)
     rollouts_{expert|random}_n{M}_s{seed}/           sources of the bimodal mixtures
     bimodal_e{pct}_n{M}_s{seed}/                     pct % expert episodes, the rest random
@@ -35,6 +36,7 @@ from torchrl_vfo.data.generation import (
     demos_path,
     ladder_path,
     rollout_into,
+    success_stats,
 )
 from torchrl_vfo.data.store import (
     ShardedBuild,
@@ -46,9 +48,62 @@ from torchrl_vfo.data.store import (
     spec_bounds,
 )
 from torchrl_vfo.envs.gym import LOCOMOTION_TASKS, task_spec
+from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS
 
 # The paper's ladder: BC on d demonstrations.
 PAPER_LEVELS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
+# recipes/sibench.py's CPU-scale ladder of a locomotion task (its 100 expert demos).
+DEFAULT_LEVELS = (1, 2, 5, 10, 20, 50, 100)
+# The robomimic ladder: 200 demonstrations per task (robomimic's proficient-human sets).
+ROBOMIMIC_LEVELS = (1, 2, 5, 10, 20, 50, 100, 200)
+# Every task SIBench can be built on; "all" is the locomotion tasks, "robomimic" the robosuite ones.
+SIBENCH_TASKS = tuple(LOCOMOTION_TASKS) + tuple(ROBOSUITE_TASKS)
+TASK_GROUPS = {"all": tuple(LOCOMOTION_TASKS), "robomimic": tuple(ROBOSUITE_TASKS)}
+
+
+def _check_sibench_task(task: str) -> None:
+    if task not in SIBENCH_TASKS:
+        raise ValueError(f"Unknown task {task!r}: expected one of {', '.join(SIBENCH_TASKS)}.")
+
+
+def is_success_task(task: str) -> bool:
+    """Whether ``task``'s return is its success (0/1): the sparse-reward robosuite tasks, whose
+    episodes end at the first success."""
+    return task in ROBOSUITE_TASKS
+
+
+def default_demos_episodes(task: str) -> int:
+    """The expert demonstrations a ladder is built from when ``demos.episodes`` is null: 100
+    (locomotion, CPU scale) or 200 (robosuite, the size of robomimic's PH sets).
+
+    Examples:
+        >>> from torchrl_vfo.data.sibench import default_demos_episodes, default_levels
+        >>> default_demos_episodes("Lift"), default_levels("Lift")
+        (200, [1, 2, 5, 10, 20, 50, 100, 200])
+        >>> default_demos_episodes("Hopper-v5"), default_levels("Hopper-v5")[-1]
+        (100, 100)
+    """
+    _check_sibench_task(task)
+    return 200 if task in ROBOSUITE_TASKS else 100
+
+
+def default_levels(task: str) -> list[int]:
+    """The ladder levels used when ``ladder.levels`` is null: :data:`ROBOMIMIC_LEVELS` for a
+    robosuite task, :data:`DEFAULT_LEVELS` for a locomotion one."""
+    _check_sibench_task(task)
+    return list(ROBOMIMIC_LEVELS if task in ROBOSUITE_TASKS else DEFAULT_LEVELS)
+
+
+def expert_demos_path(root, task: str, episodes: int, seed: int = 0, exploration: str = "deterministic") -> Path:
+    """The directory of a task's expert demonstrations: the shipped expert's rollouts
+    (:func:`~torchrl_vfo.data.generation.demos_path`) or, for a robosuite task, the scripted
+    demonstrations (:func:`~torchrl_vfo.envs.robosuite_demos.scripted_demos_path`, which have
+    no exploration mode)."""
+    if task in ROBOSUITE_TASKS:
+        from torchrl_vfo.envs.robosuite_demos import scripted_demos_path
+
+        return scripted_demos_path(root, task, episodes, seed)
+    return demos_path(root, task, episodes, seed, exploration)
 
 
 def bimodal_path(root, task: str, fraction: float, episodes: int, seed: int = 0) -> Path:
@@ -57,8 +112,12 @@ def bimodal_path(root, task: str, fraction: float, episodes: int, seed: int = 0)
 
 
 def resolve_tasks(task: str | Sequence[str]) -> list[str]:
-    """``"all"`` -> the four locomotion tasks; a name or a list -> checked names."""
-    tasks = list(LOCOMOTION_TASKS) if task == "all" else [task] if isinstance(task, str) else list(task)
+    """``"all"`` -> the four locomotion tasks, ``"robomimic"`` -> the three robosuite tasks; a
+    name or a list -> checked names."""
+    if isinstance(task, str):
+        tasks = list(TASK_GROUPS.get(task, [task]))
+    else:
+        tasks = list(task)
     for name in tasks:
         task_spec(name)  # unknown task -> clear error
     return tasks
@@ -102,8 +161,9 @@ def build_ladder(
 
     Args:
         root (path): data root.
-        task (str): locomotion task.
-        demos (dict): the expert demonstrations (:func:`~torchrl_vfo.data.generation.build_expert_demos`).
+        task (str): a locomotion or robosuite task (:data:`SIBENCH_TASKS`).
+        demos (dict): the expert demonstrations (:func:`~torchrl_vfo.data.generation.build_expert_demos`,
+            or :func:`~torchrl_vfo.envs.robosuite_demos.build_scripted_demos` for a robosuite task).
         levels (sequence of int): numbers of demonstrations ``d`` the BC policies are trained on.
         num_episodes (int): episodes rolled out per level (paper: 1000).
 
@@ -147,6 +207,7 @@ def _row(level, path: Path, card: dict) -> dict:
         "episodes": card["episodes"],
         "num_transitions": card["num_transitions"],
         **{k: card[k] for k in ("return_mean", "return_std", "return_min", "return_max")},
+        **({"success_rate": card["success_rate"]} if "success_rate" in card else {}),
         "episode_returns": card["episode_returns"],
     }
 
@@ -164,23 +225,37 @@ def build_rollouts(
     chunk_episodes: int = 100,
 ) -> Path:
     """Full TED rollouts (actions and rewards included) of the expert (``source="expert"``) or of
-    a uniform-random policy (``source="random"``): the two ends of the bimodal mixtures."""
+    a uniform-random policy (``source="random"``): the two ends of the bimodal mixtures.
+
+    On a robosuite task the expert is the scripted demonstrator
+    (:func:`~torchrl_vfo.envs.robosuite_demos.rollout_scripted`: every attempt kept, failures
+    included, as the shipped experts' rollouts are not filtered either; ``exploration`` does
+    not apply and is recorded as ``"scripted"``)."""
     if source not in ("expert", "random"):
         raise ValueError(f"Unknown rollout source {source!r}: expected 'expert' or 'random'.")
     path = Path(root) / task / f"rollouts_{source}_n{num_episodes}_s{seed}"
+    scripted = source == "expert" and task in ROBOSUITE_TASKS
+    if scripted:
+        exploration = "scripted"
     settings = {"kind": f"rollouts_{source}", "task": task, "episodes": num_episodes, "seed": seed,
                 "exploration": exploration if source == "expert" else "uniform"}
-    policy = None
-    if source == "expert":
+    policy, rollout = None, {}
+    if scripted:
+        from torchrl_vfo.envs.robosuite_demos import rollout_scripted
+
+        settings["expert"] = "scripted demonstrator (torchrl_vfo.envs.robosuite_demos)"
+        rollout = {"rollout": rollout_scripted}
+    elif source == "expert":
         settings["expert_card_return_mean"] = load_expert_card(task, expert_dir).get("return_mean")
     if cached(path, settings):
         return path
-    if source == "expert":
+    if source == "expert" and not scripted:
         policy, _ = load_expert(task, expert_dir)
     build = ShardedBuild(path, {**settings, "chunk_episodes": chunk_episodes})
     returns = rollout_into(build, task, policy, num_episodes, seed=seed + 104_729, exploration=exploration,
-                           num_envs=num_envs, chunk_episodes=chunk_episodes, desc=f"{source} rollouts")
-    card = {**settings, "source_policy": source, **return_stats(returns), "episode_returns": returns,
+                           num_envs=num_envs, chunk_episodes=chunk_episodes, desc=f"{source} rollouts", **rollout)
+    card = {**settings, "source_policy": settings.get("expert", source), **return_stats(returns),
+            **success_stats(task, returns), "episode_returns": returns,
             "action_spec": spec_bounds(action_spec_for(task))}
     return build.finalize(card)
 
@@ -212,7 +287,8 @@ def build_bimodal(
     ``exploration`` should be that of the demonstrations (``recipes/sibench.py`` passes
     ``demos.exploration``, deterministic by default), so the expert half is more episodes of the
     demonstrations' kind (other seeds than the demonstrations themselves). It is recorded in
-    every point's card, and a point built from other expert rollouts is refused.
+    every point's card, and a point built from other expert rollouts is refused. On a robosuite
+    task the expert half is scripted-demonstrator episodes (:func:`build_rollouts`).
 
     Returns one dict per point: ``level`` (the expert fraction), ``path``, return statistics.
     """
@@ -220,6 +296,8 @@ def build_bimodal(
         if not 0.0 <= f <= 1.0:
             raise ValueError(f"Bimodal expert fractions must lie in [0, 1], got {f}.")
     kw = {"seed": seed, "num_envs": num_envs, "chunk_episodes": chunk_episodes}
+    if task in ROBOSUITE_TASKS:
+        exploration = "scripted"
     sources = {
         "expert": build_rollouts(root, task, "expert", num_episodes, expert_dir=expert_dir,
                                  exploration=exploration, **kw),
@@ -247,7 +325,8 @@ def build_bimodal(
                 "random_episodes": num_episodes - n_expert,
                 "source_policy": f"{n_expert} expert + {num_episodes - n_expert} uniform-random episodes",
                 "sources": {k: str(v) for k, v in sources.items()},
-                **return_stats(returns), "episode_returns": returns, "episode_is_expert": is_expert,
+                **return_stats(returns), **success_stats(task, returns), "episode_returns": returns,
+                "episode_is_expert": is_expert,
                 "action_spec": spec_bounds(action_spec_for(task)),
             }
             torchrl_logger.info(f"Writing bimodal dataset {path.name}")
@@ -257,18 +336,42 @@ def build_bimodal(
     return rows
 
 
-def format_table(rows: list[dict], *, level_name: str = "d", expert_return: float | None = None) -> str:
-    """A markdown table of a ladder or a bimodal sweep (one row per level)."""
-    lines = [f"| {level_name} | episodes | transitions | return mean ± std | min | max |",
-             "|---|---|---|---|---|---|"]
+SUCCESS_NOTE = ("return = success: the reward is sparse (1 on success) and a success ends the episode, "
+                "so an episode's return is 0 or 1 and the return mean is the success rate")
+
+
+def format_table(rows: list[dict], *, level_name: str = "d", expert_return: float | None = None,
+                 success: bool | None = None) -> str:
+    """A markdown table of a ladder or a bimodal sweep (one row per level).
+
+    With ``success`` (default: whether the rows hold a ``success_rate``, as the robosuite
+    tasks' cards do) the table has a success-rate column, the returns get two decimals and a
+    note below says that the return is the success (:data:`SUCCESS_NOTE`).
+
+    Examples:
+        >>> from torchrl_vfo.data.sibench import format_table
+        >>> row = {"level": 1, "episodes": 4, "num_transitions": 900, "success_rate": 0.25,
+        ...        "return_mean": 0.25, "return_std": 0.43, "return_min": 0.0, "return_max": 1.0}
+        >>> print(format_table([row], expert_return=1.0).splitlines()[2])
+        | 1 | 4 | 900 | 25% | 0.25 ± 0.43 | 0.00 | 1.00 |
+    """
+    if success is None:
+        success = bool(rows) and all("success_rate" in r for r in rows)
+    fmt = ".2f" if success else ".0f"
+    head = f"| {level_name} | episodes | transitions | " + ("success rate | " if success else "")
+    lines = [head + "return mean ± std | min | max |", "|---|---|---|" + "---|" * (3 + success)]
     for r in rows:
         level = f"{r['level']:.2f}" if isinstance(r["level"], float) else str(r["level"])
+        rate = f"{100 * r['success_rate']:.0f}% | " if success else ""
         lines.append(
-            f"| {level} | {r['episodes']} | {r['num_transitions']} | {r['return_mean']:.0f} ± "
-            f"{r['return_std']:.0f} | {r['return_min']:.0f} | {r['return_max']:.0f} |"
+            f"| {level} | {r['episodes']} | {r['num_transitions']} | {rate}{r['return_mean']:{fmt}} ± "
+            f"{r['return_std']:{fmt}} | {r['return_min']:{fmt}} | {r['return_max']:{fmt}} |"
         )
     if expert_return is not None:
-        lines.append(f"| expert demos | | | {expert_return:.0f} | | |")
+        rate = f"{100 * expert_return:.0f}% | " if success else ""
+        lines.append(f"| expert demos | | | {rate}{expert_return:{fmt}} | | |")
+    if success:
+        lines.append(f"\n({SUCCESS_NOTE}.)")
     return "\n".join(lines)
 
 
@@ -290,7 +393,7 @@ def cell_datasets(
     data: str,
     level,
     *,
-    demos_episodes: int = 100,
+    demos_episodes: int | None = None,
     demos_seed: int = 0,
     demos_exploration: str = "deterministic",
     ladder_episodes: int = 50,
@@ -302,13 +405,27 @@ def cell_datasets(
     """The datasets of one benchmark cell: ``{"observations", "actions", "background"}`` paths.
 
     ``data="sibench"``: ``level`` is the ladder's ``d``; ``data="bimodal"``: the expert fraction.
+    ``demos_episodes=None``: the task's default (:func:`default_demos_episodes`: 100, or 200
+    scripted demonstrations on a robosuite task, whose expert set is
+    :func:`expert_demos_path`'s ``scripted_n{N}_s{seed}``).
     Raises naming the bad setting, or the missing datasets and the ``recipes/sibench.py``
     command that builds them. The keyword defaults are ``recipes/sibench.py``'s.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_vfo.data.sibench import cell_datasets
+        >>> try:
+        ...     cell_datasets(tempfile.mkdtemp(), "Lift", "sibench", 5)
+        ... except FileNotFoundError as err:
+        ...     print(str(err).split("Build them with: ")[1].split(" root=")[0])
+        python recipes/sibench.py task=Lift
     """
     task_spec(task)
     if data not in DATA_KINDS:
         raise ValueError(f"data={data!r}: expected one of {DATA_KINDS}.")
-    demos = demos_path(root, task, demos_episodes, demos_seed, demos_exploration)
+    if demos_episodes is None:
+        demos_episodes = default_demos_episodes(task)
+    demos = expert_demos_path(root, task, demos_episodes, demos_seed, demos_exploration)
     if data == "sibench":
         if float(level) != int(level) or int(level) <= 0:
             raise ValueError(f"level={level}: a SIBench level is a positive number of demonstrations.")

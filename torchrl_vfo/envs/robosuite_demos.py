@@ -481,6 +481,45 @@ def record_demos(
     return _to_ted(episodes), summary
 
 
+_TED_KEYS = ("observation", "action", "episode", "step", ("next", "observation"), ("next", "reward"),
+             ("next", "terminated"), ("next", "truncated"), ("next", "done"))
+
+
+def rollout_scripted(
+    task: str,
+    policy=None,
+    num_episodes: int = 1,
+    *,
+    num_envs: int = 1,
+    seed: int = 0,
+    exploration: str = "scripted",
+    noise: float = 1.0,
+) -> tuple[TensorDict, list[float]]:
+    """``num_episodes`` episodes of the scripted demonstrator, every attempt kept (failures
+    included), with the signature of :func:`~torchrl_vfo.data.rollout.rollout_episodes`, so
+    that :func:`~torchrl_vfo.data.generation.rollout_into` can build a dataset of them: the
+    expert half of a robosuite bimodal mixture (:func:`~torchrl_vfo.data.sibench.build_rollouts`).
+
+    Episode ``i`` is reset with seed ``seed + i``. ``policy``, ``num_envs`` and ``exploration``
+    are ignored (one env, the demonstrator's own noise ``noise``). Returns the flat TED
+    transitions with the keys of a policy rollout (``observation``, ``action``, ``episode``,
+    ``step``, ``("next", "observation" | "reward" | "terminated" | "truncated" | "done")``) and
+    the episode returns (the successes, 0 or 1).
+
+    Examples:
+        >>> import pytest
+        >>> _ = pytest.importorskip("robosuite")
+        >>> from torchrl_vfo.envs.robosuite_demos import rollout_scripted
+        >>> data, returns = rollout_scripted("Lift", None, 1, seed=0)
+        >>> returns, int(data["episode"].max())
+        ([1.0], 0)
+    """
+    data, _ = record_demos(task, num_episodes, seed=seed, only_successful=False, max_attempts=num_episodes,
+                           noise=noise)
+    returns = [float(data["next", "reward"][data["episode"] == e].sum()) for e in range(num_episodes)]
+    return data.select(*_TED_KEYS), returns
+
+
 def _run_episode(env: RobosuiteGymEnv, demo: ScriptedDemonstrator, seed: int) -> tuple[dict, bool]:
     obs, info = env.reset(seed=seed)
     demo.reset(info["obs"], np.random.default_rng(seed))

@@ -92,6 +92,9 @@ class LossUpdater:
 
     Keyword Args:
         lr (float): Adam learning rate. Defaults to ``3e-4`` (paper).
+        weight_decay (float): with ``weight_decay > 0`` the optimisers are AdamW with this
+            decoupled weight decay, as :class:`~torchrl_vfo.trainers.VfOUpdater`'s (paper: 0 on
+            D4RL, 0.1 on robomimic). Defaults to ``0`` (Adam).
         target_updater: e.g. :class:`~torchrl.objectives.HardUpdate`, stepped after each update.
         phases (list, optional): ``[(num_steps, ["loss_x", ...]), ...]``: which outputs are
             optimised during consecutive phases (BCO(0): the inverse model first, then the
@@ -115,9 +118,11 @@ class LossUpdater:
         ['loss_bc']
     """
 
-    def __init__(self, loss, groups: dict, *, lr: float = 3e-4, target_updater=None, phases=None) -> None:
+    def __init__(self, loss, groups: dict, *, lr: float = 3e-4, weight_decay: float = 0.0, target_updater=None,
+                 phases=None) -> None:
         self.loss = loss
-        self.optimizers = {k: torch.optim.Adam(list(p.values(True, True)), lr=lr) for k, p in groups.items()}
+        opt, kwargs = (torch.optim.AdamW, {"weight_decay": float(weight_decay)}) if weight_decay > 0 else (torch.optim.Adam, {})
+        self.optimizers = {k: opt(list(p.values(True, True)), lr=lr, **kwargs) for k, p in groups.items()}
         self.target_updater = target_updater
         self.phases = list(phases or [])
         self.step_count = 0
@@ -192,6 +197,7 @@ def build_algorithm(
     encoder: str = "none",
     gamma: float = 0.99,
     lr: float = 3e-4,
+    weight_decay: float = 0.0,
     temperature: float = 1.0,
     max_weight: float | None = None,
     target_update_interval: int = 200,
@@ -204,7 +210,8 @@ def build_algorithm(
     ``temperature``/``max_weight`` are the AWR weights of VfO, AWR and SQIL (DILO uses its own
     temperature, 10; ``max_weight=None``: the paper's unclipped weight); each algorithm's
     terminal convention is its :attr:`AlgorithmSpec.terminal_bootstrap`; ``pretrain_steps`` is BCO's inverse-model phase, which comes out of the
-    ``num_steps`` updates (checked by :func:`check_schedule` when ``num_steps`` is given).
+    ``num_steps`` updates (checked by :func:`check_schedule` when ``num_steps`` is given);
+    ``weight_decay > 0`` makes every optimiser AdamW with that decay (paper: 0.1 on robomimic).
 
     Examples:
         >>> from torchrl_vfo.data.generation import action_spec_for
@@ -223,26 +230,27 @@ def build_algorithm(
         value = make_value_network(obs_dim, cells, encoder=encoder)
         return VfOUpdater(actor, value, gamma=gamma, temperature=temperature, max_weight=max_weight,
                           terminal_bootstrap=spec.terminal_bootstrap,
-                          target_update_interval=target_update_interval, lr=lr), actor
+                          target_update_interval=target_update_interval, lr=lr,
+                          weight_decay=weight_decay), actor
     if spec.name == "bc":
         loss = SingleForwardBCLoss(actor)
-        return LossUpdater(loss, {"loss_bc": loss.actor_network_params}, lr=lr), actor
+        return LossUpdater(loss, {"loss_bc": loss.actor_network_params}, lr=lr, weight_decay=weight_decay), actor
     if spec.name == "bco":
         inverse = make_inverse_dynamics_model(head, obs_dim, action_spec, cells, encoder=encoder, **actor_kwargs)
         loss = BCOLoss(actor, inverse)
         groups = {"loss_inverse": loss.inverse_model_params, "loss_actor": loss.actor_network_params}
         phases = [(pretrain_steps, ["loss_inverse"]), (1, ["loss_actor"])]
-        return LossUpdater(loss, groups, lr=lr, phases=phases), actor
+        return LossUpdater(loss, groups, lr=lr, weight_decay=weight_decay, phases=phases), actor
     if spec.name == "smodice":
         loss = SMODICELoss(actor, make_value_network(obs_dim, cells, encoder=encoder), max_weight=max_weight)
         loss.make_value_estimator(gamma=gamma)
         groups = {"loss_value": loss.value_network_params, "loss_actor": loss.actor_network_params}
-        return LossUpdater(loss, groups, lr=lr), actor
+        return LossUpdater(loss, groups, lr=lr, weight_decay=weight_decay), actor
     if spec.name == "dilo":
         loss = DILOLoss(actor, make_pair_value_network(obs_dim, cells, encoder=encoder), max_weight=max_weight)
         loss.make_value_estimator(gamma=gamma)
         groups = {"loss_value": loss.value_network_params, "loss_actor": loss.actor_network_params}
-        return LossUpdater(loss, groups, lr=lr), actor
+        return LossUpdater(loss, groups, lr=lr, weight_decay=weight_decay), actor
     q = make_value_network(obs_dim + act_dim, cells, encoder=encoder, in_keys=["observation", "action"],
                            out_key="state_action_value")
     loss = OfflineSQILLoss(actor, q, temperature=temperature, max_weight=max_weight,
@@ -250,7 +258,7 @@ def build_algorithm(
     loss.make_value_estimator(gamma=gamma)
     target = PeriodicHardUpdate(loss, value_network_update_interval=target_update_interval)
     groups = {"loss_qvalue": loss.value_network_params, "loss_actor": loss.actor_network_params}
-    return LossUpdater(loss, groups, lr=lr, target_updater=target), actor
+    return LossUpdater(loss, groups, lr=lr, weight_decay=weight_decay, target_updater=target), actor
 
 
 def make_sampler(

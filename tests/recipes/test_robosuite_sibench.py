@@ -1,0 +1,133 @@
+"""SIBench on the robosuite tasks: a tiny Lift ladder from scripted demonstrations
+(recipes/sibench.py) and benchmark cells on it (recipes/benchmark.py), plus the pieces that
+need no robosuite (task defaults, success tables, dataset paths, config checks)."""
+from __future__ import annotations
+
+import importlib.util
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from omegaconf import OmegaConf
+
+from torchrl_vfo.data.generation import success_stats
+from torchrl_vfo.data.sibench import (
+    ROBOMIMIC_LEVELS,
+    SUCCESS_NOTE,
+    cell_datasets,
+    default_demos_episodes,
+    default_levels,
+    format_table,
+    resolve_tasks,
+)
+from torchrl_vfo.data.store import load_dataset
+from torchrl_vfo.evaluation.results import read_runs
+
+ROOT = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(ROOT / "recipes"))
+import validation  # noqa: E402
+
+needs_robosuite = pytest.mark.skipif(importlib.util.find_spec("robosuite") is None,
+                                     reason="robosuite is not installed (pip install robosuite==1.5.1)")
+# 3 scripted demos, d in {1, 2}, 2 background episodes per rung, 8-unit BC policies
+TINY = ["task=Lift", "demos.episodes=3", "ladder.levels=[1,2]", "ladder.episodes=2", "ladder.bc_steps=3",
+        "ladder.num_cells=[8]", "bimodal.episodes=2", "bimodal.points=2", "num_envs=2", "chunk_episodes=1",
+        "threads=1"]
+
+
+def test_task_defaults_and_groups():
+    assert default_demos_episodes("Lift") == 200 and default_levels("NutAssemblySquare") == list(ROBOMIMIC_LEVELS)
+    assert default_demos_episodes("Hopper-v5") == 100 and default_levels("Hopper-v5") == [1, 2, 5, 10, 20, 50, 100]
+    assert resolve_tasks("robomimic") == ["Lift", "PickPlaceCan", "NutAssemblySquare"]
+    assert success_stats("PickPlaceCan", [0.0, 1.0, 1.0, 1.0]) == {"success_rate": 0.75}
+    assert success_stats("Hopper-v5", [1.0]) == {}
+
+
+def test_success_table_and_locomotion_table_unchanged():
+    row = {"level": 2, "episodes": 4, "num_transitions": 1000, "return_mean": 0.5, "return_std": 0.5,
+           "return_min": 0.0, "return_max": 1.0}
+    table = format_table([{**row, "success_rate": 0.5}], expert_return=1.0)
+    assert "| success rate |" in table and "| 2 | 4 | 1000 | 50% | 0.50 ± 0.50 | 0.00 | 1.00 |" in table
+    assert "| expert demos | | | 100% | 1.00 | | |" in table and SUCCESS_NOTE in table
+    plain = format_table([row])
+    assert "success" not in plain and "| 2 | 4 | 1000 | 0 ± 0 | 0 | 1 |" in plain
+
+
+def test_cell_datasets_reads_the_scripted_demos(tmp_path):
+    with pytest.raises(FileNotFoundError) as err:
+        cell_datasets(tmp_path, "Lift", "sibench", 5)
+    assert "scripted_n200_s0/observations" in str(err.value) and "demos.episodes=200" in str(err.value)
+    with pytest.raises(FileNotFoundError) as err:
+        cell_datasets(tmp_path, "Hopper-v5", "sibench", 5)
+    assert "expert_n100_s0_deterministic" in str(err.value)
+
+
+def test_configs_accept_robosuite_tasks_and_the_robomimic_preset():
+    sibench = OmegaConf.load(ROOT / "recipes" / "config" / "sibench.yaml")
+    for task in ("Lift", "robomimic", ["PickPlaceCan", "Hopper-v5"]):
+        validation.check_sibench(OmegaConf.merge(sibench, {"task": task, "root": "x", "figure": "x.png"}))
+    with pytest.raises(validation.ConfigError, match="task='Pong'"):
+        validation.check_sibench(OmegaConf.merge(sibench, {"task": "Pong", "root": "x", "figure": "x.png"}))
+    preset = OmegaConf.load(ROOT / "recipes" / "config" / "preset" / "robomimic.yaml")
+    assert OmegaConf.to_container(preset) == {"network": {"num_cells": [1024, 1024]}, "loss": {"temperature": 0.1},
+                                              "optim": {"weight_decay": 0.1}}
+    bench = OmegaConf.load(ROOT / "recipes" / "config" / "benchmark.yaml")
+    assert bench.optim.weight_decay == 0.0 and bench.datasets.demos_episodes is None
+
+
+@pytest.fixture(scope="module")
+def lift_root(tmp_path_factory):
+    root = tmp_path_factory.mktemp("lift")
+    out = subprocess.run([sys.executable, str(ROOT / "recipes" / "sibench.py"), f"root={root / 'data'}",
+                          f"hydra.run.dir={root / 'hydra'}", *TINY],
+                         capture_output=True, text=True, timeout=600, cwd=ROOT,
+                         env={**__import__("os").environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"})
+    assert out.returncode == 0, out.stderr[-3000:]
+    return root, out.stdout
+
+
+@needs_robosuite
+def test_lift_ladder_from_scripted_demos(lift_root):
+    root, stdout = lift_root
+    data = root / "data" / "Lift"
+    assert "## Lift ladder, seed 0" in stdout and "## Lift bimodal sweep" in stdout
+    table = stdout.split("## Lift ladder, seed 0")[1].split("## Lift bimodal")[0]
+    assert "| success rate |" in table and "| 1 | 2 |" in table and "| 2 | 2 |" in table
+    assert "| expert demos | | | 100% | 1.00 |" in table and SUCCESS_NOTE in table
+    _, demo_card = load_dataset(data / "scripted_n3_s0" / "observations", check_values=False)
+    assert demo_card["source_policy"].startswith("scripted demonstrator") and demo_card["episodes"] == 3
+    for d in (1, 2):
+        background, card = load_dataset(data / f"background_bc{d}_discrete_n2_s0", required_keys=("action",))
+        assert card["num_demos"] == d and card["episodes"] == 2 and background["observation"].shape[-1] == 19
+        assert card["success_rate"] == sum(r > 0 for r in card["episode_returns"]) / 2 == card["return_mean"]
+    index = json.loads((data / "ladder_s0.json").read_text())
+    assert [lv["level"] for lv in index["levels"]] == [1, 2] and "success_rate" in index["levels"][0]
+    _, expert_half = load_dataset(data / "bimodal_e100_n2_s0", check_values=False)
+    assert expert_half["expert_episodes"] == 2 and expert_half["expert_exploration"] == "scripted"
+    assert "success_rate" in expert_half
+    _, rollouts = load_dataset(data / "rollouts_expert_n2_s0", check_values=False)
+    assert rollouts["source_policy"].startswith("scripted demonstrator")
+
+
+@needs_robosuite
+def test_benchmark_cells_on_the_lift_ladder(lift_root):
+    root, _ = lift_root
+    results = root / "results"
+    cmd = [sys.executable, str(ROOT / "recipes" / "benchmark.py"), "-m", f"root={root / 'data'}",
+           f"results_dir={results}", "task=Lift", "+preset=robomimic", "network.num_cells=[8]",
+           "datasets.demos_episodes=3", "datasets.ladder_episodes=2", "datasets.bimodal_episodes=2",
+           "optim.steps=4", "optim.batch_size=8", "eval.every=1000", "eval.episodes=1", "eval.final_episodes=1",
+           "eval.num_envs=1", "checkpoint.every=1000", "algorithm=vfo_bin,bc", "level=1"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT,
+                         env={**__import__("os").environ, "OMP_NUM_THREADS": "1"})
+    assert out.returncode == 0, out.stderr[-4000:]
+    rows = read_runs(results / "runs.csv")
+    assert sorted(r["algorithm"] for r in rows) == ["bc", "vfo_bin"]
+    for r in rows:
+        assert r["task"] == "Lift" and r["temperature"] == 0.1 and r["expert_return"] == 1.0
+        assert r["success_rate"] == r["return_mean"] and 0.0 <= r["success_rate"] <= 1.0
+    config = OmegaConf.load(next((results / "runs").glob("*algorithm=vfo_bin*")) / "config.yaml")
+    assert config.optim.weight_decay == 0.1 and list(config.network.num_cells) == [8]
+    assert "success rate" in out.stdout
