@@ -22,7 +22,7 @@ from typing import Any
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from torchrl_vfo.data.mixture import STORAGES
-from torchrl_vfo.data.sibench import DATA_KINDS
+from torchrl_vfo.data.sibench import DATA_KINDS, SIBENCH_TASKS, TASK_GROUPS
 from torchrl_vfo.envs import LOCOMOTION_TASKS
 from torchrl_vfo.modules.networks import ENCODERS, POLICY_HEADS
 from torchrl_vfo.objectives.value import LOSS_FUNCTIONS
@@ -161,6 +161,9 @@ LEARNING_RATE = number(0, low_open=True)
 GAMMA = number(0, 1, high_open=True)
 OPTIONAL_PATH = string(optional=True)
 TASK = Rule(f"a known task, one of {', '.join(map(repr, LOCOMOTION_TASKS))}", lambda v: v in LOCOMOTION_TASKS)
+# the recipes built on SIBench datasets (sibench, benchmark) also know the robosuite tasks,
+# whose expert set is scripted demonstrations; the others need a shipped expert policy
+SIBENCH_TASK = Rule(f"a known task, one of {', '.join(map(repr, SIBENCH_TASKS))}", lambda v: v in SIBENCH_TASKS)
 
 EVAL = {
     "eval.every": POSITIVE,
@@ -279,7 +282,7 @@ BENCHMARK = {
     "name": string(),
     "algorithm": Rule("one of the benchmark's algorithms (torchrl_vfo.trainers.ALGORITHMS)",
                       lambda v: v in _algorithms()),
-    "task": TASK,
+    "task": SIBENCH_TASK,
     "data": choice(*DATA_KINDS),
     "level": number(0),
     "seed": NON_NEGATIVE,
@@ -288,7 +291,9 @@ BENCHMARK = {
     "precision": choice(*PRECISIONS),
     "root": string(),
     **_datasets("demos", "ladder", "bimodal"),
+    "datasets.demos_episodes": integer(1, optional=True),  # null: the task's default (100, robosuite 200)
     **ALGORITHM_SETTINGS,
+    "optim.weight_decay": number(0),
     "optim.steps": POSITIVE,
     **PRETRAINING,
     **EVAL,
@@ -319,18 +324,19 @@ def check_benchmark(cfg: DictConfig) -> None:
 
 
 SIBENCH = {
-    "task": Rule(f"a known task, one of {', '.join(map(repr, LOCOMOTION_TASKS))}, 'all', or a list of them",
-                 lambda v: v == "all" or v in LOCOMOTION_TASKS
-                 or (isinstance(v, (list, ListConfig)) and len(v) > 0 and all(t in LOCOMOTION_TASKS for t in v))),
+    "task": Rule(f"a known task, one of {', '.join(map(repr, SIBENCH_TASKS))}, "
+                 f"{', '.join(repr(g) for g in sorted(TASK_GROUPS, reverse=True))}, or a list of them",
+                 lambda v: v in TASK_GROUPS or v in SIBENCH_TASKS
+                 or (isinstance(v, (list, ListConfig)) and len(v) > 0 and all(t in SIBENCH_TASKS for t in v))),
     "root": string(),
     "expert_dir": OPTIONAL_PATH,
-    "demos.episodes": POSITIVE,
+    "demos.episodes": integer(1, optional=True),  # null: the task's default (100, robosuite 200)
     "demos.seed": NON_NEGATIVE,
     "demos.exploration": choice(*EXPLORATIONS),
     "demos.source": OPTIONAL_PATH,
     "demos.minari_root": OPTIONAL_PATH,
     "demos.d4rl_root": OPTIONAL_PATH,
-    "ladder.levels": int_list(),
+    "ladder.levels": Rule(int_list().allowed, int_list().test, optional=True),  # null: the task's default
     "ladder.episodes": POSITIVE,
     "ladder.seeds": Rule("a non-empty list of integers >= 0",
                          lambda v: isinstance(v, (list, ListConfig)) and len(v) > 0
@@ -354,12 +360,20 @@ SIBENCH = {
 def check_sibench(cfg: DictConfig) -> None:
     """recipes/sibench.py's settings (the ladder levels against the demos as well)."""
     extra = []
-    if _valid(cfg, SIBENCH, "ladder.levels", "demos.episodes"):
-        too_many = [d for d in cfg.ladder.levels if d > cfg.demos.episodes]
-        if too_many:
-            extra.append(f"ladder.levels={list(cfg.ladder.levels)}: levels {too_many} exceed demos.episodes="
-                         f"{cfg.demos.episodes}")
-        if len(set(cfg.ladder.levels)) != len(cfg.ladder.levels):
+    if _valid(cfg, SIBENCH, "task", "ladder.levels", "demos.episodes"):
+        # a null demos.episodes / ladder.levels is each task's default (torchrl_vfo.data.sibench)
+        from torchrl_vfo.data.sibench import default_demos_episodes, default_levels, resolve_tasks
+
+        for task in resolve_tasks(OmegaConf.to_object(cfg.task) if isinstance(cfg.task, ListConfig) else cfg.task):
+            episodes = default_demos_episodes(task) if cfg.demos.episodes is None else cfg.demos.episodes
+            levels = default_levels(task) if cfg.ladder.levels is None else list(cfg.ladder.levels)
+            too_many = [d for d in levels if d > episodes]
+            if too_many:
+                null = " (null: the task's default)" if cfg.demos.episodes is None else ""
+                extra.append(f"ladder.levels={levels if cfg.ladder.levels is not None else None}: levels "
+                             f"{too_many} exceed demos.episodes={episodes}{null} for {task}")
+                break
+        if cfg.ladder.levels is not None and len(set(cfg.ladder.levels)) != len(cfg.ladder.levels):
             extra.append(f"ladder.levels={list(cfg.ladder.levels)}: expected distinct levels")
     validate(cfg, SIBENCH, extra)
 
