@@ -39,6 +39,35 @@ def _finish_returns_figure(plt, fig, ax, path: Path, background_return, expert_r
     return path
 
 
+def _task_panels(plt, path, tasks: list, width: float):
+    """``(path, fig, axes)``: a row of one panel per task (one empty panel without tasks), each
+    ``width`` wide, for a figure saved at ``path`` (its folder made)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    n = max(len(tasks), 1)
+    fig, axes = plt.subplots(1, n, figsize=(width * n, 3.8), squeeze=False)
+    return path, fig, axes
+
+
+def _label_panel(ax, title: str, xlabel: str, ylabel: str) -> None:
+    """A task panel's title, axis labels, grid and (small) legend."""
+    ax.set_title(title)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+
+
+def _finish_panels(plt, fig, path: Path, title: str) -> Path:
+    """The suptitle of a figure of panels; saves it as a PNG and closes it."""
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = _save(fig, path)
+    plt.close(fig)
+    return path
+
+
 def plot_learning_curve(
     history: list[dict],
     path: str | Path,
@@ -160,12 +189,7 @@ def plot_return_distributions(
         ax.set_xlabel(level_name)
         ax.set_ylabel("episode return")
         ax.grid(alpha=0.3)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = _save(fig, path)
-    plt.close(fig)
-    return path
+    return _finish_panels(plt, fig, path, title)
 
 
 def plot_benchmark(
@@ -193,10 +217,8 @@ def plot_benchmark(
     from torchrl_vfo.evaluation.results import aggregate
 
     plt = _pyplot()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tasks = sorted({r["task"] for r in rows})
-    fig, axes = plt.subplots(1, max(len(tasks), 1), figsize=(4.5 * max(len(tasks), 1), 3.8), squeeze=False)
+    path, fig, axes = _task_panels(plt, path, tasks, 4.5)
     metric = "improvement" if relative else "return_mean"
     for ax, task in zip(axes[0], tasks):
         stats = aggregate([r for r in rows if r["task"] == task], by=(group, "level"))
@@ -214,17 +236,8 @@ def plot_benchmark(
             lo = min(s["background_return_mean"] for s in stats) if stats else 0
             hi = max(s["background_return_mean"] for s in stats) if stats else 1
             ax.plot([lo, hi], [lo, hi], color="k", lw=0.8, ls="--", label="background data")
-        ax.set_title(task)
-        ax.set_xlabel("background data return")
-        ax.set_ylabel("improvement over the data" if relative else "return")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="best")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = _save(fig, path)
-    plt.close(fig)
-    return path
+        _label_panel(ax, task, "background data return", "improvement over the data" if relative else "return")
+    return _finish_panels(plt, fig, path, title)
 
 
 def plot_self_improvement(
@@ -253,10 +266,8 @@ def plot_self_improvement(
     import numpy as np
 
     plt = _pyplot()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     tasks = sorted({r["task"] for r in rows})
-    fig, axes = plt.subplots(1, max(len(tasks), 1), figsize=(4.8 * max(len(tasks), 1), 3.8), squeeze=False)
+    path, fig, axes = _task_panels(plt, path, tasks, 4.8)
     for ax, task in zip(axes[0], tasks):
         mine = [r for r in rows if r["task"] == task]
         for i, algorithm in enumerate(sorted({r["algorithm"] for r in mine})):
@@ -274,14 +285,5 @@ def plot_self_improvement(
             ax.axhline(float(np.mean(seed_data)), color="tab:gray", ls="--", label="seed data")
         if experts:
             ax.axhline(float(np.mean(experts)), color="tab:green", ls=":", label="expert")
-        ax.set_title(task)
-        ax.set_xlabel("self-improvement iteration")
-        ax.set_ylabel("policy return")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7, loc="best")
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = _save(fig, path)
-    plt.close(fig)
-    return path
+        _label_panel(ax, task, "self-improvement iteration", "policy return")
+    return _finish_panels(plt, fig, path, title)
