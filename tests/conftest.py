@@ -61,6 +61,21 @@ def assert_td_unchanged(before: TensorDict, after: TensorDict, new_keys=("td_err
         torch.testing.assert_close(before.get(key), after.get(key), equal_nan=True)
 
 
+def assert_refuses_unstackable_batches(engine, batch: TensorDict) -> None:
+    """A two-run stacked engine refuses a ``[2, B]`` batch whose runs flag different expert rows,
+    one with a validity mask, and a batch that is not ``[2, B]``."""
+    shifted = batch.clone()
+    shifted["is_expert"][1] = shifted["is_expert"][1].roll(1, 0)
+    with pytest.raises(ValueError, match="same rows"):
+        engine.update(shifted)
+    masked = batch.clone()
+    masked["collector", "mask"] = torch.ones(*batch.batch_size, dtype=torch.bool)
+    with pytest.raises(NotImplementedError, match="mask"):
+        engine.update(masked)
+    with pytest.raises(ValueError, match="2, B"):
+        engine.update(batch[0])
+
+
 @pytest.fixture(scope="session")
 def tiny_experts(tmp_path_factory):
     """Untrained 16-unit 'experts' for HalfCheetah-v5 and Hopper-v5 (fast stand-ins for the

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from conftest import make_transitions
+from conftest import assert_refuses_unstackable_batches, make_transitions
 from tensordict import TensorDict
 from torch import nn
 
@@ -288,16 +288,7 @@ def test_bf16_precision_keeps_float32_weights_and_losses(spec):
 def test_refuses_batches_it_cannot_stack(spec):
     engine = StackedVfOUpdater.from_updaters([make_updater(spec, 0), make_updater(spec, 1)])
     batch = StackedMixtureSampler(make_rb(), seeds=[0, 1]).sample()
-    with pytest.raises(ValueError, match="2, B"):
-        engine.update(batch[0])
-    shifted = batch.clone()
-    shifted["is_expert"][1] = shifted["is_expert"][1].roll(1, 0)
-    with pytest.raises(ValueError, match="same rows"):
-        engine.update(shifted)
-    masked = batch.clone()
-    masked["collector", "mask"] = torch.ones(2, 16, dtype=torch.bool)
-    with pytest.raises(NotImplementedError, match="mask"):
-        engine.update(masked)
+    assert_refuses_unstackable_batches(engine, batch)
     with pytest.raises(ValueError, match="differs"):
         StackedVfOUpdater.from_updaters([make_updater(spec, 0), make_updater(spec, 1, gamma=0.9)])
     with pytest.raises(ValueError, match="3 values for 2 runs"):

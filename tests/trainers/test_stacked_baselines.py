@@ -21,7 +21,7 @@ import copy
 
 import pytest
 import torch
-from conftest import make_transitions
+from conftest import assert_refuses_unstackable_batches, make_transitions
 from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 
@@ -460,16 +460,7 @@ def test_stack_updaters_dispatches_and_refuses(spec):
         stack_updaters([make_updater("bc", spec, 0), stepped])
     engine = stack_updaters([make_updater("dilo", spec, 0), make_updater("dilo", spec, 1)])
     batch = make_stream("dilo", [0, 1]).sample()
-    shifted = batch.clone()
-    shifted["is_expert"][1] = shifted["is_expert"][1].roll(1, 0)
-    with pytest.raises(ValueError, match="same rows"):
-        engine.update(shifted)
-    masked = batch.clone()
-    masked["collector", "mask"] = torch.ones(2, 16, dtype=torch.bool)
-    with pytest.raises(NotImplementedError, match="mask"):
-        engine.update(masked)
-    with pytest.raises(ValueError, match="2, B"):
-        engine.update(batch[0])
+    assert_refuses_unstackable_batches(engine, batch)
 
 
 def test_sampler_draws_initial_observations_per_run():
