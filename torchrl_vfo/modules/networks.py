@@ -14,9 +14,12 @@ from torchrl.data import Bounded
 from torchrl.modules import MLP, ProbabilisticActor, TanhNormal, ValueOperator
 
 from torchrl_vfo.modules.distributions import DiscretizedActionDistribution
-from torchrl_vfo.modules.encoders import MultiScaleEncoder
+from torchrl_vfo.modules.encoders import ImageObservationEncoder, MultiScaleEncoder
 
 ENCODERS = ("none", "multiscale")
+# encoders of observations with camera images (``image_keys``): the low-dimensional vector
+# multi-scale encoded, each image through a convolutional encoder (ImageObservationEncoder)
+IMAGE_ENCODERS = ("conv",)
 
 
 def make_encoder(in_features: int, encoder: str = "none", **kwargs) -> tuple[nn.Module, int]:
@@ -53,6 +56,57 @@ def make_mlp(
         activation_class=activation_class,
     )
     return nn.Sequential(enc, mlp)
+
+
+class EncodedNetwork(nn.Module):
+    """``head(encoder(*inputs))``: a network whose encoder reads several entries of different
+    shapes (a low-dimensional observation and camera images), which cannot be concatenated
+    before encoding as :class:`ConcatInputs` does.
+
+    Examples:
+        >>> import torch
+        >>> from torch import nn
+        >>> from torchrl_vfo.modules.encoders import ImageObservationEncoder
+        >>> from torchrl_vfo.modules.networks import EncodedNetwork
+        >>> enc = ImageObservationEncoder(3, 1, (8, 8, 3), num_cells=(4,), kernel_sizes=(3,), strides=(2,))
+        >>> net = EncodedNetwork(enc, nn.Linear(enc.out_features, 1))
+        >>> net(torch.randn(2, 3), torch.zeros(2, 8, 8, 3, dtype=torch.uint8)).shape
+        torch.Size([2, 1])
+    """
+
+    def __init__(self, encoder: nn.Module, head: nn.Module) -> None:
+        super().__init__()
+        self.encoder = encoder
+        self.head = head
+
+    def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        return self.head(self.encoder(*inputs))
+
+
+def _image_encoder(obs_dim: int, image_keys: Sequence, image_shape: Sequence[int], conv_kwargs: dict | None):
+    if not image_keys:
+        raise ValueError("encoder='conv' needs image_keys: the tensordict entries holding the camera images "
+                         "(e.g. ['agentview_image']).")
+    return ImageObservationEncoder(obs_dim, len(image_keys), image_shape, **(conv_kwargs or {}))
+
+
+def _check_no_images(encoder: str, image_keys: Sequence) -> None:
+    if image_keys:
+        raise ValueError(f"image_keys={list(image_keys)} needs an image encoder ({', '.join(IMAGE_ENCODERS)}), "
+                         f"got encoder={encoder!r}.")
+
+
+def _network(obs_dim: int, out_features: int, num_cells: Sequence[int], encoder: str, in_keys: Sequence,
+             image_keys: Sequence, image_shape: Sequence[int], conv_kwargs: dict | None) -> tuple[nn.Module, list]:
+    """``(module, in_keys)``: :func:`make_mlp` read from ``in_keys``, or with ``encoder="conv"``
+    an :class:`EncodedNetwork` reading ``in_keys + image_keys``."""
+    if encoder in IMAGE_ENCODERS:
+        enc = _image_encoder(obs_dim, image_keys, image_shape, conv_kwargs)
+        mlp = MLP(in_features=enc.out_features, out_features=out_features, num_cells=list(num_cells),
+                  activation_class=nn.ReLU)
+        return EncodedNetwork(enc, mlp), list(in_keys) + list(image_keys)
+    _check_no_images(encoder, image_keys)
+    return _reads(make_mlp(obs_dim, out_features, num_cells, encoder=encoder), in_keys), list(in_keys)
 
 
 class ConcatInputs(nn.Module):
@@ -151,8 +205,16 @@ def make_value_network(
     encoder: str = "none",
     in_keys: Sequence = ("observation",),
     out_key: str = "state_value",
+    image_keys: Sequence = (),
+    image_shape: Sequence[int] = (84, 84, 3),
+    conv_kwargs: dict | None = None,
 ) -> ValueOperator:
     """State-value network ``v(s)`` as a :class:`~torchrl.modules.ValueOperator`.
+
+    With ``encoder="conv"`` the network also reads the ``uint8`` camera images at
+    ``image_keys`` (``[..., H, W, C]`` of ``image_shape``), through an
+    :class:`~torchrl_vfo.modules.encoders.ImageObservationEncoder` (``conv_kwargs``: its
+    convolution keywords).
 
     Examples:
         >>> import torch
@@ -162,11 +224,8 @@ def make_value_network(
         >>> v(TensorDict(observation=torch.randn(5, 3), batch_size=[5]))["state_value"].shape
         torch.Size([5, 1])
     """
-    return ValueOperator(
-        _reads(make_mlp(obs_dim, 1, num_cells, encoder=encoder), in_keys),
-        in_keys=list(in_keys),
-        out_keys=[out_key],
-    )
+    net, keys = _network(obs_dim, 1, num_cells, encoder, in_keys, image_keys, image_shape, conv_kwargs)
+    return ValueOperator(net, in_keys=keys, out_keys=[out_key])
 
 
 def make_discriminator(
@@ -176,8 +235,16 @@ def make_discriminator(
     encoder: str = "none",
     in_keys: Sequence = ("observation",),
     out_key: str = "logits",
+    image_keys: Sequence = (),
+    image_shape: Sequence[int] = (84, 84, 3),
+    conv_kwargs: dict | None = None,
 ) -> TensorDictModule:
     """State discriminator writing the logit of ``d(s)`` (probability of "expert") at ``out_key``.
+
+    With ``encoder="conv"`` the network also reads the ``uint8`` camera images at
+    ``image_keys`` (``[..., H, W, C]`` of ``image_shape``), through an
+    :class:`~torchrl_vfo.modules.encoders.ImageObservationEncoder` (``conv_kwargs``: its
+    convolution keywords).
 
     Examples:
         >>> import torch
@@ -187,10 +254,8 @@ def make_discriminator(
         >>> d(TensorDict(observation=torch.randn(5, 3), batch_size=[5]))["logits"].shape
         torch.Size([5, 1])
     """
-    return TensorDictModule(
-        _reads(make_mlp(obs_dim, 1, num_cells, encoder=encoder), in_keys), in_keys=list(in_keys),
-        out_keys=[out_key],
-    )
+    net, keys = _network(obs_dim, 1, num_cells, encoder, in_keys, image_keys, image_shape, conv_kwargs)
+    return TensorDictModule(net, in_keys=keys, out_keys=[out_key])
 
 
 def make_discretized_actor(
@@ -202,8 +267,16 @@ def make_discretized_actor(
     kernel_width: float = 2.0,
     encoder: str = "none",
     in_keys: Sequence = ("observation",),
+    image_keys: Sequence = (),
+    image_shape: Sequence[int] = (84, 84, 3),
+    conv_kwargs: dict | None = None,
 ) -> ProbabilisticActor:
     """The paper's policy: 101 bins per action dimension with a Gaussian-kernel last layer.
+
+    With ``encoder="conv"`` the network also reads the ``uint8`` camera images at
+    ``image_keys`` (``[..., H, W, C]`` of ``image_shape``), through an
+    :class:`~torchrl_vfo.modules.encoders.ImageObservationEncoder` (``conv_kwargs``: its
+    convolution keywords).
 
     Returns a :class:`~torchrl.modules.ProbabilisticActor` over
     :class:`DiscretizedActionDistribution`; its deterministic action is the centre of the most
@@ -222,18 +295,24 @@ def make_discretized_actor(
     """
     _check_action_spec(action_spec)
     action_dim = action_spec.shape[-1]
-    enc, width = make_encoder(obs_dim, encoder)
-    trunk = MLP(
-        in_features=width,
-        out_features=num_cells[-1],
-        num_cells=list(num_cells[:-1]),
-        activation_class=nn.ReLU,
-        activate_last_layer=True,
-    )
-    net = nn.Sequential(
-        enc, trunk, GaussianKernelHead(num_cells[-1], action_dim, num_bins, kernel_width=kernel_width)
-    )
-    module = TensorDictModule(_reads(net, in_keys), in_keys=list(in_keys), out_keys=["logits"])
+    head = GaussianKernelHead(num_cells[-1], action_dim, num_bins, kernel_width=kernel_width)
+    if encoder in IMAGE_ENCODERS:
+        enc = _image_encoder(obs_dim, image_keys, image_shape, conv_kwargs)
+        trunk = MLP(in_features=enc.out_features, out_features=num_cells[-1], num_cells=list(num_cells[:-1]),
+                    activation_class=nn.ReLU, activate_last_layer=True)
+        net, keys = EncodedNetwork(enc, nn.Sequential(trunk, head)), list(in_keys) + list(image_keys)
+    else:
+        _check_no_images(encoder, image_keys)
+        enc, width = make_encoder(obs_dim, encoder)
+        trunk = MLP(
+            in_features=width,
+            out_features=num_cells[-1],
+            num_cells=list(num_cells[:-1]),
+            activation_class=nn.ReLU,
+            activate_last_layer=True,
+        )
+        net, keys = _reads(nn.Sequential(enc, trunk, head), in_keys), list(in_keys)
+    module = TensorDictModule(net, in_keys=keys, out_keys=["logits"])
     return ProbabilisticActor(
         module,
         in_keys=["logits"],
@@ -251,9 +330,17 @@ def make_tanh_normal_actor(
     *,
     encoder: str = "none",
     in_keys: Sequence = ("observation",),
+    image_keys: Sequence = (),
+    image_shape: Sequence[int] = (84, 84, 3),
+    conv_kwargs: dict | None = None,
 ) -> ProbabilisticActor:
     """A continuous :class:`~torchrl.modules.TanhNormal` actor (used by SAC experts, and as an
     alternative VfO head).
+
+    With ``encoder="conv"`` the network also reads the ``uint8`` camera images at
+    ``image_keys`` (``[..., H, W, C]`` of ``image_shape``), through an
+    :class:`~torchrl_vfo.modules.encoders.ImageObservationEncoder` (``conv_kwargs``: its
+    convolution keywords).
 
     Examples:
         >>> import torch
@@ -267,11 +354,16 @@ def make_tanh_normal_actor(
     """
     _check_action_spec(action_spec)
     action_dim = action_spec.shape[-1]
-    net = nn.Sequential(
-        make_mlp(obs_dim, 2 * action_dim, num_cells, encoder=encoder),
-        NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4),
-    )
-    module = TensorDictModule(_reads(net, in_keys), in_keys=list(in_keys), out_keys=["loc", "scale"])
+    extractor = NormalParamExtractor(scale_mapping="biased_softplus_1.0", scale_lb=1e-4)
+    if encoder in IMAGE_ENCODERS:
+        inner, keys = _network(obs_dim, 2 * action_dim, num_cells, encoder, in_keys, image_keys, image_shape,
+                               conv_kwargs)
+        net = EncodedNetwork(inner.encoder, nn.Sequential(inner.head, extractor))
+    else:
+        _check_no_images(encoder, image_keys)
+        net = nn.Sequential(make_mlp(obs_dim, 2 * action_dim, num_cells, encoder=encoder), extractor)
+        net, keys = _reads(net, in_keys), list(in_keys)
+    module = TensorDictModule(net, in_keys=keys, out_keys=["loc", "scale"])
     return ProbabilisticActor(
         module,
         in_keys=["loc", "scale"],
