@@ -484,3 +484,19 @@ def test_sampler_draws_initial_observations_per_run():
     assert set(again.keys(True, True)) == set(batch.keys(True, True))
     for key in batch.keys(True, True):  # NaN: the expert rows' background-only entries
         torch.testing.assert_close(again[key], batch[key], rtol=0, atol=0, equal_nan=True, msg=str(key))
+
+
+def test_sampler_refuses_a_state_without_its_initial_observation_streams():
+    """A state without the initial-observation generators (a StackedMixtureSampler's, or one of
+    another buffer) would resume SMODICE's s_0 draws from fresh streams: it is refused, not
+    half-loaded."""
+    sampler = StackedBaselineSampler(make_rb("smodice"), seeds=[0, 1])
+    plain = StackedMixtureSampler(make_rb("dilo"), seeds=[0, 1]).state_dict()
+    with pytest.raises(ValueError, match="initial-observation"):
+        sampler.load_state_dict(plain)
+    with pytest.raises(ValueError, match="initial-observation"):
+        StackedBaselineSampler(make_rb("dilo"), seeds=[0, 1]).load_state_dict(sampler.state_dict())
+    before = [g.get_state() for g in sampler.generators]
+    with pytest.raises(ValueError):
+        sampler.load_state_dict({**sampler.state_dict(), "initial_generators": []})
+    assert all(torch.equal(a, g.get_state()) for a, g in zip(before, sampler.generators))  # untouched

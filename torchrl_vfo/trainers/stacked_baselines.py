@@ -1340,6 +1340,11 @@ class StackedBaselineSampler(StackedMixtureSampler):
         return {**super().state_dict(), "initial_generators": [g.get_state() for g in self.initial_generators]}
 
     def load_state_dict(self, state: dict) -> None:
+        initial = state.get("initial_generators", [])
+        if len(initial) != len(self.initial_generators):
+            # checked first: a state without these streams would resume the s_0 draws afresh
+            raise ValueError(f"The state has {len(initial)} initial-observation streams, this sampler "
+                             f"{len(self.initial_generators)}: it is another buffer's sampler state.")
         super().load_state_dict(state)
-        for gen, s in zip(self.initial_generators, state.get("initial_generators", [])):
+        for gen, s in zip(self.initial_generators, initial):
             gen.set_state(s)
