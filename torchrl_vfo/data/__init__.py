@@ -1,7 +1,12 @@
 """Datasets, replay buffers and rollouts of torchrl_vfo."""
 from torchrl_vfo.data.experts import load_expert, save_expert
 from torchrl_vfo.data.mixture import MixtureReplayBuffer
-from torchrl_vfo.data.rollout import evaluate_policies, evaluate_policy, rollout_episodes, summarize_returns
+from torchrl_vfo.data.rollout import (
+    evaluate_policies,
+    evaluate_policy,
+    rollout_episodes,
+    summarize_returns,
+)
 
 __all__ = [
     "MixtureReplayBuffer",
