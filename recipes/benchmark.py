@@ -209,6 +209,14 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
 FINAL_SEED = 2_000_000  # the final evaluation's episode seeds, the same for every cell
 
 
+def policy_sample_seed(seed: int) -> int:
+    """The seed of a stacked SQIL run's policy samples: derived from the run's seed, so that
+    they do not repeat the stream its batch indices are drawn from (seeded ``seed``)."""
+    import numpy as np
+
+    return int(np.random.SeedSequence([seed, 1]).generate_state(1)[0])
+
+
 def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_dir: Path, t0: float) -> list:
     """The cells ``rows`` (one per seed) trained as one stacked job: each seed starts from the
     weights its one-seed cell starts from and draws its batches from a generator seeded with it.
@@ -227,12 +235,9 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
         updaters.append(build_cell(cfg, seed)[0])
         discs.append(cell_discriminator(cfg, spec, data, run_dir))
     try:
-        if cfg.optim.weight_decay > 0 and spec.name not in ("vfo_bin", "vfo_disc", "awr"):
-            # the stacked baselines rebuild torch.optim.Adam (coupled L2) from the template's
-            # settings: AdamW's decoupled decay would silently become another regulariser
-            raise NotImplementedError("its stacked engine has no AdamW weight decay")
-        # SQIL's policy samples come from a generator per run (seeded like its batches)
-        engine = stack_updaters(updaters, precision=cfg.precision, **({"seeds": seeds} if spec.name == "sqil" else {}))
+        # SQIL's policy samples come from a generator per run, seeded apart from its batches'
+        extra = {"seeds": [policy_sample_seed(s) for s in seeds]} if spec.name == "sqil" else {}
+        engine = stack_updaters(updaters, precision=cfg.precision, **extra)
     except NotImplementedError as err:
         print(f"{spec.label} has no stacked engine ({err}): its {k} seeds train one after the other")
         done = []

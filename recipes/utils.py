@@ -20,15 +20,10 @@ from torchrl_vfo.envs import task_spec
 from torchrl_vfo.modules import make_actor, make_discriminator, make_value_network
 from torchrl_vfo.threads import configure_threads
 from torchrl_vfo.trainers import VfOUpdater
-from torchrl_vfo.trainers.multirun import seed_tag
 
 REWARDS = validation.REWARDS
 
 
-# the resolver is the library's function: Hydra's launchers pickle the registered resolvers,
-# and a job process can import torchrl_vfo but not recipes/utils.py
-if not OmegaConf.has_resolver("seed_tag"):
-    OmegaConf.register_new_resolver("seed_tag", seed_tag)
 
 
 def check_config(cfg: DictConfig) -> None:

@@ -26,6 +26,13 @@ from torchrl_vfo.data.sibench import DATA_KINDS, SIBENCH_TASKS, TASK_GROUPS
 from torchrl_vfo.envs import LOCOMOTION_TASKS
 from torchrl_vfo.modules.networks import ENCODERS, POLICY_HEADS
 from torchrl_vfo.objectives.value import LOSS_FUNCTIONS
+from torchrl_vfo.trainers.multirun import seed_tag
+
+# ${seed_tag:...} in the configs' run names; registered here, where every recipe and every check
+# of a composed config starts (the function is the library's: Hydra's launchers pickle resolvers,
+# and a job process can import torchrl_vfo but not recipes/)
+if not OmegaConf.has_resolver("seed_tag"):
+    OmegaConf.register_new_resolver("seed_tag", seed_tag)
 
 EXPLORATIONS = ("random", "deterministic")  # torchrl_vfo.data.rollout's modes
 HEADS = tuple(POLICY_HEADS)
@@ -320,6 +327,9 @@ def check_benchmark(cfg: DictConfig) -> None:
             check_schedule(cfg.algorithm, cfg.optim.steps, cfg.bco.pretrain_steps)
         except ValueError as err:
             extra.append(f"bco.pretrain_steps={cfg.bco.pretrain_steps} with optim.steps={cfg.optim.steps}: {err}")
+    if _get(cfg, "precision") == "bf16" and _get(cfg, "seeds") is None:
+        extra.append("precision=bf16 is the stacked jobs' precision: give the seeds as a list (seeds=[0]) or "
+                     "sweep seed=... with stack=true; a one-seed cell trains in fp32")
     validate(cfg, BENCHMARK, extra)
 
 

@@ -78,6 +78,7 @@ def test_other_algorithms_and_bimodal(tmp_path, data_root):
     ("data=d4rl", "data='d4rl': expected one of 'sibench', 'bimodal'"),
     ("eval.every=0", "eval.every=0: expected an integer >= 1"),
     ("algorithm=bco bco.pretrain_steps=100000", "policy is never trained"),
+    ("precision=bf16 seed=0,1 stack=false", "precision=bf16 is the stacked jobs' precision"),
 ])
 def test_bad_grid_fails_before_any_run(tmp_path, data_root, override, message):
     results = tmp_path / "results"

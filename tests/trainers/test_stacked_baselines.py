@@ -500,3 +500,24 @@ def test_sampler_refuses_a_state_without_its_initial_observation_streams():
     with pytest.raises(ValueError):
         sampler.load_state_dict({**sampler.state_dict(), "initial_generators": []})
     assert all(torch.equal(a, g.get_state()) for a, g in zip(before, sampler.generators))  # untouched
+
+
+@pytest.mark.parametrize("name", ["bc", "dilo"])
+def test_adamw_weight_decay_is_kept(spec, name):
+    """Updaters with AdamW (weight_decay > 0, the paper's robomimic setting) stack into AdamW, not
+    Adam's coupled L2: the runs match their separate AdamW updaters."""
+    def make(seed):
+        torch.manual_seed(seed)
+        return build_algorithm(name, 3, spec, num_cells=(16, 16), num_bins=11, lr=1e-3, weight_decay=0.1)[0]
+
+    updaters = [make(0), make(1)]
+    engine = stack_updaters([make(0), make(1)])
+    assert all(type(opt) is torch.optim.AdamW for opt in engine.optimizers.values())
+    stream = make_stream(name, [0, 1])
+    for _ in range(STEPS):
+        batch = stream.sample()
+        engine.update(batch)
+        for k, upd in enumerate(updaters):
+            upd.update(batch[k])
+    for k, upd in enumerate(updaters):
+        assert_runs_close(engine.run_updater(k), upd)

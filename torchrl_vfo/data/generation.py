@@ -78,7 +78,7 @@ def rollout_into(
     num_envs: int = 16,
     chunk_episodes: int = 100,
     desc: str = "rollout",
-    rollout=rollout_episodes,
+    rollout=None,
 ) -> list[float]:
     """Rolls ``policy`` out into the shards of ``build``, ``chunk_episodes`` episodes per shard,
     skipping the shards already complete (resume). Episode ``i`` is seeded with ``seed + i``
@@ -87,9 +87,11 @@ def rollout_into(
 
     ``rollout`` collects one shard: a callable with :func:`~torchrl_vfo.data.rollout.rollout_episodes`'
     signature (``(task, policy, count, *, num_envs, seed, exploration) -> (data, returns)``),
-    e.g. :func:`~torchrl_vfo.data.collect.collect_episodes` with a TorchRL collector."""
+    e.g. :func:`~torchrl_vfo.data.collect.collect_episodes` with a TorchRL collector (default:
+    :func:`~torchrl_vfo.data.rollout.rollout_episodes`)."""
     if chunk_episodes <= 0:
         raise ValueError(f"chunk_episodes must be positive, got {chunk_episodes}.")
+    rollout = rollout_episodes if rollout is None else rollout  # looked up at call time
     starts = list(range(0, num_episodes, chunk_episodes))
     pbar = tqdm.tqdm(total=num_episodes, desc=desc, leave=False)
     for index, first in enumerate(starts):

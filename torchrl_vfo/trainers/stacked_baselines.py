@@ -263,8 +263,10 @@ class StackedLossUpdater:
         self._lr_scale = {}
         for key, net in self._groups.items():
             params = list(self._params[net].values())
-            self.optimizers[key] = torch.optim.Adam(params, lr=max(self.lr[key]), **self._adam_kwargs[key],
-                                                    **flags[optimizer])
+            # the template's class: AdamW's decoupled weight decay is not Adam's L2 term
+            opt_class = type(template.optimizers[key])
+            self.optimizers[key] = opt_class(params, lr=max(self.lr[key]), **self._adam_kwargs[key],
+                                             **flags[optimizer])
             top = max(self.lr[key])
             self._lr_scale[key] = (None if len(set(self.lr[key])) == 1 else
                                    torch.tensor([r / top for r in self.lr[key]], device=device))
