@@ -6,6 +6,7 @@ import copy
 import pytest
 import torch
 from conftest import OBS, make_transitions
+from tensordict import TensorDict
 from torchrl.data import Bounded
 
 from torchrl_vfo.modules import make_discriminator
@@ -122,3 +123,17 @@ def test_each_algorithm_stops_on_a_non_finite_loss_before_stepping(name, spec):
         updater.update(rb.sample())
     after = updater.state_dict()
     torch.testing.assert_close(after, before, equal_nan=True, rtol=0, atol=0)  # weights, moments, counters
+
+
+def test_a_loss_updater_refuses_a_deep_copy_and_its_state_dict_makes_a_working_one():
+    from torchrl_vfo.data.generation import action_spec_for
+
+    upd, _ = build_algorithm("bc", 17, action_spec_for("HalfCheetah-v5"), num_cells=(8,))
+    with pytest.raises(TypeError, match="cannot be deep-copied"):
+        copy.deepcopy(upd)
+    other, _ = build_algorithm("bc", 17, action_spec_for("HalfCheetah-v5"), num_cells=(8,))
+    other.load_state_dict(upd.state_dict())
+    before = [p.detach().clone() for p in other.loss.actor_network_params.values(True, True)]
+    batch = TensorDict(observation=torch.randn(16, 17), action=torch.rand(16, 6) * 2 - 1, batch_size=[16])
+    other.update(batch)
+    assert any(not torch.equal(b, p) for b, p in zip(before, other.loss.actor_network_params.values(True, True)))

@@ -150,6 +150,14 @@ class LossUpdater:
         self.step_count += 1
         return detach_output(out)
 
+    def __deepcopy__(self, memo):
+        # a TorchRL loss trains the tensors of its own parameter tensordicts, which a deep copy
+        # duplicates apart from the optimisers' references: the copy would compute with one set
+        # of tensors and step another, and never learn
+        raise TypeError("A LossUpdater cannot be deep-copied (the copy's optimisers would step tensors "
+                        "its loss does not read): build another one (build_algorithm) and load_state_dict "
+                        "this one's state_dict() into it.")
+
     def state_dict(self) -> dict:
         return {
             "loss": self.loss.state_dict(),
