@@ -45,7 +45,6 @@ from torchrl_vfo.checkpoint import (
     atomic_write,
     exclusive_lock,
     remove_temporaries,
-    save_checkpoint,
     write_json,
 )
 from torchrl_vfo.data import evaluate_policies, evaluate_policy
@@ -275,7 +274,7 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
             continue
         history = list(histories[run])
         run_dir.mkdir(parents=True, exist_ok=True)
-        save_checkpoint(run_dir / "checkpoint.pt", job.run_checkpoint(run, step=result["step"], history=history))
+        job.export_run(run, run_dir / "checkpoint.pt", step=result["step"], history=history)
         out.append(record(cfg, spec, data, row, finals[run], run_dir, history, result["updates_per_s"], t0,
                           stacked_runs=k, precision=cfg.precision, failed=engine.failures.get(run)))
     return out

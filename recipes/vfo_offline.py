@@ -40,7 +40,6 @@ from torchrl_vfo.checkpoint import (
     exclusive_lock,
     keep_aside,
     remove_temporaries,
-    save_checkpoint,
     write_json,
 )
 from torchrl_vfo.data import evaluate_policies, evaluate_policy
@@ -283,8 +282,7 @@ def run_stacked(cfg: DictConfig, out_dir: Path, t_start: float) -> dict:
                             updates_per_s=result["updates_per_s"], t_start=t_start, stacked_runs=k,
                             precision=cfg.precision, failed=engine.failures.get(run))
         # the run on its own: a single-run checkpoint + config, so that run_dir resumes as a one-seed run
-        save_checkpoint(run_dir / "checkpoint.pt",
-                        job.run_checkpoint(run, step=result["step"], history=summary["history"]))
+        job.export_run(run, run_dir / "checkpoint.pt", step=result["step"], history=summary["history"])
         utils.write_config(single_run_config(cfg, seed, run_dir), run_dir / "config.yaml")
         summaries.append(report(cfg, run_dir, summary, loggers[run], data))
     return summarize_seeds(out_dir, summaries)

@@ -247,6 +247,12 @@ def test_seeds_train_stacked_in_one_process_and_each_resumes_alone(tmp_path, exp
         run(tmp_path, expert_dir, "env.seed=5", "optim.steps=20", "eval.every=5", out="out/seed_5")
         res = json.loads((out / "seed_5" / "results.json").read_text())
         assert res["steps"] == 20 and [h["step"] for h in res["history"]] == [5, 10, 15, 20]
+        # the stacked job re-run (re-evaluated at its own step 15) keeps that progress aside
+        run(tmp_path, expert_dir, "env.seeds=[3,5]", "optim.steps=15", "eval.every=5")
+        kept = list((out / "seed_5").glob("checkpoint.pt.bak-*"))
+        assert len(kept) == 1 and load_checkpoint(kept[0])["step"] == 20
+        assert load_checkpoint(out / "seed_5" / "checkpoint.pt")["step"] == 15
+        assert not list((out / "seed_3").glob("checkpoint.pt.bak-*")), "an unchanged run is rewritten in place"
 
 
 def test_stacked_bf16_and_one_seed_stacked(tmp_path, expert_dir):

@@ -102,6 +102,32 @@ class StackedRuns:
         self.engine.load_state_dict(state["engine"])
         self.sampler.load_state_dict(state["sampler"])
 
+    def export_run(self, run: int, path, *, step: int, history: list):
+        """Writes run ``run``'s :meth:`run_checkpoint` to ``path`` (atomically). A checkpoint
+        there that is further on than ``step`` (that run resumed on its own and trained on) or
+        that cannot be read is kept aside as ``<name>.bak-<time>``, never overwritten; an
+        earlier export of this job is replaced."""
+        import time
+        from pathlib import Path
+
+        from torchrl_vfo.checkpoint import (
+            CheckpointError,
+            keep_aside,
+            load_checkpoint,
+            save_checkpoint,
+        )
+
+        path = Path(path)
+        state = self.run_checkpoint(run, step=step, history=history)
+        if path.exists():
+            try:
+                ahead = int(load_checkpoint(path)["step"]) > int(step)
+            except (CheckpointError, KeyError, TypeError, ValueError):
+                ahead = True
+            if ahead:
+                keep_aside(path, path.with_name(f"{path.name}.bak-{int(time.time())}"))
+        return save_checkpoint(path, state)
+
     def run_checkpoint(self, run: int, *, step: int, history: list) -> dict:
         """Run ``run`` as a single-run :func:`~torchrl_vfo.trainers.fit` checkpoint (its
         updater's state, the step, its evaluation history): a single-run job resumes it."""
