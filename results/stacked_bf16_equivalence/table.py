@@ -20,6 +20,9 @@ print("|---|---|---|---|---|---|")
 for name, runs in arms.items():
     cells = []
     for key in ("return_mean", "deterministic_return_mean"):
+        if key not in runs[0]:  # that arm evaluated the stochastic policy only
+            cells += ["—", "—"]
+            continue
         v = np.array([r[key] for r in runs])
         imp = v.mean() - runs[0]["background_return"]
         cells += [" / ".join(f"{x:.0f}" for x in v), f"{v.mean():.0f} ± {v.std(ddof=1):.0f} ({imp:+.0f})"]
@@ -29,5 +32,7 @@ for name, runs in arms.items():
 if len(arms) > 2:  # paired by seed: same initial weights and batch streams in both stacked arms
     names = list(arms)[1:]
     for key in ("return_mean", "deterministic_return_mean"):
+        if any(key not in r for r in arms[names[0]] + arms[names[1]]):
+            continue
         d = np.array([a[key] - b[key] for a, b in zip(arms[names[0]], arms[names[1]])])
         print(f"paired difference {names[0]} - {names[1]} ({key}): {d.mean():+.0f} ± {d.std(ddof=1) / math.sqrt(len(d)):.0f} (mean ± s.e.)")
