@@ -39,7 +39,6 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict.nn import TensorDictModule
 
 from torchrl_vfo.checkpoint import (
     atomic_write,
@@ -47,7 +46,7 @@ from torchrl_vfo.checkpoint import (
     remove_temporaries,
     write_json,
 )
-from torchrl_vfo.data import evaluate_policies, evaluate_policy
+from torchrl_vfo.data import evaluate_policy
 from torchrl_vfo.data.generation import action_spec_for
 from torchrl_vfo.data.sibench import cell_datasets, is_success_task
 from torchrl_vfo.data.store import load_dataset
@@ -220,8 +219,7 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
     """The cells ``rows`` (one per seed) trained as one stacked job: each seed starts from the
     weights its one-seed cell starts from and draws its batches from a generator seeded with it.
     Algorithms without a stacked engine train their seeds one after the other in this process."""
-    from torchrl_vfo.trainers.multirun import StackedRuns, split_runs
-    from torchrl_vfo.trainers.stacked import stack_modules
+    from torchrl_vfo.trainers.multirun import StackedRuns, gather_runs, run_histories, stack_frozen
     from torchrl_vfo.trainers.stacked_baselines import StackedBaselineSampler, stack_updaters
 
     start_job(cfg, job_dir)
@@ -246,33 +244,29 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
                     done.append(run_cell(cfg, spec, paths, row, run_dir, time.time()))
         return done
     del updaters
-    discriminator = None
-    if discs[0] is not None:
-        discriminator = TensorDictModule(stack_modules([d.module for d in discs]).requires_grad_(False),
-                                         in_keys=discs[0].in_keys, out_keys=discs[0].out_keys)
+    discriminator = None if discs[0] is None else stack_frozen(discs)
     rb = make_sampler(spec, data["expert"], data["background"], discriminator=discriminator,
                       alpha=rows[0]["alpha"], batch_size=cfg.optim.batch_size, expert_actions=data["actions"])
     job = StackedRuns(engine, StackedBaselineSampler(rb, seeds=seeds), names=[f"seed {s}" for s in seeds])
 
     def evaluate_all(episodes: int, seed: int) -> list[dict]:
         poll_threads()
-        return evaluate_policies(cfg.task, job.policy_action(cfg.eval.exploration), k, episodes, seed=seed,
-                                 num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration)
+        return job.evaluate(cfg.task, episodes, seed=seed, num_envs=cfg.eval.num_envs,
+                            exploration=cfg.eval.exploration)
 
     def evaluate(step: int) -> dict:
-        res = evaluate_all(cfg.eval.episodes, 10_000 + step)
-        return {name: [r[name] for r in res] for name in res[0] if name != "returns"}
+        return gather_runs(evaluate_all(cfg.eval.episodes, 10_000 + step))
 
     result = fit(job, job.sample, cfg.optim.steps, checkpoint_path=job_dir / "checkpoint.pt",
                  checkpoint_every=cfg.checkpoint.every, eval_every=cfg.eval.every, evaluate=evaluate,
                  desc=f"{spec.label} x{k} {cfg.task} {cfg.data}={cfg.level}")
     finals = evaluate_all(cfg.eval.final_episodes, FINAL_SEED)
-    histories = list(zip(*[split_runs(h, k) for h in result["history"]])) or [[] for _ in range(k)]
+    histories = run_histories(result["history"], k)
     out = []
     for run, (row, run_dir) in enumerate(zip(rows, run_dirs)):
         if has_run(Path(cfg.runs_csv), row):
             continue
-        history = list(histories[run])
+        history = histories[run]
         run_dir.mkdir(parents=True, exist_ok=True)
         job.export_run(run, run_dir / "checkpoint.pt", step=result["step"], history=history)
         out.append(record(cfg, spec, data, row, finals[run], run_dir, history, result["updates_per_s"], t0,

@@ -34,7 +34,6 @@ from pathlib import Path
 import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict.nn import TensorDictModule
 
 from torchrl_vfo.checkpoint import (
     exclusive_lock,
@@ -42,7 +41,7 @@ from torchrl_vfo.checkpoint import (
     remove_temporaries,
     write_json,
 )
-from torchrl_vfo.data import evaluate_policies, evaluate_policy
+from torchrl_vfo.data import evaluate_policy
 from torchrl_vfo.evaluation import plot_learning_curve
 from torchrl_vfo.threads import poll_threads
 from torchrl_vfo.trainers import (
@@ -51,8 +50,13 @@ from torchrl_vfo.trainers import (
     fit,
     pretrained_discriminator,
 )
-from torchrl_vfo.trainers.multirun import StackedRuns, split_runs
-from torchrl_vfo.trainers.stacked import stack_modules
+from torchrl_vfo.trainers.multirun import (
+    StackedRuns,
+    gather_runs,
+    run_histories,
+    split_runs,
+    stack_frozen,
+)
 from torchrl_vfo.transforms import ObservationRewardTransform
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -248,19 +252,15 @@ def run_stacked(cfg: DictConfig, out_dir: Path, t_start: float) -> dict:
                                              cfg.discriminator.steps, lr=cfg.optim.lr, resume=cfg.resume)
             utils.log_metrics(logger, {f"discriminator/{n}": v for n, v in stats.items()}, 0)
             discs.append(disc)
-        stacked = TensorDictModule(stack_modules([d.module for d in discs]).requires_grad_(False),
-                                   in_keys=discs[0].in_keys, out_keys=discs[0].out_keys)
-        rb.transform = ObservationRewardTransform(stacked)
+        rb.transform = ObservationRewardTransform(stack_frozen(discs))
     job = StackedRuns(engine, StackedMixtureSampler(rb, seeds=seeds), names=[f"seed {s}" for s in seeds])
 
     def evaluate_all(episodes: int, seed: int, exploration: str) -> list[dict]:
         poll_threads()
-        return evaluate_policies(cfg.env.task, job.policy_action(exploration), k, episodes, seed=seed,
-                                 num_envs=cfg.eval.num_envs, exploration=exploration)
+        return job.evaluate(cfg.env.task, episodes, seed=seed, num_envs=cfg.eval.num_envs, exploration=exploration)
 
     def evaluate(step: int) -> dict:
-        res = evaluate_all(cfg.eval.episodes, 10_000 + step, cfg.eval.exploration)
-        return {name: [r[name] for r in res] for name in res[0] if name != "returns"}
+        return gather_runs(evaluate_all(cfg.eval.episodes, 10_000 + step, cfg.eval.exploration))
 
     def log(metrics: dict, step: int) -> None:
         for logger, values in zip(loggers, split_runs(metrics, k)):
@@ -275,10 +275,10 @@ def run_stacked(cfg: DictConfig, out_dir: Path, t_start: float) -> dict:
     finals = evaluate_all(cfg.eval.final_episodes, cfg.eval.final_seed, cfg.eval.exploration)
     modes = ([None] * k if not cfg.eval.final_deterministic or cfg.eval.exploration == "deterministic"
              else evaluate_all(cfg.eval.final_episodes, cfg.eval.final_seed, "deterministic"))
-    histories = list(zip(*[split_runs(h, k) for h in result["history"]])) or [[] for _ in range(k)]
+    histories = run_histories(result["history"], k)
     summaries = []
     for run, (seed, run_dir) in enumerate(zip(seeds, run_dirs)):
-        summary = summarize(cfg, seed, data, result["step"], finals[run], modes[run], list(histories[run]),
+        summary = summarize(cfg, seed, data, result["step"], finals[run], modes[run], histories[run],
                             updates_per_s=result["updates_per_s"], t_start=t_start, stacked_runs=k,
                             precision=cfg.precision, failed=engine.failures.get(run))
         # the run on its own: a single-run checkpoint + config, so that run_dir resumes as a one-seed run

@@ -13,6 +13,7 @@ from collections.abc import Sequence
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
 
 from torchrl_vfo.objectives.common import NonFiniteError
 
@@ -92,6 +93,15 @@ class StackedRuns:
 
         return act
 
+    def evaluate(self, task: str, num_episodes: int, *, seed: int, num_envs: int, exploration: str) -> list[dict]:
+        """Every run's :func:`~torchrl_vfo.data.evaluate_policy` summary, from one batched
+        evaluation (:func:`~torchrl_vfo.data.evaluate_policies`; run ``k`` on its own
+        ``num_envs`` environments, episode ``i`` seeded ``seed + i``)."""
+        from torchrl_vfo.data import evaluate_policies
+
+        return evaluate_policies(task, self.policy_action(exploration), self.num_runs, num_episodes, seed=seed,
+                                 num_envs=num_envs, exploration=exploration)
+
     def state_dict(self) -> dict:
         return {"engine": self.engine.state_dict(), "sampler": self.sampler.state_dict(),
                 "names": list(self.names)}
@@ -133,6 +143,41 @@ class StackedRuns:
         updater's state, the step, its evaluation history): a single-run job resumes it."""
         return {"updater": self.engine.run_state_dict(run), "step": int(step), "history": list(history),
                 "rng": torch.get_rng_state()}
+
+
+def gather_runs(results: Sequence[dict]) -> dict:
+    """One summary per run -> ``{name: [value of each run]}`` (the per-episode ``"returns"``
+    dropped): what a stacked job's ``evaluate`` gives :func:`~torchrl_vfo.trainers.fit`.
+
+    Examples:
+        >>> from torchrl_vfo.trainers.multirun import gather_runs
+        >>> gather_runs([{"return_mean": 1.0, "returns": [1.0]}, {"return_mean": 2.0, "returns": [2.0]}])
+        {'return_mean': [1.0, 2.0]}
+    """
+    return {name: [r[name] for r in results] for name in results[0] if name != "returns"}
+
+
+def run_histories(history: Sequence[dict], num_runs: int) -> list[list[dict]]:
+    """A stacked job's evaluation history (per-run lists, :func:`gather_runs`) -> one history
+    per run (:func:`split_runs` of every entry).
+
+    Examples:
+        >>> from torchrl_vfo.trainers.multirun import run_histories
+        >>> run_histories([{"step": 5, "return_mean": [1.0, 2.0]}], 2)
+        [[{'step': 5, 'return_mean': 1.0}], [{'step': 5, 'return_mean': 2.0}]]
+    """
+    per_entry = [split_runs(entry, num_runs) for entry in history]
+    return [[entry[run] for entry in per_entry] for run in range(num_runs)]
+
+
+def stack_frozen(modules: Sequence) -> TensorDictModule:
+    """``K`` frozen ``TensorDictModule`` s of one architecture (e.g. the runs' pre-trained
+    discriminators) as one module on ``[K, B, ...]`` inputs
+    (:func:`~torchrl_vfo.trainers.stacked.stack_modules` of their networks, no gradient)."""
+    from torchrl_vfo.trainers.stacked import stack_modules
+
+    return TensorDictModule(stack_modules([m.module for m in modules]).requires_grad_(False),
+                            in_keys=modules[0].in_keys, out_keys=modules[0].out_keys)
 
 
 def split_runs(values: dict, num_runs: int) -> list[dict]:
