@@ -15,6 +15,8 @@ The last number of the last line is the ratio library_time / plain_time (1.0 = n
 ``--compile`` also times the library update under ``torch.compile`` (what the recipes'
 ``compile.enabled=true`` does), interleaved with the other two; its compilation is not timed.
 ``--num-cells N`` sets the width of both hidden layers of every network (default 512).
+Both loops run in one process after ``torchrl_vfo.allocator.keep_freed_memory()`` (what the
+recipes do); ``--default-malloc`` leaves glibc's thresholds alone.
 
 With ``--runs K`` it times the stacked engine instead (``torchrl_vfo.trainers.stacked``: K
 independent runs, seeds 0..K-1, each with its own batch stream, in ``--precision``) against the
@@ -36,6 +38,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
+from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.data import MixtureReplayBuffer
 from torchrl_vfo.data.generation import action_spec_for
 from torchrl_vfo.modules import make_discretized_actor, make_value_network
@@ -189,7 +192,11 @@ def main():
     parser.add_argument("--optimizer", choices=("fused", "foreach", "for-loop"), default="fused",
                         help="Adam of the stacked runs")
     parser.add_argument("--profile", action="store_true", help="profile a few stacked steps")
+    parser.add_argument("--default-malloc", action="store_true",
+                        help="leave glibc's malloc thresholds as they are (default: keep_freed_memory)")
     args = parser.parse_args()
+    if not args.default_malloc:
+        keep_freed_memory()
     if args.threads:
         torch.set_num_threads(args.threads)
     HIDDEN = args.num_cells

@@ -40,6 +40,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.checkpoint import (
     atomic_write,
     exclusive_lock,
@@ -152,6 +153,7 @@ def start_job(cfg: DictConfig, run_dir: Path) -> None:
     remove_temporaries(run_dir)  # left by a writer killed mid-write (we hold the lock)
     configure_threads(int(cfg.threads))
     torch.set_flush_denormal(True)
+    keep_freed_memory()  # freed blocks reused: no page faults per update
     text = OmegaConf.to_yaml(cfg, resolve=True)
     atomic_write(run_dir / "config.yaml", lambda tmp: tmp.write_text(text))
 

@@ -28,6 +28,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.checkpoint import atomic_write
 from torchrl_vfo.data.generation import action_spec_for
 from torchrl_vfo.data.sibench import cell_datasets
@@ -88,6 +89,7 @@ def run_loop(cfg: DictConfig, algorithm: str, seed: int) -> list[dict]:
     """One loop, where it runs (this process, or a Ray worker)."""
     configure_threads(int(cfg.threads))
     torch.set_flush_denormal(True)
+    keep_freed_memory()  # freed blocks reused: no page faults per update
     return make_loop(cfg, algorithm, seed).run()
 
 

@@ -31,6 +31,7 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
+from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.data.generation import build_expert_demos
 from torchrl_vfo.data.interop import expert_demos_from_source
 from torchrl_vfo.data.sibench import (
@@ -101,6 +102,7 @@ def main(cfg: DictConfig) -> None:
     tasks = check_config(cfg)
     configure_threads(int(cfg.threads))  # 0: follow the cores other processes leave free
     torch.set_flush_denormal(True)
+    keep_freed_memory()  # freed blocks reused: no page faults per update
     kw = {"num_envs": cfg.num_envs, "chunk_episodes": cfg.chunk_episodes}
     ladders, bimodals, expert_returns = {}, {}, {}
     for task in tasks:

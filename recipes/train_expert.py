@@ -22,6 +22,7 @@ import torch
 import tqdm
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.checkpoint import exclusive_lock
 from torchrl_vfo.data.experts import save_expert
 from torchrl_vfo.threads import configure_threads
@@ -55,6 +56,7 @@ def make_settings(cfg: DictConfig) -> SACSettings:
 def train(cfg: DictConfig, settings: SACSettings) -> None:
     configure_threads(int(cfg.threads))  # 0: follow the free cores (then resumption is not bitwise)
     torch.set_flush_denormal(True)  # denormal weights/moments slow CPU training down
+    keep_freed_memory()  # freed blocks reused: no page faults per update
     out_dir = Path(cfg.output.dir)
     trainer = ResumableSAC(settings, out_dir)
     resumed = trainer.start(resume=cfg.resume)

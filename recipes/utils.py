@@ -11,6 +11,7 @@ import validation
 from omegaconf import DictConfig, OmegaConf
 from torchrl.record.loggers import get_logger
 
+from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.checkpoint import atomic_write, keep_aside, load_checkpoint
 from torchrl_vfo.data import MixtureReplayBuffer
 from torchrl_vfo.data.generation import action_spec_for, build_bc_background, build_expert_demos
@@ -206,17 +207,21 @@ def log_metrics(logger, metrics: dict, step: int) -> None:
 
 def set_runtime(cfg: DictConfig) -> None:
     """Threads (``threads=0``: follow the cores other processes leave free,
-    :func:`torchrl_vfo.threads.configure_threads`), and flush-to-zero of denormal floats: trained
-    weights and Adam moments drift into denormal range, which halves CPU throughput (measured:
-    38 -> 57 updates/s on a trained VfO)."""
+    :func:`torchrl_vfo.threads.configure_threads`), flush-to-zero of denormal floats (trained
+    weights and Adam moments drift into denormal range, which halves CPU throughput; measured:
+    38 -> 57 updates/s on a trained VfO), and freed memory kept for reuse
+    (:func:`torchrl_vfo.allocator.keep_freed_memory`: no page faults on every update's large
+    tensors; ~8% more stacked updates/s, docs/speed.md)."""
     configure_threads(int(cfg.threads))
     torch.set_flush_denormal(bool(cfg.get("flush_denormal", True)))
+    if bool(cfg.get("keep_freed_memory", True)):
+        keep_freed_memory()
 
 
 # settings that may change between an interrupted run and its resumption (the actor's weight
 # average only changes which weights are evaluated, never the updates)
 RESUMABLE_CHANGES = ("optim.steps", "optim.actor_ema", "eval", "logger", "checkpoint", "resume",
-                     "threads", "flush_denormal", "compile", "precision")
+                     "threads", "flush_denormal", "keep_freed_memory", "compile", "precision")
 
 
 def check_resumable(cfg: DictConfig, previous_config_path: Path) -> None:

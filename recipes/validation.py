@@ -231,6 +231,7 @@ VFO_OFFLINE = {
     "resume": boolean(),
     "threads": NON_NEGATIVE,
     "flush_denormal": boolean(),
+    "keep_freed_memory": boolean(),
     "compile.enabled": boolean(),
     "compile.mode": choice(*COMPILE_MODES, optional=True),
     "output_dir": string(),

@@ -67,6 +67,7 @@ resume: true
 threads: 0                    # 0: one thread per core other processes leave free, re-measured every 2 s (docs/speed.md); N: N threads (bitwise reproducible)
 precision: fp32               # fp32 | bf16 (autocast, fp32 master weights; needs env.seeds, docs/speed.md)
 flush_denormal: true          # flush denormal floats to zero (2x faster late in training on CPU)
+keep_freed_memory: true       # glibc malloc keeps freed blocks: no page faults per update (torchrl_vfo.allocator)
 compile:
   enabled: false              # torch.compile the update step
   mode: null                  # e.g. reduce-overhead, max-autotune
