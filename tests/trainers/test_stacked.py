@@ -318,3 +318,83 @@ def test_docstring_example_batch_layout():
     batch = StackedMixtureSampler(make_rb(8), seeds=[0, 1, 2]).sample()
     assert isinstance(batch, TensorDict) and batch.batch_size == (3, 8)
     assert (batch["is_expert"] == batch["is_expert"][:1]).all()
+
+
+def make_rbs(sizes, expert=None, **kwargs):
+    """One mixture buffer per run, each with its own background dataset (``sizes`` rows, other
+    data), all sharing one expert dataset."""
+    expert = make_transitions(64, act_dim=None, reward=False, terminated_every=7) if expert is None else expert
+    out = []
+    for i, n in enumerate(sizes):
+        torch.manual_seed(100 + i)
+        background = make_transitions(n, terminated_every=5)
+        out.append(MixtureReplayBuffer(expert, background, batch_size=kwargs.get("batch_size", 16),
+                                       alpha=kwargs.get("alpha", 0.5), transform=ObservationRewardTransform()))
+    return out
+
+
+def test_sampler_gives_each_run_its_own_dataset():
+    """One buffer per run (the rungs of a ladder): run k's batches are what a one-run sampler on
+    buffer k with seed k draws, entry for entry; a dataset shared by the buffers (the expert
+    demonstrations) is stored once, the background datasets one after the other."""
+    rbs = make_rbs([40, 64, 90])
+    seeds = [5, 5, 9]  # the same seed on two datasets still gives each its own rows
+    sampler = StackedMixtureSampler(rbs, seeds=seeds)
+    singles = [StackedMixtureSampler(rb, seeds=[s]) for rb, s in zip(rbs, seeds)]
+    assert sampler._expert["observation"].shape[0] == 64
+    assert sampler._background["observation"].shape[0] == 40 + 64 + 90
+    for _ in range(4):
+        batch = sampler.sample()
+        for k, single in enumerate(singles):
+            assert_td_equal(batch[k], single.sample()[0])
+    # each run's background rows come from its own dataset
+    batch = sampler.sample()
+    for k, rb in enumerate(rbs):
+        own = rb.background.storage[: len(rb.background)]["observation"]
+        rows = batch["observation"][k][~batch["is_expert"][k].squeeze(-1)]
+        assert (rows[:, None] == own[None]).all(-1).any(-1).all()
+    state = sampler.state_dict()
+    after = sampler.sample()
+    sampler.load_state_dict(state)
+    assert_td_equal(sampler.sample(), after)
+
+
+def test_engine_trains_runs_on_their_own_datasets(spec):
+    """K runs on K datasets reproduce K VfOUpdaters, each on its own buffer and stream."""
+    rbs = make_rbs([40, 90])
+    updaters = [make_updater(spec, s) for s in (0, 1)]
+    engine = StackedVfOUpdater.from_updaters([copy.deepcopy(u) for u in updaters])
+    sampler = StackedMixtureSampler(rbs, seeds=[0, 1])
+    singles = [StackedMixtureSampler(rb, seeds=[s]) for rb, s in zip(rbs, (0, 1))]
+    for _ in range(STEPS):
+        engine.update(sampler.sample())
+        for upd, single in zip(updaters, singles):
+            upd.update(single.sample()[0])
+    for k, upd in enumerate(updaters):
+        assert_runs_close(engine.run_updater(k), upd)
+
+
+def test_sampler_refuses_buffers_that_do_not_stack():
+    rbs = make_rbs([40, 64])
+    with pytest.raises(ValueError, match="2 buffers for 3 runs"):
+        StackedMixtureSampler(rbs, seeds=[0, 1, 2])
+    other_alpha = make_rbs([40], alpha=0.25)[0]
+    with pytest.raises(ValueError, match="same alpha and batch size"):
+        StackedMixtureSampler([rbs[0], other_alpha], seeds=[0, 1])
+    bigger = make_rbs([40], batch_size=32)[0]
+    with pytest.raises(ValueError, match="same alpha and batch size"):
+        StackedMixtureSampler([rbs[0], bigger], seeds=[0, 1])
+    background = make_transitions(50, terminated_every=5)
+    background.set("extra", torch.zeros(50, 2))
+    odd = MixtureReplayBuffer(rbs[0].expert.storage[: len(rbs[0].expert)], background, batch_size=16,
+                              transform=ObservationRewardTransform())
+    with pytest.raises(ValueError, match="different entries.*extra"):
+        StackedMixtureSampler([rbs[0], odd], seeds=[0, 1])
+    wide = make_transitions(50, obs_dim=4, terminated_every=5)
+    wide_rb = MixtureReplayBuffer(make_transitions(64, obs_dim=4, act_dim=None, reward=False), wide,
+                                  batch_size=16, transform=ObservationRewardTransform())
+    with pytest.raises(ValueError, match="different shapes or dtypes"):
+        StackedMixtureSampler([rbs[0], wide_rb], seeds=[0, 1])
+    untransformed = MixtureReplayBuffer(rbs[0].expert.storage[: 64], make_transitions(50), batch_size=16)
+    with pytest.raises(ValueError, match="transforms"):
+        StackedMixtureSampler([rbs[0], untransformed], seeds=[0, 1])

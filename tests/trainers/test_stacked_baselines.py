@@ -521,3 +521,28 @@ def test_adamw_weight_decay_is_kept(spec, name):
             upd.update(batch[k])
     for k, upd in enumerate(updaters):
         assert_runs_close(engine.run_updater(k), upd)
+
+
+def test_sampler_gives_each_run_its_own_dataset_and_initial_observations():
+    """SMODICE runs on two datasets (one buffer each): run k's batch, its initial observations
+    included, is what the one-run sampler of buffer k with seed k draws."""
+    expert, _, expert_actions, disc = _data()
+    rbs = []
+    for i in range(2):
+        torch.manual_seed(200 + i)
+        background = make_transitions(48 + 16 * i, reward=False, terminated_every=5, truncated_every=6)
+        rbs.append(make_sampler(algorithm_spec("smodice"), expert, background, batch_size=16,
+                                expert_actions=expert_actions, discriminator=disc))
+    pools = [rb.transform[-1].initial_observations for rb in rbs]
+    assert not torch.equal(pools[0][:1], pools[1][:1])
+    sampler = StackedBaselineSampler(rbs, seeds=[3, 3])
+    singles = [StackedBaselineSampler(rb, seeds=[3]) for rb in rbs]
+    for _ in range(3):
+        batch = sampler.sample()
+        for k, single in enumerate(singles):
+            ref = single.sample()[0]
+            for key in ref.keys(True, True):
+                torch.testing.assert_close(batch[k][key], ref[key], rtol=0, atol=0, equal_nan=True, msg=str(key))
+            assert (batch["initial_observation"][k][:, None] == pools[k][None]).all(-1).any(-1).all()
+    with pytest.raises(ValueError, match="initial observations and others do not"):
+        StackedBaselineSampler([rbs[0], make_rb("dilo")], seeds=[0, 1])

@@ -903,6 +903,74 @@ def _gather(leaf: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return torch.index_select(leaf, 0, index.reshape(-1)).reshape(*index.shape, *leaf.shape[1:])
 
 
+def _storage_leaves(name: str, rb) -> dict:
+    """The entries of a TorchRL buffer's whole storage (refused: a buffer that is not a plain
+    ``TensorStorage`` with a ``RandomSampler`` and no transform of its own)."""
+    if type(rb.sampler) is not RandomSampler or not isinstance(rb.storage, TensorStorage):
+        raise TypeError(f"The {name} buffer must have a TensorStorage and a RandomSampler for "
+                        "per-run streams.")
+    if len(getattr(rb, "_transform", ())):
+        raise TypeError(f"The {name} buffer has its own transform: StackedMixtureSampler reads "
+                        "its storage directly.")
+    if len(rb) == 0:
+        raise ValueError(f"The {name} buffer is empty: a run would draw no row from it.")
+    data = rb.storage[: len(rb)]
+    return {k: v for k, v in data.items(True, True) if k != "index"}
+
+
+def _same_data(a: dict, b: dict) -> bool:
+    return a.keys() == b.keys() and all(
+        a[k].shape == b[k].shape and a[k].dtype == b[k].dtype and torch.equal(a[k], b[k]) for k in a
+    )
+
+
+def _concatenate(name: str, datasets: list[dict]) -> dict:
+    """One tensor per entry from several datasets' entries (the first as it is when alone)."""
+    if len(datasets) == 1:
+        return datasets[0]
+    keys = set(datasets[0])
+    for i, other in enumerate(datasets[1:], 1):
+        if set(other) != keys:
+            diff = sorted(map(str, keys ^ set(other)))
+            raise ValueError(f"The {name} datasets of the runs' buffers have different entries "
+                             f"(buffer {i} against the first differs in {diff}).")
+    out = {}
+    for key in keys:
+        parts = [d[key] for d in datasets]
+        shapes = {(tuple(p.shape[1:]), p.dtype) for p in parts}
+        if len(shapes) > 1:
+            raise ValueError(f"Entry {key!r} of the {name} datasets has different shapes or dtypes "
+                             f"across the runs' buffers: {sorted(map(str, shapes))}.")
+        out[key] = torch.cat(parts)
+    return out
+
+
+def _check_same_layout(buffers: list, split: tuple[int, int]) -> None:
+    """Refuses runs' buffers whose batches would not share one ``[K, B]`` layout."""
+    first = buffers[0]
+    kinds = [type(t).__name__ for t in _transforms(first)]
+    for i, rb in enumerate(buffers[1:], 1):
+        if rb.split() != split:
+            raise ValueError(f"Buffer {i} gives {rb.split()} (expert, background) rows per batch and "
+                             f"the first {split}: stacked runs need the same alpha and batch size.")
+        if rb.is_expert_key != first.is_expert_key:
+            raise ValueError(f"Buffer {i} writes the expert flag to {rb.is_expert_key!r}, the first to "
+                             f"{first.is_expert_key!r}.")
+        if (rb.expert is None) != (first.expert is None) or (rb.background is None) != (first.background is None):
+            raise ValueError(f"Buffer {i} does not have the datasets (expert, background) the first has.")
+        theirs = [type(t).__name__ for t in _transforms(rb)]
+        if theirs != kinds:
+            raise ValueError(f"Buffer {i}'s transforms {theirs} are not the first's {kinds}: the first "
+                             "buffer's transform is applied to every run's batch.")
+
+
+def _transforms(rb) -> list:
+    transform = getattr(rb, "transform", None)
+    if transform is None:
+        return []
+    return list(getattr(transform, "transforms", [transform]))
+
+
 class StackedMixtureSampler:
     """``[K, B]`` batches for :class:`StackedVfOUpdater`: run ``k``'s batch is what a
     :class:`~torchrl_vfo.data.MixtureReplayBuffer` would draw with its own generator.
@@ -916,9 +984,18 @@ class StackedMixtureSampler:
     NaN (``-1``, ``False``) on expert rows, the ``"is_expert"`` flag. Per step the host work that
     grows with ``K`` is the ``2 K`` index draws.
 
+    Runs may train on different datasets of one task (the rungs of a SIBench ladder, say): give
+    one buffer per run. Run ``k`` then draws from ``buffer[k]``'s datasets with the same stream
+    as above; the datasets of all runs are gathered from one concatenation per side (a dataset
+    that several buffers hold, such as the expert demonstrations, is stored once). The buffers
+    must give the same batch layout (expert and background rows per batch, entries, expert
+    flag) and transforms of the same kinds; the first buffer's transform is applied to the whole
+    ``[K, B]`` batch (for a learned reward, give it the stacked discriminator of all runs).
+
     Args:
-        buffer (MixtureReplayBuffer): built from tensordicts (or TorchRL buffers whose storage is
-            a ``TensorStorage`` with a ``RandomSampler``).
+        buffer (MixtureReplayBuffer or sequence of them): built from tensordicts (or TorchRL
+            buffers whose storage is a ``TensorStorage`` with a ``RandomSampler``); one for all
+            runs, or one per run.
 
     Keyword Args:
         seeds (sequence of int): one seed per run.
@@ -938,29 +1015,49 @@ class StackedMixtureSampler:
         >>> batch = StackedMixtureSampler(rb, seeds=[0, 1]).sample()
         >>> batch.batch_size, int(batch["is_expert"][1].sum())
         (torch.Size([2, 8]), 6)
+        >>> # two runs on two background datasets, one expert set
+        >>> expert = data(50, False)
+        >>> rbs = [MixtureReplayBuffer(expert, data(n, True), alpha=0.25, batch_size=8) for n in (30, 70)]
+        >>> StackedMixtureSampler(rbs, seeds=[0, 0]).sample().batch_size
+        torch.Size([2, 8])
     """
 
     def __init__(self, buffer, *, seeds: Sequence[int]) -> None:
-        self.buffer = buffer
         self.seeds = [int(s) for s in seeds]
         if not self.seeds:
             raise ValueError("StackedMixtureSampler needs one seed per run (at least one).")
-        self.n_expert, self.n_background = buffer.split()
-        self._sides = []
-        leaves = {}
-        for name, rb, n in (("expert", buffer.expert, self.n_expert), ("background", buffer.background,
-                                                                        self.n_background)):
-            if rb is None or n == 0:
+        k = len(self.seeds)
+        buffers = list(buffer) if isinstance(buffer, (list, tuple)) else [buffer]
+        if len(buffers) not in (1, k):
+            raise ValueError(f"Got {len(buffers)} buffers for {k} runs: give one buffer for all runs, "
+                             "or one per run.")
+        self.buffer = buffers[0]
+        self.buffers = buffers
+        self.n_expert, self.n_background = self.buffer.split()
+        _check_same_layout(buffers, (self.n_expert, self.n_background))
+        # run k's buffer; each side's distinct datasets, concatenated, and run k's offset in it
+        run_buffers = buffers * k if len(buffers) == 1 else buffers
+        leaves, self._offsets, self._run_lengths = {}, {}, {}
+        for name, n in (("expert", self.n_expert), ("background", self.n_background)):
+            rbs = [getattr(b, name) for b in run_buffers]
+            if rbs[0] is None or n == 0:
                 leaves[name] = None
                 continue
-            if type(rb.sampler) is not RandomSampler or not isinstance(rb.storage, TensorStorage):
-                raise TypeError(f"The {name} buffer must have a TensorStorage and a RandomSampler for "
-                                "per-run streams.")
-            if len(getattr(rb, "_transform", ())):
-                raise TypeError(f"The {name} buffer has its own transform: StackedMixtureSampler reads "
-                                "its storage directly.")
-            data = rb.storage[: len(rb)]
-            leaves[name] = {k: v for k, v in data.items(True, True) if k != "index"}
+            datasets, where, seen = [], [], {}
+            for rb in rbs:
+                if id(rb) not in seen:  # the same buffer, or a copy of the same data: stored once
+                    leaves_k = _storage_leaves(name, rb)
+                    same = next((i for i, d in enumerate(datasets) if _same_data(d, leaves_k)), None)
+                    if same is None:
+                        same = len(datasets)
+                        datasets.append(leaves_k)
+                    seen[id(rb)] = same
+                where.append(seen[id(rb)])
+            lengths = [next(iter(d.values())).shape[0] for d in datasets]
+            leaves[name] = _concatenate(name, datasets)
+            starts = [sum(lengths[:i]) for i in range(len(lengths))]
+            self._offsets[name] = [starts[i] for i in where]
+            self._run_lengths[name] = [lengths[i] for i in where]
         exp, bg = leaves["expert"], leaves["background"]
         if exp is not None and bg is not None:
             self._common = sorted(set(exp) & set(bg), key=str)
@@ -969,28 +1066,28 @@ class StackedMixtureSampler:
             self._common = sorted(exp or bg, key=str)
             self._background_only = []
         self._expert, self._background = exp, bg
-        self._lengths = (len(buffer.expert) if exp is not None else 0,
-                         len(buffer.background) if bg is not None else 0)
         device = next(iter((exp or bg).values())).device
         self._device = device
         self.generators = [torch.Generator(device=device).manual_seed(s) for s in self.seeds]
         flag = torch.zeros(self.n_expert + self.n_background, 1, dtype=torch.bool, device=device)
         flag[: self.n_expert] = True
-        self._flag = flag.expand(len(self.seeds), *flag.shape)
+        self._flag = flag.expand(k, *flag.shape)
 
     @property
     def num_runs(self) -> int:
         return len(self.seeds)
 
     def indices(self) -> tuple[torch.Tensor | None, torch.Tensor | None]:
-        """The next ``[K, n_expert]`` and ``[K, n_background]`` row indices of every run."""
+        """The next ``[K, n_expert]`` and ``[K, n_background]`` row indices of every run (into
+        each side's concatenated datasets: run ``k``'s draws plus its dataset's offset)."""
         exp, bg = [], []
-        for gen in self.generators:
-            if self._expert is not None:
-                exp.append(torch.randint(0, self._lengths[0], (self.n_expert,), generator=gen, device=self._device))
-            if self._background is not None:
-                bg.append(torch.randint(0, self._lengths[1], (self.n_background,), generator=gen,
-                                        device=self._device))
+        for run, gen in enumerate(self.generators):
+            for name, n, out, present in (("expert", self.n_expert, exp, self._expert is not None),
+                                          ("background", self.n_background, bg, self._background is not None)):
+                if present:
+                    draw = torch.randint(0, self._run_lengths[name][run], (n,), generator=gen, device=self._device)
+                    offset = self._offsets[name][run]
+                    out.append(draw + offset if offset else draw)
         return (torch.stack(exp) if exp else None), (torch.stack(bg) if bg else None)
 
     def sample(self) -> TensorDictBase:

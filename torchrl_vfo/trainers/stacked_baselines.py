@@ -1297,6 +1297,48 @@ class StackedBaselineSampler(StackedMixtureSampler):
     """
 
     def __init__(self, buffer, *, seeds: Sequence[int]) -> None:
+        buffers = list(buffer) if isinstance(buffer, (list, tuple)) else [buffer]
+        views, initials = [], []
+        for rb in buffers:
+            view, initial = self._split_initial(rb)
+            views.append(view)
+            initials.append(initial)
+        if len({i is None for i in initials}) > 1:
+            raise ValueError("Some of the runs' buffers draw initial observations and others do not: "
+                             "stacked runs need buffers of one algorithm.")
+        self._initial = initials[0]
+        super().__init__(views if isinstance(buffer, (list, tuple)) else views[0], seeds=seeds)
+        # a stream of its own per run (a seed drawn from seeds[k], not seeds[k] itself, whose
+        # stream the row indices already use)
+        self.initial_generators = []
+        self._pool = self._pool_offsets = self._pool_lengths = None
+        if self._initial is not None:
+            run_initials = initials * len(self.seeds) if len(initials) == 1 else initials
+            pools, where = [], []
+            for init in run_initials:
+                obs = init.initial_observations
+                for i, pool in enumerate(pools):
+                    if pool is obs:
+                        where.append(i)
+                        break
+                else:
+                    where.append(len(pools))
+                    pools.append(obs)
+            if len({(tuple(p.shape[1:]), p.dtype) for p in pools}) > 1:
+                raise ValueError("The runs' initial observations have different shapes or dtypes.")
+            lengths = [p.shape[0] for p in pools]
+            starts = [sum(lengths[:i]) for i in range(len(lengths))]
+            self._pool = pools[0] if len(pools) == 1 else torch.cat(pools)
+            self._pool_offsets = [starts[i] for i in where]
+            self._pool_lengths = [lengths[i] for i in where]
+            device = self._pool.device
+            for s in self.seeds:
+                seed = int(torch.randint(2**62, (1,), generator=torch.Generator().manual_seed(s)))
+                self.initial_generators.append(torch.Generator(device=device).manual_seed(seed))
+
+    @staticmethod
+    def _split_initial(buffer):
+        """``(buffer seen without its InitialObservationSampler, that sampler or None)``."""
         transform = buffer.transform
         if transform is None:
             parts = []
@@ -1306,35 +1348,28 @@ class StackedBaselineSampler(StackedMixtureSampler):
         if len(initial) > 1 or (initial and parts[-1] is not initial[0]):
             raise NotImplementedError("StackedBaselineSampler supports one InitialObservationSampler, as the last "
                                       "transform of the buffer (what make_sampler builds).")
-        self._initial = initial[0] if initial else None
-        if self._initial is not None:
-            rest = parts[:-1]
+        if not initial:
+            return buffer, None
+        rest = parts[:-1]
 
-            def apply(batch, rest=tuple(rest)):
-                for t in rest:
-                    batch = t(batch)
-                return batch
+        def apply(batch, rest=tuple(rest)):
+            for t in rest:
+                batch = t(batch)
+            return batch
 
-            buffer = _BufferView(buffer, apply if rest else None)
-        super().__init__(buffer, seeds=seeds)
-        # a stream of its own per run (a seed drawn from seeds[k], not seeds[k] itself, whose
-        # stream the row indices already use)
-        self.initial_generators = []
-        if self._initial is not None:
-            device = self._initial.initial_observations.device
-            for s in self.seeds:
-                seed = int(torch.randint(2**62, (1,), generator=torch.Generator().manual_seed(s)))
-                self.initial_generators.append(torch.Generator(device=device).manual_seed(seed))
+        return _BufferView(buffer, apply if rest else None), initial[0]
 
     def sample(self) -> TensorDictBase:
         """The next ``[K, B]`` batch."""
         batch = super().sample()
         if self._initial is None:
             return batch
-        pool = self._initial.initial_observations
+        pool = self._pool
         n = batch.batch_size[1]
-        index = torch.stack([torch.randint(pool.shape[0], (n,), generator=g, device=pool.device)
-                             for g in self.initial_generators])
+        index = torch.stack([
+            torch.randint(length, (n,), generator=g, device=pool.device) + offset
+            for g, length, offset in zip(self.initial_generators, self._pool_lengths, self._pool_offsets)
+        ])
         batch.set(self._initial.out_key, pool[index])
         return batch
 
