@@ -2,11 +2,14 @@
 
     MUJOCO_GL=egl python recipes/robosuite_demos.py                    # 200 per task, 3 tasks
     python recipes/robosuite_demos.py 'tasks=[Lift]' episodes=20 robomimic_hdf5=true
+    MUJOCO_GL=egl python recipes/robosuite_demos.py 'tasks=[Lift]' images.enabled=true   # + cameras
 
 Each task gets ``<root>/<task>/scripted_n<episodes>_s<seed>/observations`` (the expert set:
 no action) and ``.../actions`` (actions, sparse rewards, success labels, kept apart), as
 :func:`torchrl_vfo.data.generation.build_expert_demos` lays out the locomotion experts'; with
-``robomimic_hdf5=true`` also ``.../demo.hdf5`` in robomimic's layout. Cached and resumable.
+``robomimic_hdf5=true`` also ``.../demo.hdf5`` in robomimic's layout. With
+``images.enabled=true`` the images of ``images.cameras`` are recorded too (``uint8``, 84x84x3),
+into ``scripted_n<episodes>_s<seed>_images-<cameras>``. Cached and resumable.
 Prints one line per task: demonstrations, attempts, success rate, mean length, time.
 """
 from __future__ import annotations
@@ -16,6 +19,7 @@ import time
 import hydra
 from omegaconf import DictConfig
 
+from torchrl_vfo.data.image_rollout import check_image_keys
 from torchrl_vfo.data.interop import write_robomimic
 from torchrl_vfo.data.store import load_dataset
 from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS
@@ -33,7 +37,18 @@ def check_config(cfg: DictConfig) -> list[str]:
             raise ValueError(f"{name}={cfg[name]}: expected a positive integer.")
     if float(cfg.noise) < 0:
         raise ValueError(f"noise={cfg.noise}: expected >= 0.")
+    if cfg.images.enabled:
+        cameras = list(cfg.images.cameras)
+        if any(not isinstance(c, str) or c.endswith("_image") for c in cameras):
+            raise ValueError(f"images.cameras={cameras}: expected camera names, e.g. [agentview, "
+                             "robot0_eye_in_hand] (their images are the <camera>_image entries).")
+        check_image_keys([f"{c}_image" for c in cameras])
     return tasks
+
+
+def image_keys(cfg: DictConfig) -> tuple[str, ...]:
+    """``<camera>_image`` of each of ``images.cameras`` with ``images.enabled``, else none."""
+    return tuple(f"{c}_image" for c in cfg.images.cameras) if cfg.images.enabled else ()
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="robosuite_demos")
@@ -43,7 +58,8 @@ def main(cfg: DictConfig) -> None:
         t0 = time.time()
         paths = build_scripted_demos(cfg.root, task, int(cfg.episodes), seed=int(cfg.seed),
                                      noise=float(cfg.noise), chunk_episodes=int(cfg.chunk_episodes),
-                                     progress=True)
+                                     progress=True,
+                                     image_keys=image_keys(cfg))
         _, card = load_dataset(paths["observations"], check_values=False)
         line = (f"{task}: {card['episodes']} demonstrations from {card['attempts']} attempts "
                 f"(success rate {100 * card['success_rate']:.0f}%), mean length "

@@ -20,6 +20,13 @@ and the defaults ``demos.episodes=null`` / ``ladder.levels=null`` mean 200 demon
 The expert half of its bimodal mixtures is scripted-demonstrator episodes, the other half
 uniform-random actions. Its return is the success (sparse reward, success ends the episode):
 the tables show the success rate, which is the return mean.
+
+``images.enabled=true`` (robosuite tasks) records the images of ``images.cameras`` (robomimic's
+``agentview`` and ``robot0_eye_in_hand`` by default: ``agentview_image`` and
+``robot0_eye_in_hand_image``, ``uint8`` 84x84x3) in every dataset, demonstrations included,
+in directories of their own (``..._images-<cameras>``)::
+
+    MUJOCO_GL=egl python recipes/sibench.py task=Lift images.enabled=true chunk_episodes=10
 """
 from __future__ import annotations
 
@@ -79,6 +86,12 @@ def check_config(cfg: DictConfig) -> list[str]:
     return tasks
 
 
+def image_keys(cfg: DictConfig) -> tuple[str, ...]:
+    """The image entries every dataset records: ``<camera>_image`` of each of
+    ``images.cameras`` with ``images.enabled``, else none."""
+    return tuple(f"{c}_image" for c in cfg.images.cameras) if cfg.images.enabled else ()
+
+
 def expert_demos(cfg: DictConfig, task: str, episodes: int, **kw) -> dict:
     """The expert demonstrations of ``task``: ``demos.source``'s dataset, the scripted
     demonstrations of a robosuite task, or the shipped expert's rollouts."""
@@ -90,7 +103,8 @@ def expert_demos(cfg: DictConfig, task: str, episodes: int, **kw) -> dict:
     if task in ROBOSUITE_TASKS:
         from torchrl_vfo.envs.robosuite_demos import build_scripted_demos
 
-        return build_scripted_demos(cfg.root, task, episodes, seed=cfg.demos.seed, progress=True)
+        return build_scripted_demos(cfg.root, task, episodes, seed=cfg.demos.seed, progress=True,
+                                    image_keys=image_keys(cfg))
     return build_expert_demos(
         cfg.root, task, episodes, seed=cfg.demos.seed, expert_dir=cfg.expert_dir,
         exploration=cfg.demos.exploration, **kw,
@@ -116,7 +130,8 @@ def main(cfg: DictConfig) -> None:
             rows = build_ladder(
                 cfg.root, task, demos, levels, cfg.ladder.episodes, seed=seed,
                 head=cfg.ladder.head, num_cells=tuple(cfg.ladder.num_cells),
-                bc_steps=cfg.ladder.bc_steps, exploration=cfg.ladder.exploration, **kw,
+                bc_steps=cfg.ladder.bc_steps, exploration=cfg.ladder.exploration,
+                image_keys=image_keys(cfg), **kw,
             )
             ladders[f"{task} (seed {seed})"] = rows
             print(f"\n## {task} ladder, seed {seed} ({cfg.ladder.episodes} episodes per level, "
@@ -130,7 +145,7 @@ def main(cfg: DictConfig) -> None:
             rows = build_bimodal(
                 cfg.root, task, bimodal_fractions(cfg.bimodal.points), cfg.bimodal.episodes,
                 seed=cfg.bimodal.seed, expert_dir=cfg.expert_dir,
-                exploration=cfg.bimodal.exploration, **kw,
+                exploration=cfg.bimodal.exploration, image_keys=image_keys(cfg), **kw,
             )
             bimodals[f"{task} bimodal"] = rows
             print(f"\n## {task} bimodal sweep ({cfg.bimodal.episodes} episodes per point; {what})\n")

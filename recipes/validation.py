@@ -334,6 +334,12 @@ def check_benchmark(cfg: DictConfig) -> None:
     validate(cfg, BENCHMARK, extra)
 
 
+# camera names, whose images are the "<camera>_image" entries (a camera the task lacks is named
+# when its env is built)
+CAMERA_LIST = Rule("a non-empty list of distinct camera names, e.g. [agentview, robot0_eye_in_hand]",
+                   lambda v: isinstance(v, (list, ListConfig)) and len(v) > 0 and len(set(v)) == len(v)
+                   and all(isinstance(c, str) and c != "" and not c.endswith("_image") for c in v))
+
 SIBENCH = {
     "task": Rule(f"a known task, one of {', '.join(map(repr, SIBENCH_TASKS))}, "
                  f"{', '.join(repr(g) for g in sorted(TASK_GROUPS, reverse=True))}, or a list of them",
@@ -361,6 +367,8 @@ SIBENCH = {
     "bimodal.episodes": POSITIVE,
     "bimodal.seed": NON_NEGATIVE,
     "bimodal.exploration": choice(*EXPLORATIONS),
+    "images.enabled": boolean(),
+    "images.cameras": CAMERA_LIST,
     "num_envs": POSITIVE,
     "chunk_episodes": POSITIVE,
     "threads": NON_NEGATIVE,
@@ -386,6 +394,17 @@ def check_sibench(cfg: DictConfig) -> None:
                 break
         if cfg.ladder.levels is not None and len(set(cfg.ladder.levels)) != len(cfg.ladder.levels):
             extra.append(f"ladder.levels={list(cfg.ladder.levels)}: expected distinct levels")
+        if _get(cfg, "images.enabled") is True:
+            from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS
+
+            tasks = resolve_tasks(OmegaConf.to_object(cfg.task) if isinstance(cfg.task, ListConfig) else cfg.task)
+            others = [t for t in tasks if t not in ROBOSUITE_TASKS]
+            if others:
+                extra.append(f"images.enabled=true with task {others}: camera images are recorded on the "
+                             f"robosuite tasks only ({', '.join(ROBOSUITE_TASKS)})")
+            if cfg.demos.source:
+                extra.append(f"images.enabled=true with demos.source={cfg.demos.source}: an external expert "
+                             "set has no images of these cameras (the scripted demonstrations are rendered here)")
     validate(cfg, SIBENCH, extra)
 
 

@@ -12,6 +12,11 @@ seed: 0
 noise: 1.0                    # scale of the demonstrator's action noise (0: noiseless)
 chunk_episodes: 50            # demonstrations per shard (resume granularity)
 robomimic_hdf5: false         # also write <dir>/demo.hdf5 in robomimic's layout (needs h5py)
+images:
+  # also record the cameras' uint8 images (84x84x3, under each key and ("next", key)) into
+  # <root>/<task>/scripted_n<episodes>_s<seed>_images-<cameras>/ (~150 ms of rendering per step here)
+  enabled: false
+  cameras: [agentview, robot0_eye_in_hand]   # robomimic's; entries <camera>_image
 hydra:
   run:
     dir: outputs/robosuite_demos/${now:%Y-%m-%d_%H-%M-%S}

@@ -32,6 +32,13 @@ bimodal:
   # trajectories generated with a random policy"): rolled out like demos.* (other episodes);
   # on a robosuite task, scripted-demonstrator episodes (failures kept)
   exploration: ${demos.exploration}
+images:
+  # robosuite tasks only: also record the cameras' uint8 images, in datasets of their own
+  # (names ending _images-<cameras>; the low-dimensional datasets are left as they are).
+  # ~150 ms of rendering per step here; a shard holds chunk_episodes x up to 400 steps x 85 kB
+  # (two 84x84 cameras, observation and next) in memory, so use chunk_episodes=10 or so
+  enabled: false
+  cameras: [agentview, robot0_eye_in_hand]   # robomimic's; entries <camera>_image
 num_envs: 16                  # environments stepped in lockstep per batched policy call
 chunk_episodes: 100           # episodes per shard (resume granularity, memory bound)
 threads: 0                    # 0: one thread per core other processes leave free, re-measured every 2 s (docs/speed.md); N: N threads (bitwise reproducible)

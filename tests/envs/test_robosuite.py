@@ -101,6 +101,27 @@ def test_seeding_reproducible_and_private(robosuite):
     assert torch.equal(r1["next", "observation"], r2["next", "observation"])
 
 
+def test_an_episode_does_not_depend_on_which_env_runs_it(robosuite):
+    """robosuite draws Lift's cube size from numpy's global RNG when it builds the model: envs
+    built at different points of the caller's stream still give the same episodes."""
+    from torchrl_vfo.envs.robosuite import RobosuiteGymEnv
+
+    np.random.seed(7)
+    first = RobosuiteGymEnv("Lift")
+    expected = np.random.rand()
+    np.random.seed(7)
+    np.random.rand(1000)
+    second = RobosuiteGymEnv("Lift")
+    np.random.seed(7)
+    RobosuiteGymEnv("Lift").close()
+    assert np.random.rand() == expected  # building an env leaves the global stream alone
+    a, _ = first.reset(seed=0)
+    b, _ = second.reset(seed=0)
+    np.testing.assert_array_equal(a, b)
+    first.close()
+    second.close()
+
+
 def test_images(robosuite):
     from torchrl.envs.utils import check_env_specs
 

@@ -77,6 +77,31 @@ def test_configs_accept_robosuite_tasks_and_the_robomimic_preset():
     assert bench.optim.weight_decay == 0.0 and bench.datasets.demos_episodes is None
 
 
+def test_image_settings_are_checked_before_any_build():
+    sibench = OmegaConf.merge(OmegaConf.load(ROOT / "recipes" / "config" / "sibench.yaml"),
+                              {"root": "x", "figure": "x.png"})
+    assert sibench.images.enabled is False  # the low-dimensional datasets by default
+    validation.check_sibench(OmegaConf.merge(sibench, {"task": "robomimic", "images": {"enabled": True}}))
+    with pytest.raises(validation.ConfigError, match=r"images.enabled=true with task \['Hopper-v5'\]"):
+        validation.check_sibench(OmegaConf.merge(sibench, {"task": ["Lift", "Hopper-v5"], "images": {"enabled": True}}))
+    with pytest.raises(validation.ConfigError, match="demos.source=minari:x"):
+        validation.check_sibench(OmegaConf.merge(sibench, {"task": "Lift", "images": {"enabled": True},
+                                                           "demos": {"source": "minari:x"}}))
+    with pytest.raises(validation.ConfigError, match=r"images.cameras=\['agentview_image'\]: expected a non-empty"):
+        validation.check_sibench(OmegaConf.merge(sibench, {"task": "Lift", "images": {"cameras": ["agentview_image"]}}))
+    import robosuite_demos
+    import sibench as sibench_recipe
+
+    assert sibench_recipe.image_keys(sibench) == ()
+    assert sibench_recipe.image_keys(OmegaConf.merge(sibench, {"images": {"enabled": True}})) == (
+        "agentview_image", "robot0_eye_in_hand_image")
+    demos = OmegaConf.merge(OmegaConf.load(ROOT / "recipes" / "config" / "robosuite_demos.yaml"), {"root": "x"})
+    assert robosuite_demos.image_keys(demos) == ()
+    assert robosuite_demos.image_keys(OmegaConf.merge(demos, {"images": {"enabled": True}}))[1] == "robot0_eye_in_hand_image"
+    with pytest.raises(ValueError, match="expected camera names"):
+        robosuite_demos.check_config(OmegaConf.merge(demos, {"images": {"enabled": True, "cameras": ["agentview_image"]}}))
+
+
 @pytest.fixture(scope="module")
 def lift_root(tmp_path_factory):
     root = tmp_path_factory.mktemp("lift")

@@ -1,5 +1,6 @@
 """Datasets, replay buffers and rollouts of torchrl_vfo."""
 from torchrl_vfo.data.experts import load_expert, save_expert
+from torchrl_vfo.data.image_rollout import rollout_image_episodes
 from torchrl_vfo.data.mixture import MixtureReplayBuffer
 from torchrl_vfo.data.rollout import (
     evaluate_policies,
@@ -14,6 +15,7 @@ __all__ = [
     "evaluate_policy",
     "load_expert",
     "rollout_episodes",
+    "rollout_image_episodes",
     "save_expert",
     "summarize_returns",
 ]

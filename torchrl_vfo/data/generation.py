@@ -19,6 +19,7 @@ from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 from torchrl_vfo._torchrl_fixes import SingleForwardBCLoss
 from torchrl_vfo.checkpoint import save_checkpoint
 from torchrl_vfo.data.experts import load_expert, load_expert_card
+from torchrl_vfo.data.image_rollout import image_rollout, image_settings
 from torchrl_vfo.data.rollout import rollout_episodes
 from torchrl_vfo.data.store import (
     ShardedBuild,
@@ -29,7 +30,7 @@ from torchrl_vfo.data.store import (
     spec_bounds,
 )
 from torchrl_vfo.envs.gym import task_spec
-from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS
+from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS, image_tag
 from torchrl_vfo.modules import make_actor
 
 EXPERT_KEYS = ("observation", "episode", "step", ("next", "observation"), ("next", "terminated"),
@@ -139,9 +140,11 @@ def demos_path(root, task: str, episodes: int, seed: int = 0, exploration: str =
     return Path(root) / task / f"expert_n{episodes}_s{seed}_{exploration}"
 
 
-def ladder_path(root, task: str, level: int, episodes: int, seed: int = 0, head: str = "discrete") -> Path:
-    """Directory of the background dataset of ladder level ``d`` (:func:`build_bc_background`)."""
-    return Path(root) / task / f"background_bc{level}_{head}_n{episodes}_s{seed}"
+def ladder_path(root, task: str, level: int, episodes: int, seed: int = 0, head: str = "discrete",
+                image_keys=()) -> Path:
+    """Directory of the background dataset of ladder level ``d`` (:func:`build_bc_background`);
+    an image dataset's name ends with :func:`~torchrl_vfo.envs.robosuite.image_tag`."""
+    return Path(root) / task / f"background_bc{level}_{head}_n{episodes}_s{seed}{image_tag(image_keys)}"
 
 
 def build_expert_demos(
@@ -196,9 +199,11 @@ def build_expert_demos(
     return paths
 
 
-def load_demos(demos: dict, num_demos: int | None = None) -> TensorDictBase:
+def load_demos(demos: dict, num_demos: int | None = None, *, keys=None) -> TensorDictBase:
     """The expert demonstrations with their actions joined back (for BC/privileged baselines),
-    optionally only the first ``num_demos`` episodes; errors name what is missing."""
+    optionally only the first ``num_demos`` episodes and only the observation entries ``keys``
+    (``"episode"`` is always kept; e.g. no images for a BC policy that reads none); errors name
+    what is missing."""
     obs, obs_card = load_dataset(demos["observations"])
     act, _ = load_dataset(demos["actions"], required_keys=("action",))
     available = int(obs_card.get("episodes", int(obs["episode"].max()) + 1))
@@ -207,7 +212,7 @@ def load_demos(demos: dict, num_demos: int | None = None) -> TensorDictBase:
             f"{num_demos} demonstrations requested but only {available} are available in "
             f"{Path(demos['observations']).parent}."
         )
-    merged = obs.to_tensordict()
+    merged = (obs if keys is None else obs.select(*keys, "episode")).to_tensordict()
     merged.update(act.select("action").to_tensordict())
     return merged if num_demos is None else select_episodes(merged, num_demos)
 
@@ -226,22 +231,29 @@ def build_bc_background(
     exploration: str = "random",
     num_envs: int = 16,
     chunk_episodes: int = 100,
+    image_keys=(),
 ) -> Path:
     """Trains BC on ``num_demos`` expert demonstrations and rolls it out into a background
     dataset of ``num_episodes`` episodes (observations, actions, true rewards, termination):
     one rung of the SIBench ladder. The BC policy's weights are kept beside the data
     (``policy.pt``). Cached by its settings; an interrupted build resumes with the same policy.
+
+    With ``image_keys`` (a robosuite task's cameras) the rollouts also record the ``uint8``
+    camera images (:func:`~torchrl_vfo.data.image_rollout.rollout_image_episodes`), into a
+    directory of their own (:func:`ladder_path`); the BC policy still reads the
+    low-dimensional ``"observation"``, so it is the policy of the build without images.
     """
     root = Path(root)
-    path = ladder_path(root, task, num_demos, num_episodes, seed, head)
+    path = ladder_path(root, task, num_demos, num_episodes, seed, head, image_keys)
     settings = {
         "source_policy": f"BC ({head}, {list(num_cells)}) on {num_demos} expert demos",
         "bc_steps": bc_steps,
         "exploration": exploration,
+        **image_settings(image_keys),
     }
     if cached(path, settings):
         return path
-    demos_td = load_demos(demos, num_demos)
+    demos_td = load_demos(demos, num_demos, keys=("observation",))  # BC reads no image
     build = ShardedBuild(path, {**settings, "demos": str(demos["observations"]), "episodes": num_episodes,
                                 "seed": seed, "chunk_episodes": chunk_episodes})
     spec = task_spec(task)
@@ -256,7 +268,7 @@ def build_bc_background(
     torchrl_logger.info(f"Rolling out the BC({num_demos}) policy for {num_episodes} episodes")
     returns = rollout_into(build, task, actor, num_episodes, seed=seed + 7919, exploration=exploration,
                            num_envs=num_envs, chunk_episodes=chunk_episodes,
-                           desc=f"background BC({num_demos})")
+                           desc=f"background BC({num_demos})", rollout=image_rollout(image_keys))
     card = {
         "kind": "background",
         "task": task,

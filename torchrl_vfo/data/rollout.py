@@ -97,18 +97,27 @@ def rollout_episodes(
 
 @torch.no_grad()
 def _run_episodes(task, act_fn, num_policies, num_episodes, *, num_envs, seed, exploration,
-                  action_noise=0.0, store=False, progress=False, desc="rollout"):
-    """The stepping loop of :func:`rollout_episodes` (one policy) and
+                  action_noise=0.0, store=False, progress=False, desc="rollout", env_kwargs=None,
+                  extras=None):
+    """The stepping loop of :func:`rollout_episodes` (one policy),
     :func:`evaluate_policies` (``num_policies`` of them, each with its own ``num_envs``
-    environments and its own episodes ``seed + i``).
+    environments and its own episodes ``seed + i``) and
+    :func:`~torchrl_vfo.data.image_rollout.rollout_image_episodes`.
 
     With one policy, ``act_fn`` gets the ``[n_active, O]`` observations of the environments
     still running; with several, the ``[num_policies, num_envs, O]`` observations of all (a
     finished environment repeats its last observation and its action is dropped), so that a
     stacked policy is called on a fixed shape.
+
+    ``env_kwargs`` go to the environments' factory (:func:`~torchrl_vfo.envs.make_gym_factory`).
+    ``extras`` (one policy only) maps a reset's or step's ``info`` to more observation entries
+    ``{key: array}`` (the camera images): they are kept with their dtype under ``key`` and
+    ``("next", key)``, and ``act_fn(obs, extra)`` gets them as ``{key: [n_active, ...]}`` tensors.
     """
+    if extras is not None and num_policies != 1:
+        raise ValueError("Extra observation entries are only rolled out for one policy.")
     num_envs = max(1, min(num_envs, num_episodes))
-    factory = make_gym_factory(task)
+    factory = make_gym_factory(task, **(env_kwargs or {}))
     total = num_policies * num_envs
     envs = [factory() for _ in range(total)]
     low, high = envs[0].action_space.low, envs[0].action_space.high
@@ -116,6 +125,7 @@ def _run_episodes(task, act_fn, num_policies, num_episodes, *, num_envs, seed, e
     returns = np.zeros((num_policies, num_episodes))
     episodes = [[None] * num_episodes for _ in range(num_policies)]
     obs = np.zeros((total, envs[0].observation_space.shape[-1]), dtype=np.float32)
+    extra: list[dict] = [{} for _ in range(total)]
     ep_of_env = [-1] * total
     buffers: list[dict[str, list]] = [{} for _ in range(total)]
     next_episode = [0] * num_policies
@@ -126,9 +136,12 @@ def _run_episodes(task, act_fn, num_policies, num_episodes, *, num_envs, seed, e
             ep_of_env[k] = -1
             return
         ep_of_env[k] = next_episode[group]
-        o, _ = envs[k].reset(seed=seed + next_episode[group])
+        o, info = envs[k].reset(seed=seed + next_episode[group])
         obs[k] = o
         buffers[k] = {n: [] for n in ("obs", "act", "rew", "nobs", "term", "trunc")}
+        if extras is not None:
+            extra[k] = extras(info)
+            buffers[k].update({(n, key): [] for key in extra[k] for n in ("obs", "nobs")})
         next_episode[group] += 1
 
     for k in range(total):
@@ -143,6 +156,9 @@ def _run_episodes(task, act_fn, num_policies, num_episodes, *, num_envs, seed, e
             active = [k for k in range(total) if ep_of_env[k] >= 0]
             if act_fn is None:
                 actions = rng.uniform(low, high, size=(len(active), low.shape[0]))
+            elif extras is not None:
+                images = {key: torch.from_numpy(np.stack([extra[k][key] for k in active])) for key in extra[active[0]]}
+                actions = act_fn(torch.from_numpy(obs[active]), images).numpy().astype(np.float64)
             elif num_policies == 1:
                 actions = act_fn(torch.from_numpy(obs[active])).numpy().astype(np.float64)
             else:
@@ -152,9 +168,10 @@ def _run_episodes(task, act_fn, num_policies, num_episodes, *, num_envs, seed, e
                 actions = actions + rng.normal(0.0, action_noise, size=actions.shape)
             actions = np.clip(actions, low, high)
             for a, k in zip(actions, active):
-                o2, r, term, trunc, _ = envs[k].step(a)
+                o2, r, term, trunc, info = envs[k].step(a)
                 group, ep = k // num_envs, ep_of_env[k]
                 returns[group, ep] += r
+                extra2 = extras(info) if extras is not None else {}
                 if store:
                     b = buffers[k]
                     b["obs"].append(obs[k].copy())
@@ -163,7 +180,11 @@ def _run_episodes(task, act_fn, num_policies, num_episodes, *, num_envs, seed, e
                     b["nobs"].append(o2.astype(np.float32))
                     b["term"].append(term)
                     b["trunc"].append(trunc)
+                    for key, value in extra2.items():  # step t's next entry is step t+1's (no copy)
+                        b["obs", key].append(extra[k][key])
+                        b["nobs", key].append(value)
                 obs[k] = o2
+                extra[k] = extra2
                 if term or trunc:
                     if store:
                         episodes[group][ep] = buffers[k]
@@ -178,8 +199,18 @@ def _run_episodes(task, act_fn, num_policies, num_episodes, *, num_envs, seed, e
 
 
 def _episodes_to_td(episodes: list[dict]) -> TensorDict:
-    def cat(name, dtype):
-        return torch.from_numpy(np.concatenate([np.asarray(e[name], dtype=dtype) for e in episodes]))
+    """The flat TED tensordict of the episodes :func:`_run_episodes` stored; the extra entries
+    (its ``("obs", key)`` / ``("nobs", key)`` buffers) go under ``key`` and ``("next", key)``
+    with their own dtype, written straight into one array (images are the bulk of the memory)."""
+    def cat(name, dtype=None):
+        first = np.asarray(episodes[0][name][0], dtype=dtype)
+        out = np.empty((n, *first.shape), dtype=first.dtype)
+        start = 0
+        for e in episodes:
+            rows = e[name]
+            out[start:start + len(rows)] = np.stack(rows) if first.ndim else np.asarray(rows, dtype=dtype)
+            start += len(rows)
+        return torch.from_numpy(out)
 
     lengths = [len(e["rew"]) for e in episodes]
     n = sum(lengths)
@@ -187,7 +218,8 @@ def _episodes_to_td(episodes: list[dict]) -> TensorDict:
     trunc = cat("trunc", bool).unsqueeze(-1)
     episode = torch.repeat_interleave(torch.arange(len(episodes)), torch.tensor(lengths))
     step = torch.cat([torch.arange(length) for length in lengths])
-    return TensorDict(
+    extra_keys = [name[1] for name in episodes[0] if isinstance(name, tuple) and name[0] == "obs"]
+    out = TensorDict(
         {
             "observation": cat("obs", np.float32),
             "action": cat("act", np.float32),
@@ -203,6 +235,10 @@ def _episodes_to_td(episodes: list[dict]) -> TensorDict:
         },
         batch_size=[n],
     )
+    for key in extra_keys:
+        out[key] = cat(("obs", key))
+        out["next", key] = cat(("nobs", key))
+    return out
 
 
 def evaluate_policy(

@@ -19,6 +19,12 @@ Layout under ``root/<task>/``::
     rollouts_{expert|random}_n{M}_s{seed}/           sources of the bimodal mixtures
     bimodal_e{pct}_n{M}_s{seed}/                     pct % expert episodes, the rest random
     ladder_s{seed}.json                              index of the ladder (levels, returns)
+
+A robosuite task's datasets can also record camera images (``image_keys``, robomimic's
+``"<camera>_image"`` entries, ``uint8``): the same datasets, with the images beside the
+low-dimensional entries, in directories whose names end with
+:func:`~torchrl_vfo.envs.robosuite.image_tag` (e.g. ``background_bc5_discrete_n50_s0_images-
+agentview-robot0_eye_in_hand``), so that they never mix with the low-dimensional ones.
 """
 from __future__ import annotations
 
@@ -38,6 +44,7 @@ from torchrl_vfo.data.generation import (
     rollout_into,
     success_stats,
 )
+from torchrl_vfo.data.image_rollout import image_rollout, image_settings
 from torchrl_vfo.data.store import (
     ShardedBuild,
     cached,
@@ -48,7 +55,7 @@ from torchrl_vfo.data.store import (
     spec_bounds,
 )
 from torchrl_vfo.envs.gym import LOCOMOTION_TASKS, task_spec
-from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS
+from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS, image_tag
 
 # The paper's ladder: BC on d demonstrations.
 PAPER_LEVELS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
@@ -94,21 +101,30 @@ def default_levels(task: str) -> list[int]:
     return list(ROBOMIMIC_LEVELS if task in ROBOSUITE_TASKS else DEFAULT_LEVELS)
 
 
-def expert_demos_path(root, task: str, episodes: int, seed: int = 0, exploration: str = "deterministic") -> Path:
+def _check_images(task: str, image_keys) -> None:
+    if image_keys and task not in ROBOSUITE_TASKS:
+        raise ValueError(f"Camera images are recorded on the robosuite tasks ({', '.join(ROBOSUITE_TASKS)}) "
+                         f"only, not on {task!r}: pass no image_keys.")
+
+
+def expert_demos_path(root, task: str, episodes: int, seed: int = 0, exploration: str = "deterministic",
+                      image_keys=()) -> Path:
     """The directory of a task's expert demonstrations: the shipped expert's rollouts
     (:func:`~torchrl_vfo.data.generation.demos_path`) or, for a robosuite task, the scripted
     demonstrations (:func:`~torchrl_vfo.envs.robosuite_demos.scripted_demos_path`, which have
-    no exploration mode)."""
+    no exploration mode; with ``image_keys``, those recorded with the cameras)."""
+    _check_images(task, image_keys)
     if task in ROBOSUITE_TASKS:
         from torchrl_vfo.envs.robosuite_demos import scripted_demos_path
 
-        return scripted_demos_path(root, task, episodes, seed)
+        return scripted_demos_path(root, task, episodes, seed, image_keys)
     return demos_path(root, task, episodes, seed, exploration)
 
 
-def bimodal_path(root, task: str, fraction: float, episodes: int, seed: int = 0) -> Path:
-    """Directory of the bimodal dataset with expert fraction ``fraction``."""
-    return Path(root) / task / f"bimodal_e{round(100 * fraction):03d}_n{episodes}_s{seed}"
+def bimodal_path(root, task: str, fraction: float, episodes: int, seed: int = 0, image_keys=()) -> Path:
+    """Directory of the bimodal dataset with expert fraction ``fraction`` (with images: the
+    name ends with :func:`~torchrl_vfo.envs.robosuite.image_tag`)."""
+    return Path(root) / task / f"bimodal_e{round(100 * fraction):03d}_n{episodes}_s{seed}{image_tag(image_keys)}"
 
 
 def resolve_tasks(task: str | Sequence[str]) -> list[str]:
@@ -156,6 +172,7 @@ def build_ladder(
     exploration: str = "random",
     num_envs: int = 16,
     chunk_episodes: int = 100,
+    image_keys=(),
 ) -> list[dict]:
     """Builds (or reuses) one background dataset per ladder level and writes the ladder index.
 
@@ -166,6 +183,9 @@ def build_ladder(
             or :func:`~torchrl_vfo.envs.robosuite_demos.build_scripted_demos` for a robosuite task).
         levels (sequence of int): numbers of demonstrations ``d`` the BC policies are trained on.
         num_episodes (int): episodes rolled out per level (paper: 1000).
+        image_keys (sequence of str): on a robosuite task, cameras whose ``uint8`` images the
+            background datasets record (:func:`~torchrl_vfo.data.generation.build_bc_background`);
+            the index is then ``ladder_s{seed}_images-<cameras>.json``. Default: none.
 
     Returns:
         one dict per level: ``level``, ``path``, ``episodes``, and the return statistics.
@@ -178,6 +198,7 @@ def build_ladder(
         >>> demos = build_expert_demos(root, "HalfCheetah-v5", 2, num_envs=2)  # doctest: +SKIP
         >>> rows = build_ladder(root, "HalfCheetah-v5", demos, [1, 2], 2, bc_steps=10)  # doctest: +SKIP
     """
+    _check_images(task, image_keys)
     _, demo_card = load_dataset(demos["observations"], check_values=False)
     levels = check_levels(levels, int(demo_card["episodes"]))
     rows = []
@@ -185,7 +206,7 @@ def build_ladder(
         path = build_bc_background(
             root, task, demos, d, num_episodes, seed=seed, head=head, num_cells=num_cells,
             bc_steps=bc_steps, exploration=exploration, num_envs=num_envs,
-            chunk_episodes=chunk_episodes,
+            chunk_episodes=chunk_episodes, image_keys=image_keys,
         )
         _, card = load_dataset(path, check_values=False)
         rows.append(_row(d, path, card))
@@ -194,9 +215,10 @@ def build_ladder(
         "seed": seed,
         "demos": str(demos["observations"]),
         "expert_demo_return_mean": demo_card["return_mean"],
+        **image_settings(image_keys),
         "levels": rows,
     }
-    write_json(Path(root) / task / f"ladder_s{seed}.json", index)
+    write_json(Path(root) / task / f"ladder_s{seed}{image_tag(image_keys)}.json", index)
     return rows
 
 
@@ -223,6 +245,7 @@ def build_rollouts(
     exploration: str = "random",
     num_envs: int = 16,
     chunk_episodes: int = 100,
+    image_keys=(),
 ) -> Path:
     """Full TED rollouts (actions and rewards included) of the expert (``source="expert"``) or of
     a uniform-random policy (``source="random"``): the two ends of the bimodal mixtures.
@@ -230,21 +253,25 @@ def build_rollouts(
     On a robosuite task the expert is the scripted demonstrator
     (:func:`~torchrl_vfo.envs.robosuite_demos.rollout_scripted`: every attempt kept, failures
     included, as the shipped experts' rollouts are not filtered either; ``exploration`` does
-    not apply and is recorded as ``"scripted"``)."""
+    not apply and is recorded as ``"scripted"``). With ``image_keys`` (robosuite only) both
+    record the cameras' ``uint8`` images too, into ``rollouts_{source}_n{M}_s{seed}_images-<cameras>``."""
     if source not in ("expert", "random"):
         raise ValueError(f"Unknown rollout source {source!r}: expected 'expert' or 'random'.")
-    path = Path(root) / task / f"rollouts_{source}_n{num_episodes}_s{seed}"
+    _check_images(task, image_keys)
+    path = Path(root) / task / f"rollouts_{source}_n{num_episodes}_s{seed}{image_tag(image_keys)}"
     scripted = source == "expert" and task in ROBOSUITE_TASKS
     if scripted:
         exploration = "scripted"
     settings = {"kind": f"rollouts_{source}", "task": task, "episodes": num_episodes, "seed": seed,
-                "exploration": exploration if source == "expert" else "uniform"}
-    policy, rollout = None, {}
+                "exploration": exploration if source == "expert" else "uniform", **image_settings(image_keys)}
+    policy, rollout = None, {"rollout": image_rollout(image_keys)}
     if scripted:
+        import functools
+
         from torchrl_vfo.envs.robosuite_demos import rollout_scripted
 
         settings["expert"] = "scripted demonstrator (torchrl_vfo.envs.robosuite_demos)"
-        rollout = {"rollout": rollout_scripted}
+        rollout = {"rollout": functools.partial(rollout_scripted, image_keys=tuple(image_keys))}
     elif source == "expert":
         settings["expert_card_return_mean"] = load_expert_card(task, expert_dir).get("return_mean")
     if cached(path, settings):
@@ -278,6 +305,7 @@ def build_bimodal(
     exploration: str = "random",
     num_envs: int = 16,
     chunk_episodes: int = 100,
+    image_keys=(),
 ) -> list[dict]:
     """Builds the bimodal datasets: at fraction ``f``, ``round(f * num_episodes)`` expert
     episodes and the rest uniform-random ones (paper: 1000 episodes at each point). Both sources
@@ -288,14 +316,16 @@ def build_bimodal(
     ``demos.exploration``, deterministic by default), so the expert half is more episodes of the
     demonstrations' kind (other seeds than the demonstrations themselves). It is recorded in
     every point's card, and a point built from other expert rollouts is refused. On a robosuite
-    task the expert half is scripted-demonstrator episodes (:func:`build_rollouts`).
+    task the expert half is scripted-demonstrator episodes (:func:`build_rollouts`). With
+    ``image_keys`` (robosuite only) every point holds the cameras' ``uint8`` images too
+    (:func:`bimodal_path`).
 
     Returns one dict per point: ``level`` (the expert fraction), ``path``, return statistics.
     """
     for f in fractions:
         if not 0.0 <= f <= 1.0:
             raise ValueError(f"Bimodal expert fractions must lie in [0, 1], got {f}.")
-    kw = {"seed": seed, "num_envs": num_envs, "chunk_episodes": chunk_episodes}
+    kw = {"seed": seed, "num_envs": num_envs, "chunk_episodes": chunk_episodes, "image_keys": image_keys}
     if task in ROBOSUITE_TASKS:
         exploration = "scripted"
     sources = {
@@ -306,9 +336,9 @@ def build_bimodal(
     rows = []
     for f in fractions:
         n_expert = round(f * num_episodes)
-        path = bimodal_path(root, task, f, num_episodes, seed)
+        path = bimodal_path(root, task, f, num_episodes, seed, image_keys)
         point = {"kind": "bimodal", "expert_fraction": f, "episodes": num_episodes, "seed": seed,
-                 "expert_exploration": exploration}
+                 "expert_exploration": exploration, **image_settings(image_keys)}
         if not cached(path, point):
             parts, returns, is_expert = [], [], []
             for name, count in (("expert", n_expert), ("random", num_episodes - n_expert)):

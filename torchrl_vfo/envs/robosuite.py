@@ -55,7 +55,10 @@ Sources of the settings (robomimic, https://github.com/ARISE-Initiative/robomimi
 private ``numpy.random.RandomState``, seeded by :meth:`~torchrl.envs.EnvBase.set_seed`, and
 swaps it in for numpy's global state around every robosuite ``reset`` and ``step``
 (:func:`_private_numpy_rng`): episodes are reproducible from the seed, independent of other envs
-in the same process, and the caller's global numpy stream is left untouched.
+in the same process, and the caller's global numpy stream is left untouched. robosuite also
+draws part of the model from the global RNG when it builds it (Lift's cube size, fixed for the
+env's life without ``hard_reset``): envs are built under a private stream of fixed seed, so every
+env of a task has the same model and an episode does not depend on which env runs it.
 
 :class:`RobosuiteGymEnv` is the same environment behind the gymnasium API (flat float32
 ``observation`` vector, ``terminated``/``truncated`` as above, ``info["success"]``), which is
@@ -90,6 +93,7 @@ __all__ = [
     "RobosuiteEnv",
     "RobosuiteGymEnv",
     "RobosuiteWrapper",
+    "image_tag",
     "robosuite_task",
 ]
 
@@ -191,7 +195,29 @@ def _make_robosuite(
         kwargs.update(camera_names=list(cameras), camera_heights=camera_size,
                       camera_widths=camera_size, camera_depths=False)
     kwargs.update(env_kwargs)
-    return robosuite.make(env_name, **kwargs)
+    try:
+        # robosuite draws parts of the model from numpy's global RNG when it builds it (Lift's
+        # cube size): a fixed private stream makes every env of a task the same model, whatever
+        # the caller's stream, which it leaves untouched
+        with _private_numpy_rng(np.random.RandomState(0)):
+            return robosuite.make(env_name, **kwargs)
+    except ValueError as err:
+        if not cameras:
+            raise
+        # robosuite only says that "<camera>_image" has an invalid sensor: name the camera
+        plain = {k: v for k, v in kwargs.items() if not k.startswith("camera_")}
+        plain.update(has_offscreen_renderer=False, use_camera_obs=False)
+        with _private_numpy_rng(np.random.RandomState(0)):
+            probe = robosuite.make(env_name, **plain)
+        available = tuple(probe.sim.model.camera_names)
+        probe.close()
+        unknown = [c for c in cameras if c not in available]
+        if not unknown:
+            raise
+        raise ValueError(
+            f"Unknown camera image key(s) {[f'{c}_image' for c in unknown]} for {env_name}: its "
+            f"cameras give {', '.join(f'{c}_image' for c in available)}."
+        ) from err
 
 
 @contextmanager
@@ -205,6 +231,18 @@ def _private_numpy_rng(state: np.random.RandomState):
     finally:
         state.set_state(np.random.get_state())
         np.random.set_state(outer)
+
+
+def image_tag(image_keys: Sequence[str]) -> str:
+    """The suffix that tells an image dataset's directory from the low-dimensional one's:
+    ``""`` without images, else ``"_images-"`` and the cameras joined by ``"-"``.
+
+    Examples:
+        >>> from torchrl_vfo.envs.robosuite import IMAGE_KEYS, image_tag
+        >>> image_tag(()), image_tag(IMAGE_KEYS)
+        ('', '_images-agentview-robot0_eye_in_hand')
+    """
+    return "_images-" + "-".join(_cameras(image_keys)) if image_keys else ""
 
 
 def _cameras(image_keys: Sequence[str]) -> list[str]:
@@ -502,8 +540,10 @@ class RobosuiteGymEnv(gym.Env):
     (``low_dim_keys`` concatenated), the reward robosuite's, ``terminated`` the success (with
     ``terminate_on_success``) and ``truncated`` the horizon, as in :class:`RobosuiteEnv`;
     ``info`` holds ``"success"`` and ``"obs"`` (robosuite's raw observation dict, which the
-    scripted demonstrators read). ``reset(seed=s)`` reseeds the private RNG that draws the
-    initial placement, so episode ``s`` is the same whichever env runs it.
+    scripted demonstrators read) and, with ``image_keys``, ``"images"``: ``{key: uint8 [H, W,
+    3]}`` flipped upright as :class:`RobosuiteEnv` gives them (what the image rollout builder,
+    :mod:`torchrl_vfo.data.image_rollout`, records). ``reset(seed=s)`` reseeds the private RNG
+    that draws the initial placement, so episode ``s`` is the same whichever env runs it.
 
     Args:
         env_name (str): a robosuite environment name (see :data:`ROBOSUITE_TASKS`).
@@ -512,8 +552,11 @@ class RobosuiteGymEnv(gym.Env):
         max_episode_steps (int, optional): the horizon; defaults to robomimic's.
         terminate_on_success (bool): end the episode at the first success. Defaults to ``True``.
         low_dim_keys (sequence of str): the concatenated entries. Defaults to :data:`LOW_DIM_KEYS`.
-        **env_kwargs: over robomimic's settings: ``robots``, ``control_freq``, ``cameras``,
-            ``camera_size``, ``hard_reset`` and any keyword of ``robosuite.make``.
+        image_keys (sequence of str): camera images returned in ``info["images"]`` (robomimic
+            names, ``"<camera>_image"``, e.g. :data:`IMAGE_KEYS`). Defaults to none.
+        **env_kwargs: over robomimic's settings: ``robots``, ``control_freq``, ``cameras``
+            (rendered into ``info["obs"]`` only), ``camera_size``, ``hard_reset`` and any keyword
+            of ``robosuite.make``.
 
     Examples:
         >>> import pytest
@@ -534,8 +577,14 @@ class RobosuiteGymEnv(gym.Env):
         max_episode_steps: int | None = None,
         terminate_on_success: bool = True,
         low_dim_keys: Sequence[str] = LOW_DIM_KEYS,
+        image_keys: Sequence[str] = (),
         **env_kwargs,
     ):
+        self.image_keys = tuple(image_keys)
+        if self.image_keys:
+            if "cameras" in env_kwargs:
+                raise ValueError("Pass the cameras either as image_keys or as cameras, not both.")
+            env_kwargs["cameras"] = _cameras(self.image_keys)
         self.env = _make_robosuite(env_name, **env_kwargs)
         self.env_name = env_name
         self.low_dim_keys = tuple(low_dim_keys)
@@ -563,7 +612,7 @@ class RobosuiteGymEnv(gym.Env):
             self._np_rng = np.random.RandomState(seed)
         obs = self._raw_reset()
         self._elapsed = 0
-        return self._flat(obs), {"success": bool(self.env._check_success()), "obs": obs}
+        return self._flat(obs), self._info(obs, bool(self.env._check_success()))
 
     def step(self, action):
         with _private_numpy_rng(self._np_rng):
@@ -572,7 +621,13 @@ class RobosuiteGymEnv(gym.Env):
         success = bool(self.env._check_success())
         terminated = success and self.terminate_on_success
         truncated = self._elapsed >= self.max_episode_steps and not terminated
-        return self._flat(obs), float(reward), terminated, truncated, {"success": success, "obs": obs}
+        return self._flat(obs), float(reward), terminated, truncated, self._info(obs, success)
+
+    def _info(self, obs: dict, success: bool) -> dict:
+        info = {"success": success, "obs": obs}
+        if self.image_keys:
+            info["images"] = {key: _image(obs, key, True) for key in self.image_keys}
+        return info
 
     def close(self):
         self.env.close()

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS, RobosuiteGymEnv, _low_dim
+from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS, RobosuiteGymEnv, _low_dim, image_tag
 
 __all__ = [
     "ScriptedDemonstrator",
@@ -419,11 +419,18 @@ def record_demos(
     noise: float = 1.0,
     env: RobosuiteGymEnv | None = None,
     progress: bool = False,
+    image_keys=(),
 ) -> tuple[TensorDict, dict]:
     """Rolls the scripted demonstrator of ``task`` out and returns its demonstrations as a flat
     TED ``TensorDict`` (``observation``, ``action``, ``episode``, ``step``, ``("next",
     "observation" | "reward" | "terminated" | "truncated" | "done" | "success")``) with the
     individual low-dimensional keys too (``object``, ``robot0_eef_pos``, ...), and a summary.
+
+    With ``image_keys`` (robomimic's ``"<camera>_image"`` names, e.g.
+    :data:`~torchrl_vfo.envs.robosuite.IMAGE_KEYS`) the cameras are rendered at every step and
+    kept as ``uint8`` ``[N, 84, 84, 3]`` under each key and ``("next", key)``; the demonstrator
+    itself reads the low-dimensional state only, so the episodes are those recorded without
+    images. A given ``env`` renders its own ``image_keys``.
 
     Attempt ``i`` is reset with seed ``seed + i``. With ``only_successful`` (default) the
     failed attempts are dropped and attempts go on until ``num_episodes`` successes (at most
@@ -443,7 +450,10 @@ def record_demos(
         (1, True)
     """
     own = env is None
-    env = RobosuiteGymEnv(task) if own else env
+    if not own and image_keys and tuple(image_keys) != env.image_keys:
+        raise ValueError(f"image_keys={list(image_keys)} but the given env renders {list(env.image_keys)}: "
+                         "build the env with those image_keys, or pass none.")
+    env = RobosuiteGymEnv(task, image_keys=image_keys) if own else env
     demo = make_demonstrator(env, noise=noise)
     max_attempts = 3 * num_episodes + 10 if max_attempts is None else max_attempts
     episodes, seeds, attempts, successes = [], [], 0, 0
@@ -494,6 +504,8 @@ def rollout_scripted(
     seed: int = 0,
     exploration: str = "scripted",
     noise: float = 1.0,
+    image_keys=(),
+    env: RobosuiteGymEnv | None = None,
 ) -> tuple[TensorDict, list[float]]:
     """``num_episodes`` episodes of the scripted demonstrator, every attempt kept (failures
     included), with the signature of :func:`~torchrl_vfo.data.rollout.rollout_episodes`, so
@@ -504,7 +516,9 @@ def rollout_scripted(
     are ignored (one env, the demonstrator's own noise ``noise``). Returns the flat TED
     transitions with the keys of a policy rollout (``observation``, ``action``, ``episode``,
     ``step``, ``("next", "observation" | "reward" | "terminated" | "truncated" | "done")``) and
-    the episode returns (the successes, 0 or 1).
+    the episode returns (the successes, 0 or 1); with ``image_keys``, also the camera images
+    under each key and ``("next", key)``, ``uint8`` (as :func:`record_demos` records them). A
+    given ``env`` is stepped instead of a new one.
 
     Examples:
         >>> import pytest
@@ -515,9 +529,10 @@ def rollout_scripted(
         ([1.0], 0)
     """
     data, _ = record_demos(task, num_episodes, seed=seed, only_successful=False, max_attempts=num_episodes,
-                           noise=noise)
+                           noise=noise, image_keys=image_keys, env=env)
     returns = [float(data["next", "reward"][data["episode"] == e].sum()) for e in range(num_episodes)]
-    return data.select(*_TED_KEYS), returns
+    images = tuple(env.image_keys if env is not None else image_keys)
+    return data.select(*_TED_KEYS, *images, *(("next", k) for k in images)), returns
 
 
 def _run_episode(env: RobosuiteGymEnv, demo: ScriptedDemonstrator, seed: int) -> tuple[dict, bool]:
@@ -528,6 +543,9 @@ def _run_episode(env: RobosuiteGymEnv, demo: ScriptedDemonstrator, seed: int) ->
     rows = {k: [] for k in ("obs", "action", "reward", "next_obs", "terminated", "truncated", "success")}
     parts = {k: [] for k in keys}
     next_parts = {k: [] for k in keys}
+    images = info.get("images", {})
+    frames = {k: [] for k in images}
+    next_frames = {k: [] for k in images}
     low = _low_dim(raw, keys)
     success = False
     while True:
@@ -544,13 +562,19 @@ def _run_episode(env: RobosuiteGymEnv, demo: ScriptedDemonstrator, seed: int) ->
         for k in keys:
             parts[k].append(low[k])
             next_parts[k].append(next_low[k])
+        next_images = info.get("images", {})
+        for k in frames:
+            frames[k].append(images[k])
+            next_frames[k].append(next_images[k])
         success = success or info["success"]
-        obs, raw, low = next_obs, info["obs"], next_low
+        obs, raw, low, images = next_obs, info["obs"], next_low, next_images
         if term or trunc:
             break
     episode = {k: np.asarray(v) for k, v in rows.items()}
     episode.update({("low", k): np.stack(v) for k, v in parts.items()})
     episode.update({("next_low", k): np.stack(v) for k, v in next_parts.items()})
+    episode.update({("image", k): np.stack(v) for k, v in frames.items()})
+    episode.update({("next_image", k): np.stack(v) for k, v in next_frames.items()})
     return episode, bool(success)
 
 
@@ -577,6 +601,9 @@ def _to_ted(episodes: list[dict]) -> TensorDict:
     for key in [k[1] for k in episodes[0] if isinstance(k, tuple) and k[0] == "low"]:
         data[key] = cat(("low", key), np.float32)
         data["next", key] = cat(("next_low", key), np.float32)
+    for key in [k[1] for k in episodes[0] if isinstance(k, tuple) and k[0] == "image"]:
+        data[key] = cat(("image", key))  # uint8, as rendered
+        data["next", key] = cat(("next_image", key))
     return TensorDict(data, batch_size=[n])
 
 
@@ -587,11 +614,12 @@ _OBSERVATION_KEYS = ("observation", "episode", "step", ("next", "observation"), 
 _ACTION_KEYS = ("action", "episode", "step", ("next", "reward"), ("next", "success"))
 
 
-def scripted_demos_path(root, task: str, episodes: int, seed: int = 0):
-    """Directory of the demonstrations :func:`build_scripted_demos` writes."""
+def scripted_demos_path(root, task: str, episodes: int, seed: int = 0, image_keys=()):
+    """Directory of the demonstrations :func:`build_scripted_demos` writes (with images:
+    suffixed by :func:`~torchrl_vfo.envs.robosuite.image_tag`)."""
     from pathlib import Path
 
-    return Path(root) / task / f"scripted_n{episodes}_s{seed}"
+    return Path(root) / task / f"scripted_n{episodes}_s{seed}{image_tag(image_keys)}"
 
 
 def build_scripted_demos(
@@ -603,6 +631,7 @@ def build_scripted_demos(
     noise: float = 1.0,
     chunk_episodes: int = 50,
     progress: bool = False,
+    image_keys=(),
 ) -> dict:
     """Records ``num_episodes`` successful scripted demonstrations of a robosuite task into the
     dataset store: ``observations`` (the expert set: observations, the individual
@@ -616,6 +645,11 @@ def build_scripted_demos(
     (:class:`~torchrl_vfo.data.store.ShardedBuild`); a complete pair is reused. Returns the two
     paths.
 
+    With ``image_keys`` (e.g. :data:`~torchrl_vfo.envs.robosuite.IMAGE_KEYS`) the expert set
+    also holds the cameras' ``uint8`` images under each key and ``("next", key)``, in a
+    directory of its own (``scripted_n{N}_s{seed}_images-<cameras>``); the episodes are those
+    of the same build without images (the demonstrator reads the low-dimensional state).
+
     Examples:
         >>> import pytest, tempfile
         >>> _ = pytest.importorskip("robosuite")
@@ -628,20 +662,23 @@ def build_scripted_demos(
     """
     import robosuite
 
+    from torchrl_vfo.data.image_rollout import image_settings
     from torchrl_vfo.data.store import ShardedBuild, dataset_exists, return_stats
     from torchrl_vfo.envs.robosuite import LOW_DIM_KEYS, robosuite_task
 
     if num_episodes <= 0 or chunk_episodes <= 0:
         raise ValueError(f"num_episodes and chunk_episodes must be positive, got {num_episodes}, {chunk_episodes}.")
     spec = robosuite_task(task)
-    group = scripted_demos_path(root, task, num_episodes, seed)
+    image_keys = tuple(image_keys)
+    group = scripted_demos_path(root, task, num_episodes, seed, image_keys)
     paths = {"observations": group / "observations", "actions": group / "actions"}
     if all(dataset_exists(p) for p in paths.values()):
         return paths
     settings = {"task": task, "episodes": num_episodes, "seed": seed, "noise": noise,
                 "chunk_episodes": chunk_episodes}
+    settings.update(image_settings(image_keys))  # {} without images
     build = ShardedBuild(group, settings)
-    env = RobosuiteGymEnv(task)
+    env = RobosuiteGymEnv(task, image_keys=image_keys)
     try:
         for index, first in enumerate(range(0, num_episodes, chunk_episodes)):
             if build.has_shard(index):
@@ -675,10 +712,12 @@ def build_scripted_demos(
         "episode_returns": returns,
         "env": {"robosuite": robosuite.__version__, "env_name": task, "robots": "Panda",
                 "controller": "OSC_POSE", "control_freq": 20, "horizon": spec.horizon,
-                "terminate_on_success": True, "reward": "sparse", "low_dim_keys": list(LOW_DIM_KEYS)},
+                "terminate_on_success": True, "reward": "sparse", "low_dim_keys": list(LOW_DIM_KEYS),
+                **image_settings(image_keys)},
         "action_spec": {"low": [-1.0] * spec.action_dim, "high": [1.0] * spec.action_dim},
     }
     extra = tuple(LOW_DIM_KEYS) + tuple(("next", k) for k in LOW_DIM_KEYS)
+    extra += image_keys + tuple(("next", k) for k in image_keys)
     build.finalize(card, {
         "observations": (_OBSERVATION_KEYS + extra, {}),
         "actions": (_ACTION_KEYS, {"kind": "expert_actions"}),
