@@ -20,13 +20,15 @@ The paper's robomimic hyperparameters::
 (``network.num_cells=[1024,1024] loss.temperature=0.1 optim.weight_decay=0.1``, the file
 ``config/preset/robomimic.yaml``).
 
-Cells that differ only in their seed are trained together in one process (``stack=true``, the
-default): a ``-m`` sweep ``seed=0,1,2`` becomes one job per other combination with
-``seeds=[0,1,2]``, whose networks are stacked (:mod:`torchrl_vfo.trainers.stacked`,
-``precision=bf16`` for bf16 autocast). Such a job still writes one row per seed and one
+Cells that share an algorithm and task are trained together in one process (``stack=true``,
+the default): ``-m`` sweeps ``seed=0,1,2`` and ``level=1,5`` become one job per other
+combination with ``seeds=[0,1,2] levels=[1,5]``, whose networks are stacked
+(:mod:`torchrl_vfo.trainers.stacked`, ``precision=bf16`` for bf16 autocast), each run on its
+level's datasets. ``stack=seeds`` groups the seeds only (one job per level, for a cluster's
+parallel launcher), ``stack=false`` nothing. Such a job still writes one row per cell and one
 directory per cell (``result.json`` and a single-run ``checkpoint.pt``), checkpoints the whole
-job under ``runs/<cell with seed=0-1-2>/`` and resumes from it; seeds whose rows exist are not
-trained again.
+job under ``runs/<cell with level=1-5, seed=0-1-2>/`` and resumes from it; cells whose rows
+exist are not trained again.
 For clusters, the same grid runs with ``hydra/launcher=submitit_slurm`` (or ``submitit_local``).
 """
 from __future__ import annotations
@@ -92,22 +94,26 @@ def main(cfg: DictConfig) -> dict | list | None:
     t0 = time.time()
     _recipe_module("validation").check_benchmark(cfg)  # every setting, before any work
     spec = algorithm_spec(cfg.algorithm)
-    paths = cell_datasets(cfg.root, cfg.task, cfg.data, cfg.level, **cfg.datasets)
     runs_csv = Path(cfg.runs_csv)
     seeds = [cfg.seed] if cfg.seeds is None else [int(s) for s in cfg.seeds]
-    rows = [cell_row(cfg, spec) | {"seed": seed} for seed in seeds]
+    levels = [cfg.level] if cfg.get("levels") is None else list(cfg.levels)
+    paths = {level: cell_datasets(cfg.root, cfg.task, cfg.data, level, **cfg.datasets) for level in levels}
+    rows = [cell_row(cfg, spec) | {"level": level, "seed": seed} for level in levels for seed in seeds]
     todo = [row for row in rows if not has_run(runs_csv, row)]
     for row in rows:
         if row not in todo:
             print(f"skipped (already in {runs_csv}): {row}")
     if not todo:
         return None
-    if cfg.seeds is None:
+    if cfg.seeds is None and cfg.get("levels") is None:
         run_dir = Path(cfg.results_dir) / "runs" / run_name(todo[0])
         with exclusive_lock(run_dir):  # one writer per run directory
-            return run_cell(cfg, spec, paths, todo[0], run_dir, t0)
-    # the job trains the seeds it was given (its checkpoint's), and records the missing rows
-    job_dir = Path(cfg.results_dir) / "runs" / run_name(rows[0] | {"seed": "-".join(map(str, seeds))})
+            return run_cell(cfg, spec, paths[cfg.level], todo[0], run_dir, t0)
+    # the job trains the cells it was given (its checkpoint's), and records the missing rows
+    job = {"seed": "-".join(map(str, seeds))}
+    if cfg.get("levels") is not None:
+        job["level"] = "-".join(map(str, levels))
+    job_dir = Path(cfg.results_dir) / "runs" / run_name(rows[0] | job)
     with exclusive_lock(job_dir):
         return run_stacked_cells(cfg, spec, paths, rows, job_dir, t0)
 
@@ -175,7 +181,7 @@ def record(cfg: DictConfig, spec, data: dict, row: dict, final: dict, run_dir: P
     write_json(run_dir / "result.json", {**row, "history": history, "updates_per_s": updates_per_s, **extra})
     append_run(Path(cfg.runs_csv), row)
     what, f = ("success rate ", ".2f") if is_success_task(cfg.task) else ("", ".1f")
-    print(f"{spec.label} on {cfg.task} {cfg.data}={cfg.level} seed {row['seed']}: {what}"
+    print(f"{spec.label} on {cfg.task} {cfg.data}={row['level']} seed {row['seed']}: {what}"
           f"{final['return_mean']:{f}} ± {final['return_std']:{f}} (background {row['background_return']:{f}}, "
           f"improvement {row['improvement']:+{f}}) -> {cfg.runs_csv}")
     return row
@@ -199,7 +205,7 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
 
     result = fit(updater, rb.sample, cfg.optim.steps, checkpoint_path=run_dir / "checkpoint.pt",
                  checkpoint_every=cfg.checkpoint.every, eval_every=cfg.eval.every, evaluate=evaluate,
-                 desc=f"{spec.label} {cfg.task} {cfg.data}={cfg.level} s{row['seed']}")
+                 desc=f"{spec.label} {cfg.task} {cfg.data}={row['level']} s{row['seed']}")
     poll_threads()
     final = evaluate_policy(cfg.task, actor, cfg.eval.final_episodes, seed=FINAL_SEED,
                             num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration)
@@ -218,38 +224,50 @@ def policy_sample_seed(seed: int) -> int:
 
 
 def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_dir: Path, t0: float) -> list:
-    """The cells ``rows`` (one per seed) trained as one stacked job: each seed starts from the
-    weights its one-seed cell starts from and draws its batches from a generator seeded with it.
-    Algorithms without a stacked engine train their seeds one after the other in this process."""
+    """The cells ``rows`` (one per level and seed) trained as one stacked job: each run starts
+    from the weights its one-cell run starts from, draws its batches from a generator seeded
+    with its seed and trains on its level's datasets (``paths[level]``). Algorithms without a
+    stacked engine train their cells one after the other in this process."""
     from torchrl_vfo.trainers.multirun import StackedRuns, gather_runs, run_histories, stack_frozen
     from torchrl_vfo.trainers.stacked_baselines import StackedBaselineSampler, stack_updaters
 
     start_job(cfg, job_dir)
-    data = load_cell_data(cfg, paths)
+    levels = list(dict.fromkeys(row["level"] for row in rows))
+    datas = {level: load_cell_data(cfg, paths[level]) for level in levels}
     seeds = [row["seed"] for row in rows]
-    k = len(seeds)
+    k = len(rows)
     run_dirs = [Path(cfg.results_dir) / "runs" / run_name(row) for row in rows]
     updaters, discs = [], []
-    for seed, run_dir in zip(seeds, run_dirs):  # in the order of a one-seed cell: weights, discriminator
-        updaters.append(build_cell(cfg, seed)[0])
-        discs.append(cell_discriminator(cfg, spec, data, run_dir))
+    for row, run_dir in zip(rows, run_dirs):  # in the order of a one-cell run: weights, discriminator
+        updaters.append(build_cell(cfg, row["seed"])[0])
+        discs.append(cell_discriminator(cfg, spec, datas[row["level"]], run_dir))
     try:
         # SQIL's policy samples come from a generator per run, seeded apart from its batches'
         extra = {"seeds": [policy_sample_seed(s) for s in seeds]} if spec.name == "sqil" else {}
         engine = stack_updaters(updaters, precision=cfg.precision, **extra)
     except NotImplementedError as err:
-        print(f"{spec.label} has no stacked engine ({err}): its {k} seeds train one after the other")
+        print(f"{spec.label} has no stacked engine ({err}): its {k} cells train one after the other")
         done = []
         for row, run_dir in zip(rows, run_dirs):
             if not has_run(Path(cfg.runs_csv), row):
                 with exclusive_lock(run_dir):
-                    done.append(run_cell(cfg, spec, paths, row, run_dir, time.time()))
+                    done.append(run_cell(cfg, spec, paths[row["level"]], row, run_dir, time.time()))
         return done
     del updaters
     discriminator = None if discs[0] is None else stack_frozen(discs)
-    rb = make_sampler(spec, data["expert"], data["background"], discriminator=discriminator,
-                      alpha=rows[0]["alpha"], batch_size=cfg.optim.batch_size, expert_actions=data["actions"])
-    job = StackedRuns(engine, StackedBaselineSampler(rb, seeds=seeds), names=[f"seed {s}" for s in seeds])
+
+    def buffer(level, disc):
+        data = datas[level]
+        return make_sampler(spec, data["expert"], data["background"], discriminator=disc,
+                            alpha=rows[0]["alpha"], batch_size=cfg.optim.batch_size, expert_actions=data["actions"])
+
+    if len(levels) == 1:
+        buffers = buffer(levels[0], discriminator)
+    else:  # one buffer per run; the first one's transform (the stacked discriminator's) serves all
+        buffers = [buffer(row["level"], discriminator if i == 0 else discs[i]) for i, row in enumerate(rows)]
+    names = [f"{cfg.data}={row['level']} seed {row['seed']}" if len(levels) > 1 else f"seed {row['seed']}"
+             for row in rows]
+    job = StackedRuns(engine, StackedBaselineSampler(buffers, seeds=seeds), names=names)
 
     def evaluate_all(episodes: int, seed: int) -> list[dict]:
         poll_threads()
@@ -261,7 +279,7 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
 
     result = fit(job, job.sample, cfg.optim.steps, checkpoint_path=job_dir / "checkpoint.pt",
                  checkpoint_every=cfg.checkpoint.every, eval_every=cfg.eval.every, evaluate=evaluate,
-                 desc=f"{spec.label} x{k} {cfg.task} {cfg.data}={cfg.level}")
+                 desc=f"{spec.label} x{k} {cfg.task} {cfg.data}={'/'.join(map(str, levels))}")
     finals = evaluate_all(cfg.eval.final_episodes, FINAL_SEED)
     histories = run_histories(result["history"], k)
     out = []
@@ -271,7 +289,7 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
         history = histories[run]
         run_dir.mkdir(parents=True, exist_ok=True)
         job.export_run(run, run_dir / "checkpoint.pt", step=result["step"], history=history)
-        out.append(record(cfg, spec, data, row, finals[run], run_dir, history, result["updates_per_s"], t0,
+        out.append(record(cfg, spec, datas[row["level"]], row, finals[run], run_dir, history, result["updates_per_s"], t0,
                           stacked_runs=k, precision=cfg.precision, failed=engine.failures.get(run)))
     return out
 

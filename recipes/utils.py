@@ -251,12 +251,14 @@ def check_resumable(cfg: DictConfig, previous_config_path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------ benchmark grid
-def benchmark_paths(cfg: DictConfig) -> dict:
-    """The datasets one benchmark cell reads (see :func:`torchrl_vfo.data.sibench.cell_datasets`)."""
+def benchmark_paths(cfg: DictConfig) -> list[dict]:
+    """The datasets a benchmark job reads, one entry per level (``levels``, or ``[level]``; see
+    :func:`torchrl_vfo.data.sibench.cell_datasets`)."""
     from torchrl_vfo.data.sibench import cell_datasets
 
     validation.check_benchmark(cfg)
-    return cell_datasets(cfg.root, cfg.task, cfg.data, cfg.level, **cfg.datasets)
+    levels = [cfg.level] if cfg.get("levels") is None else list(cfg.levels)
+    return [cell_datasets(cfg.root, cfg.task, cfg.data, level, **cfg.datasets) for level in levels]
 
 
 def check_benchmark_grid(argv: list[str], config_dir: Path, config_name: str = "benchmark") -> None:
@@ -288,17 +290,24 @@ def check_benchmark_grid(argv: list[str], config_dir: Path, config_name: str = "
         raise SystemExit("The benchmark grid has bad cells; nothing was run:\n" + "\n".join(errors))
 
 
-CELL_KEYS = ("algorithm", "task", "data", "level", "seed", "seeds")
+CELL_KEYS = ("algorithm", "task", "data", "level", "levels", "seed", "seeds")
+STACKED_SWEEPS = {"seed": "seeds", "level": "levels"}  # a sweep over the key becomes the list
 
 
 def group_seed_sweep(argv: list[str]) -> list[str]:
-    """A ``-m`` command line whose ``seed=`` sweeps several values, with that sweep replaced by
-    ``seeds=[...]`` (one stacked job per combination of the other settings), unless
-    ``stack=false`` is given; any other command line unchanged.
+    """A ``-m`` command line whose ``seed=`` or ``level=`` sweeps several values, with each such
+    sweep replaced by the list ``seeds=[...]`` / ``levels=[...]`` (one stacked job per
+    combination of the other settings: cells that share an algorithm and task); ``stack=seeds``
+    groups the seeds only (one job per level, e.g. for a cluster's parallel launcher) and
+    ``stack=false`` nothing. Any other command line is returned unchanged.
 
     Examples:
         >>> group_seed_sweep(["-m", "algorithm=bc,dilo", "seed=0,1,2"])
         ['-m', 'algorithm=bc,dilo', 'seeds=[0,1,2]']
+        >>> group_seed_sweep(["-m", "level=1,5", "seed=0,1"])
+        ['-m', 'levels=[1,5]', 'seeds=[0,1]']
+        >>> group_seed_sweep(["-m", "level=1,5", "seed=0,1", "stack=seeds"])
+        ['-m', 'level=1,5', 'seeds=[0,1]', 'stack=seeds']
         >>> group_seed_sweep(["-m", "seed=range(3)", "stack=false"])
         ['-m', 'seed=range(3)', 'stack=false']
     """
@@ -306,15 +315,19 @@ def group_seed_sweep(argv: list[str]) -> list[str]:
 
     if not ({"-m", "--multirun"} & set(argv)) or "stack=false" in argv:
         return list(argv)
+    grouped = {"seed"} if "stack=seeds" in argv else set(STACKED_SWEEPS)
     parser = OverridesParser.create()
     out = []
     for arg in argv:
-        if arg.startswith("seed=") and not arg.startswith("seeds="):
+        key = arg.split("=", 1)[0]
+        if key in grouped and "=" in arg:
             override = parser.parse_override(arg)
             if override.is_sweep_override():
-                values = [int(v) for v in override.sweep_string_iterator()]
+                values = list(override.sweep_string_iterator())
+                if key == "seed":
+                    values = [str(int(v)) for v in values]
                 if len(values) > 1:
-                    out.append(f"seeds=[{','.join(map(str, values))}]")
+                    out.append(f"{STACKED_SWEEPS[key]}=[{','.join(values)}]")
                     continue
         out.append(arg)
     return out

@@ -127,6 +127,14 @@ def seed_list(*, optional: bool = True) -> Rule:
                 and all(_is_int(x) and x >= 0 for x in v) and len(set(v)) == len(v), optional)
 
 
+def level_list() -> Rule:
+    """A non-empty list of distinct numbers ``>= 0`` (the levels of a stacked job), or null."""
+    return Rule("a non-empty list of distinct numbers >= 0, e.g. [1, 5, 20]",
+                lambda v: isinstance(v, (list, tuple, ListConfig)) and len(v) > 0
+                and all(isinstance(x, (int, float)) and not isinstance(x, bool) and x >= 0 for x in v)
+                and len(set(v)) == len(v), True)
+
+
 PRECISIONS = ("fp32", "bf16")  # torchrl_vfo.trainers.stacked.PRECISIONS
 
 
@@ -295,7 +303,9 @@ BENCHMARK = {
     "level": number(0),
     "seed": NON_NEGATIVE,
     "seeds": seed_list(),
-    "stack": boolean(),
+    "levels": level_list(),
+    "stack": Rule("true (group seed and level sweeps into stacked jobs), seeds (seed sweeps only) or false",
+                  lambda v: v is True or v is False or v == "seeds"),
     "precision": choice(*PRECISIONS),
     "root": string(),
     **_datasets("demos", "ladder", "bimodal"),
@@ -328,7 +338,7 @@ def check_benchmark(cfg: DictConfig) -> None:
             check_schedule(cfg.algorithm, cfg.optim.steps, cfg.bco.pretrain_steps)
         except ValueError as err:
             extra.append(f"bco.pretrain_steps={cfg.bco.pretrain_steps} with optim.steps={cfg.optim.steps}: {err}")
-    if _get(cfg, "precision") == "bf16" and _get(cfg, "seeds") is None:
+    if _get(cfg, "precision") == "bf16" and _get(cfg, "seeds") is None and _get(cfg, "levels") is None:
         extra.append("precision=bf16 is the stacked jobs' precision: give the seeds as a list (seeds=[0]) or "
                      "sweep seed=... with stack=true; a one-seed cell trains in fp32")
     validate(cfg, BENCHMARK, extra)

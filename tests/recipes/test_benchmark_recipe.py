@@ -62,7 +62,9 @@ def test_other_algorithms_and_bimodal(tmp_path, data_root):
     assert {r["alpha"] for r in rows if r["algorithm"] == "sqil"} == {0.9}
     # another table over the same runs: finished cells are re-evaluated from their checkpoints,
     # with no training step
-    checkpoints = {p: p.stat().st_mtime_ns for p in (results / "runs").glob("*/checkpoint.pt")}
+    # (the cells' checkpoints; the level sweep's stacked jobs keep theirs under level=0.0-1.0)
+    checkpoints = {p: p.stat().st_mtime_ns for p in (results / "runs").glob("*/checkpoint.pt")
+                   if "level=0.0-1.0" not in p.parent.name}
     assert len(checkpoints) == 8
     again = tiny_run(data_root, results, "algorithm=vfo_disc,bc,awr,sqil", "data=bimodal", "level=0.0,1.0",
                      f"runs_csv={results / 'deterministic.csv'}", "eval.exploration=deterministic")
@@ -173,3 +175,38 @@ def test_stacked_and_unstacked_seed_sweeps_give_the_same_cells(tmp_path, data_ro
     key = lambda r: (r["algorithm"], r["seed"], r["level"], r["steps"])  # noqa: E731
     assert sorted(map(key, read_runs(a / "runs.csv"))) == sorted(map(key, read_runs(b / "runs.csv")))
     assert not list((b / "runs").glob("*seed=0-1*")) and list((a / "runs").glob("*seed=0-1*"))
+
+
+def test_a_level_and_seed_sweep_becomes_one_stacked_job_per_algorithm(tmp_path, data_root):
+    """-m level=1,2 seed=0,1: one stacked job per algorithm whose runs train on their own level's
+    datasets, one row and one cell directory per (level, seed); stack=seeds keeps one job per
+    level; a re-run skips every cell."""
+    from torchrl_vfo.checkpoint import load_checkpoint
+
+    results = tmp_path / "results"
+    algorithms = ("vfo_bin", "smodice")
+    out = tiny_run(data_root, results, f"algorithm={','.join(algorithms)}", "level=1,2", "seed=0,1")
+    assert out.returncode == 0, out.stderr[-4000:]
+    rows = read_runs(results / "runs.csv")
+    assert sorted((r["algorithm"], r["level"], r["seed"]) for r in rows) == sorted(
+        (a, float(lv), s) for a in algorithms for lv in (1, 2) for s in (0, 1))
+    for algorithm in algorithms:
+        assert len(list((results / "runs").glob(f"*level=1-2_algorithm={algorithm}_seed=0-1_*"))) == 1
+        for level in (1, 2):
+            for seed in (0, 1):
+                cell = next((results / "runs").glob(f"*level={level}_algorithm={algorithm}_seed={seed}_*"))
+                assert load_checkpoint(cell / "checkpoint.pt")["step"] == 6
+    # each row is its own level's cell: its background return is that level's dataset's
+    import json
+
+    for r in rows:
+        card = next(data_root.glob(f"Hopper-v5/background_bc{int(r['level'])}_*/card.json"))
+        assert r["background_return"] == pytest.approx(json.loads(card.read_text())["return_mean"])
+    again = tiny_run(data_root, results, f"algorithm={','.join(algorithms)}", "level=1,2", "seed=0,1")
+    assert again.returncode == 0 and again.stdout.count("skipped") == 8
+    per_level = tmp_path / "per_level"
+    out = tiny_run(data_root, per_level, "algorithm=vfo_bin", "level=1,2", "seed=0,1", "stack=seeds")
+    assert out.returncode == 0, out.stderr[-4000:]
+    assert len(read_runs(per_level / "runs.csv")) == 4
+    assert len(list((per_level / "runs").glob("*_seed=0-1_*"))) == 2
+    assert not list((per_level / "runs").glob("*level=1-2*"))

@@ -115,8 +115,9 @@ class StackedRuns:
     def export_run(self, run: int, path, *, step: int, history: list):
         """Writes run ``run``'s :meth:`run_checkpoint` to ``path`` (atomically). A checkpoint
         there that is further on than ``step`` (that run resumed on its own and trained on) or
-        that cannot be read is kept aside as ``<name>.bak-<time>``, never overwritten; an
-        earlier export of this job is replaced."""
+        that cannot be read is kept aside as ``<name>.bak-<time>``, never overwritten; one at
+        ``step`` is left as it is (this job's earlier export, or a run that got there on its
+        own: a finished job re-evaluated writes nothing); an earlier one is replaced."""
         import time
         from pathlib import Path
 
@@ -128,15 +129,16 @@ class StackedRuns:
         )
 
         path = Path(path)
-        state = self.run_checkpoint(run, step=step, history=history)
         if path.exists():
             try:
-                ahead = int(load_checkpoint(path)["step"]) > int(step)
+                there = int(load_checkpoint(path)["step"])
             except (CheckpointError, KeyError, TypeError, ValueError):
-                ahead = True
-            if ahead:
+                there = None
+            if there == int(step):
+                return path
+            if there is None or there > int(step):
                 keep_aside(path, path.with_name(f"{path.name}.bak-{int(time.time())}"))
-        return save_checkpoint(path, state)
+        return save_checkpoint(path, self.run_checkpoint(run, step=step, history=history))
 
     def run_checkpoint(self, run: int, *, step: int, history: list) -> dict:
         """Run ``run`` as a single-run :func:`~torchrl_vfo.trainers.fit` checkpoint (its
