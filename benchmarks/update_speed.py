@@ -16,7 +16,9 @@ The last number of the last line is the ratio library_time / plain_time (1.0 = n
 ``compile.enabled=true`` does), interleaved with the other two; its compilation is not timed.
 ``--num-cells N`` sets the width of both hidden layers of every network (default 512).
 Both loops run in one process after ``torchrl_vfo.allocator.keep_freed_memory()`` (what the
-recipes do); ``--default-malloc`` leaves glibc's thresholds alone.
+recipes do); ``--default-malloc`` leaves glibc's thresholds alone. The library's Adam is the
+fused one (``torchrl_vfo.trainers.vfo.make_adam``); the plain loop's is torch's default on a CPU
+(the for-loop Adam) unless ``--plain-fused``.
 
 With ``--runs K`` it times the stacked engine instead (``torchrl_vfo.trainers.stacked``: K
 independent runs, seeds 0..K-1, each with its own batch stream, in ``--precision``) against the
@@ -47,6 +49,7 @@ from torchrl_vfo.trainers.stacked import StackedMixtureSampler, StackedVfOUpdate
 from torchrl_vfo.transforms import ObservationRewardTransform
 
 OBS, ACT, BINS, HIDDEN, BATCH, GAMMA, N = 17, 6, 101, 512, 256, 0.99, 100_000
+PLAIN_ADAM: dict = {}  # the plain loop's Adam flags (--plain-fused: {"fused": True})
 
 
 def datasets():
@@ -120,8 +123,10 @@ class Plain:
         d = pos[:, None] - pos[None, :]
         k = torch.where(d.abs() <= 8, torch.exp(-(d**2) / 8), 0.0)
         self.kernel_t = (k / k.sum(-1, keepdim=True)).T.contiguous()
-        self.opt_v = torch.optim.Adam(self.value.parameters(), lr=3e-4)
-        self.opt_p = torch.optim.Adam(self.policy.parameters(), lr=3e-4)
+        # torch's default Adam on a CPU is the for-loop one; --plain-fused gives this loop the
+        # fused kernel the library uses (torchrl_vfo.trainers.vfo.make_adam)
+        self.opt_v = torch.optim.Adam(self.value.parameters(), lr=3e-4, **PLAIN_ADAM)
+        self.opt_p = torch.optim.Adam(self.policy.parameters(), lr=3e-4, **PLAIN_ADAM)
         self.e = {k: expert.get(k) for k in ("observation", ("next", "observation"), ("next", "terminated"))}
         self.b = {k: background.get(k) for k in ("observation", ("next", "observation"), ("next", "terminated"), "action")}
         self.n_e = round(0.5 * BATCH)
@@ -192,11 +197,15 @@ def main():
     parser.add_argument("--optimizer", choices=("fused", "foreach", "for-loop"), default="fused",
                         help="Adam of the stacked runs")
     parser.add_argument("--profile", action="store_true", help="profile a few stacked steps")
+    parser.add_argument("--plain-fused", action="store_true",
+                        help="the plain loop uses the fused Adam too (default: torch's CPU default, for-loop)")
     parser.add_argument("--default-malloc", action="store_true",
                         help="leave glibc's malloc thresholds as they are (default: keep_freed_memory)")
     args = parser.parse_args()
     if not args.default_malloc:
         keep_freed_memory()
+    if args.plain_fused:
+        PLAIN_ADAM["fused"] = True
     if args.threads:
         torch.set_num_threads(args.threads)
     HIDDEN = args.num_cells
@@ -210,7 +219,7 @@ def main():
     times = interleaved_times(impls, args.blocks, args.steps)
     med = {k: statistics.median(v) for k, v in times.items()}
     ratio = {k: statistics.median(a / b for a, b in zip(times[k], times["plain"])) for k in times}
-    print(f"threads={torch.get_num_threads()} batch={BATCH} hidden={HIDDEN} bins={BINS} "
+    print(f"threads={torch.get_num_threads()} batch={BATCH} hidden={HIDDEN} bins={BINS} plain_adam={PLAIN_ADAM or 'default'} "
           f"blocks={args.blocks}x{args.steps} steps")
     print(f"plain PyTorch loop : {1 / med['plain']:7.1f} updates/s ({1000 * med['plain']:.2f} ms/update)")
     if args.compile:

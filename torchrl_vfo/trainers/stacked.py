@@ -35,10 +35,9 @@ from torchrl_vfo.objectives.common import (
     num_rows,
     td_target,
 )
-from torchrl_vfo.trainers.vfo import VfOUpdater
+from torchrl_vfo.trainers.vfo import OPTIMIZERS, VfOUpdater, make_adam
 
 PRECISIONS = ("fp32", "bf16")
-OPTIMIZERS = ("fused", "foreach", "for-loop")
 # TorchRL's validity masks (``loss_mask_key="auto"``), which VfOUpdater's losses honour
 _MASK_KEYS = (("collector", "mask"), "shifted_valid")
 
@@ -437,9 +436,7 @@ class StackedVfOUpdater:
         if len(set(self.lr)) > 1:
             top = max(self.lr)
             self._lr_scale = torch.tensor([r / top for r in self.lr], device=device)
-        opt = torch.optim.AdamW if weight_decay > 0 else torch.optim.Adam
-        flags = {"fused": {"fused": True}, "foreach": {"foreach": True}, "for-loop": {"foreach": False}}
-        self.optim = opt(self._params, lr=max(self.lr), weight_decay=float(weight_decay), **flags[optimizer])
+        self.optim = make_adam(self._params, lr=max(self.lr), weight_decay=weight_decay, optimizer=optimizer)
         self.temperatures = torch.tensor(self.temperature, device=device)
         self._weight_groups = clip_groups(self.max_weight, device)
         self.num_updates = 0  # Adam steps taken by every run (one count for all: see above)
@@ -739,8 +736,10 @@ class StackedVfOUpdater:
                 if state:
                     opt.state[param] = {
                         "step": torch.tensor(float(self.num_updates)),
-                        "exp_avg": run_view(name, state["exp_avg"], run).clone(),
-                        "exp_avg_sq": run_view(name, state["exp_avg_sq"], run).clone(),
+                        # contiguous like the parameter: the fused Adam pairs elements by memory order
+                        "exp_avg": run_view(name, state["exp_avg"], run).clone(memory_format=torch.contiguous_format),
+                        "exp_avg_sq": run_view(name, state["exp_avg_sq"], run).clone(
+                            memory_format=torch.contiguous_format),
                     }
         upd.target_updater.counter = self._counter(run)
         return upd

@@ -20,6 +20,28 @@ from torchrl_vfo.threads import poll_threads
 from torchrl_vfo.trainers.averaging import ActorWeightAverage
 from torchrl_vfo.trainers.finite import FiniteCheck, NonFiniteError
 
+OPTIMIZERS = ("fused", "foreach", "for-loop")
+
+
+def make_adam(params, *, lr: float, weight_decay: float = 0.0, optimizer: str = "fused") -> torch.optim.Optimizer:
+    """Adam (AdamW with ``weight_decay > 0``) over ``params`` in one of its implementations:
+    ``"fused"`` (one kernel per step for all tensors), ``"foreach"`` (one op per kind of
+    update over all tensors) or ``"for-loop"`` (ops per tensor; what ``torch.optim.Adam`` picks
+    by default on a CPU). The three give the same update up to float rounding.
+
+    Examples:
+        >>> import torch
+        >>> from torchrl_vfo.trainers.vfo import make_adam
+        >>> opt = make_adam(torch.nn.Linear(3, 2).parameters(), lr=1e-3)
+        >>> type(opt).__name__, opt.defaults["fused"]
+        ('Adam', True)
+    """
+    if optimizer not in OPTIMIZERS:
+        raise ValueError(f"optimizer={optimizer!r}: expected one of {', '.join(map(repr, OPTIMIZERS))}.")
+    flags = {"fused": {"fused": True}, "foreach": {"foreach": True}, "for-loop": {"foreach": False}}[optimizer]
+    opt = torch.optim.AdamW if weight_decay > 0 else torch.optim.Adam
+    return opt(params, lr=lr, weight_decay=float(weight_decay), **flags)
+
 
 class VfOUpdater:
     r"""One step of Algorithm 1 of https://arxiv.org/abs/2507.06701 (Bloesch et al., 2025).
@@ -43,6 +65,10 @@ class VfOUpdater:
         target_update_interval (int): paper: ``200``.
         lr (float): Adam learning rate of both networks (paper: ``3e-4``).
         weight_decay (float): AdamW weight decay (paper: ``0`` on D4RL).
+        optimizer (str): the Adam implementation (:func:`make_adam`): ``"fused"`` (default: one
+            kernel per step, ~4x faster than the for-loop Adam PyTorch picks on a CPU, the same
+            update up to float rounding), ``"foreach"`` or ``"for-loop"``. A checkpoint resumes
+            with the implementation it was saved with.
         actor_ema (float, optional): decay of an
             :class:`~torchrl_vfo.trainers.ActorWeightAverage` of the actor's weights, updated
             after every step (``0.9999``: an average over the last ~10k steps). It leaves
@@ -90,6 +116,7 @@ class VfOUpdater:
         target_update_interval: int = 200,
         lr: float = 3e-4,
         weight_decay: float = 0.0,
+        optimizer: str = "fused",
         actor_ema: float | None = None,
     ) -> None:
         if target_update_interval < 1:
@@ -110,10 +137,9 @@ class VfOUpdater:
         self.target_updater = PeriodicHardUpdate(
             self.value_loss, value_network_update_interval=target_update_interval
         )
-        opt = torch.optim.AdamW if weight_decay > 0 else torch.optim.Adam
-        kwargs = {"lr": lr, "weight_decay": weight_decay}
-        self.value_optim = opt(self.value_loss.value_network_params.values(True, True), **kwargs)
-        self.actor_optim = opt(self.actor_loss.actor_network_params.values(True, True), **kwargs)
+        kwargs = {"lr": lr, "weight_decay": weight_decay, "optimizer": optimizer}
+        self.value_optim = make_adam(self.value_loss.value_network_params.values(True, True), **kwargs)
+        self.actor_optim = make_adam(self.actor_loss.actor_network_params.values(True, True), **kwargs)
         self.actor = actor
         self.value_network = value_network
         self.actor_average = ActorWeightAverage(actor, actor_ema) if actor_ema is not None else None
