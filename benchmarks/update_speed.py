@@ -15,6 +15,8 @@ The last number of the last line is the ratio library_time / plain_time (1.0 = n
 ``--compile`` also times the library update under ``torch.compile`` (what the recipes'
 ``compile.enabled=true`` does), interleaved with the other two; its compilation is not timed.
 ``--num-cells N`` sets the width of both hidden layers of every network (default 512).
+``--device cuda`` runs both loops (data, networks, batches) on a GPU, each block timed to its
+last kernel.
 Both loops run in one process after ``torchrl_vfo.allocator.keep_freed_memory()`` (what the
 recipes do); ``--default-malloc`` leaves glibc's thresholds alone. The library's Adam is the
 fused one (``torchrl_vfo.trainers.vfo.make_adam``); the plain loop's is torch's default on a CPU
@@ -50,6 +52,7 @@ from torchrl_vfo.transforms import ObservationRewardTransform
 
 OBS, ACT, BINS, HIDDEN, BATCH, GAMMA, N = 17, 6, 101, 512, 256, 0.99, 100_000
 PLAIN_ADAM: dict = {}  # the plain loop's Adam flags (--plain-fused: {"fused": True})
+DEVICE = torch.device("cpu")  # --device
 
 
 def datasets():
@@ -70,14 +73,14 @@ def datasets():
         {**base(), "action": torch.rand(N, ACT, generator=g) * 2 - 1, ("next", "reward"): torch.randn(N, 1, generator=g)},
         [N],
     )
-    return expert, background
+    return expert.to(DEVICE), background.to(DEVICE)
 
 
 class Library:
     def __init__(self, expert, background):
         actor = make_discretized_actor(OBS, action_spec_for("HalfCheetah-v5"), (HIDDEN, HIDDEN), num_bins=BINS)
         value = make_value_network(OBS, (HIDDEN, HIDDEN))
-        self.updater = VfOUpdater(actor, value, gamma=GAMMA, max_weight=100.0)  # the clip of Plain
+        self.updater = VfOUpdater(actor.to(DEVICE), value.to(DEVICE), gamma=GAMMA, max_weight=100.0)  # Plain's clip
         self.rb = MixtureReplayBuffer(expert, background, alpha=0.5, batch_size=BATCH,
                                       transform=ObservationRewardTransform())
 
@@ -92,8 +95,9 @@ class Stacked:
         actors, values = [], []
         for seed in range(runs):
             torch.manual_seed(seed)
-            actors.append(make_discretized_actor(OBS, action_spec_for("HalfCheetah-v5"), (HIDDEN, HIDDEN), num_bins=BINS))
-            values.append(make_value_network(OBS, (HIDDEN, HIDDEN)))
+            actors.append(make_discretized_actor(OBS, action_spec_for("HalfCheetah-v5"), (HIDDEN, HIDDEN),
+                                                 num_bins=BINS).to(DEVICE))
+            values.append(make_value_network(OBS, (HIDDEN, HIDDEN)).to(DEVICE))
         self.updater = StackedVfOUpdater(actors, values, gamma=GAMMA, max_weight=100.0, precision=precision,
                                          optimizer=optimizer, compile=compile)
         rb = MixtureReplayBuffer(expert, background, alpha=0.5, batch_size=BATCH, transform=ObservationRewardTransform())
@@ -116,13 +120,13 @@ class Plain:
         def mlp(out):
             return nn.Sequential(nn.Linear(OBS, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, HIDDEN), nn.ReLU(), nn.Linear(HIDDEN, out))
 
-        self.value = mlp(1)
+        self.value = mlp(1).to(DEVICE)
         self.target = copy.deepcopy(self.value).requires_grad_(False)
-        self.policy = mlp(ACT * BINS)
+        self.policy = mlp(ACT * BINS).to(DEVICE)
         pos = torch.arange(BINS, dtype=torch.float32)
         d = pos[:, None] - pos[None, :]
         k = torch.where(d.abs() <= 8, torch.exp(-(d**2) / 8), 0.0)
-        self.kernel_t = (k / k.sum(-1, keepdim=True)).T.contiguous()
+        self.kernel_t = (k / k.sum(-1, keepdim=True)).T.contiguous().to(DEVICE)
         # torch's default Adam on a CPU is the for-loop one; --plain-fused gives this loop the
         # fused kernel the library uses (torchrl_vfo.trainers.vfo.make_adam)
         self.opt_v = torch.optim.Adam(self.value.parameters(), lr=3e-4, **PLAIN_ADAM)
@@ -133,13 +137,13 @@ class Plain:
         self.count = 0
 
     def step(self):
-        ie = torch.randint(N, (self.n_e,))
-        ib = torch.randint(N, (BATCH - self.n_e,))
+        ie = torch.randint(N, (self.n_e,), device=DEVICE)
+        ib = torch.randint(N, (BATCH - self.n_e,), device=DEVICE)
         obs = torch.cat([self.e["observation"][ie], self.b["observation"][ib]])
         nobs = torch.cat([self.e[("next", "observation")][ie], self.b[("next", "observation")][ib]])
         term = torch.cat([self.e[("next", "terminated")][ie], self.b[("next", "terminated")][ib]])
         action = self.b["action"][ib]
-        r = torch.cat([torch.ones(self.n_e, 1), torch.zeros(BATCH - self.n_e, 1)])
+        r = torch.cat([torch.ones(self.n_e, 1, device=DEVICE), torch.zeros(BATCH - self.n_e, 1, device=DEVICE)])
         v = self.value(obs)
         with torch.no_grad():
             target = r + GAMMA * torch.where(term, r / (1 - GAMMA), self.target(nobs))
@@ -178,25 +182,35 @@ def interleaved_times(impls: dict, blocks: int, steps: int) -> dict:
 
 
 def time_block(impl, steps):
+    _sync()
     t0 = time.perf_counter()
     for _ in range(steps):
         impl.step()
+    _sync()
     return (time.perf_counter() - t0) / steps
 
 
+def _sync():
+    if DEVICE.type == "cuda":  # the kernels queued by a block belong to its time
+        torch.cuda.synchronize(DEVICE)
+
+
 def main():
-    global HIDDEN
+    global HIDDEN, DEVICE
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--blocks", type=int, default=10)
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--threads", type=int, default=0)
     parser.add_argument("--compile", action="store_true", help="also time the compiled update")
+    parser.add_argument("--compile-mode", default=None,
+                        help="torch.compile mode of the stacked losses (e.g. reduce-overhead: CUDA graphs)")
     parser.add_argument("--num-cells", type=int, default=HIDDEN, help="hidden width of every network")
     parser.add_argument("--runs", type=int, default=0, help="time K stacked runs against the plain loop")
     parser.add_argument("--precision", choices=("fp32", "bf16"), default="fp32", help="of the stacked runs")
     parser.add_argument("--optimizer", choices=("fused", "foreach", "for-loop"), default="fused",
                         help="Adam of the stacked runs")
     parser.add_argument("--profile", action="store_true", help="profile a few stacked steps")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda[:i]: where both loops run")
     parser.add_argument("--plain-fused", action="store_true",
                         help="the plain loop uses the fused Adam too (default: torch's CPU default, for-loop)")
     parser.add_argument("--default-malloc", action="store_true",
@@ -206,6 +220,9 @@ def main():
         keep_freed_memory()
     if args.plain_fused:
         PLAIN_ADAM["fused"] = True
+    DEVICE = torch.device(args.device)
+    if DEVICE.type == "cuda" and not torch.cuda.is_available():
+        parser.error(f"--device {args.device}: this torch build sees no CUDA device")
     if args.threads:
         torch.set_num_threads(args.threads)
     HIDDEN = args.num_cells
@@ -219,7 +236,8 @@ def main():
     times = interleaved_times(impls, args.blocks, args.steps)
     med = {k: statistics.median(v) for k, v in times.items()}
     ratio = {k: statistics.median(a / b for a, b in zip(times[k], times["plain"])) for k in times}
-    print(f"threads={torch.get_num_threads()} batch={BATCH} hidden={HIDDEN} bins={BINS} plain_adam={PLAIN_ADAM or 'default'} "
+    print(f"device={DEVICE} threads={torch.get_num_threads()} batch={BATCH} hidden={HIDDEN} bins={BINS} "
+          f"plain_adam={PLAIN_ADAM or 'default'} "
           f"blocks={args.blocks}x{args.steps} steps")
     print(f"plain PyTorch loop : {1 / med['plain']:7.1f} updates/s ({1000 * med['plain']:.2f} ms/update)")
     if args.compile:
@@ -231,12 +249,13 @@ def main():
 
 
 def stacked_main(args, expert, background):
-    impls = {"stacked": Stacked(expert, background, args.runs, args.precision, args.optimizer, args.compile),
+    compile = (args.compile_mode or True) if (args.compile or args.compile_mode) else False
+    impls = {"stacked": Stacked(expert, background, args.runs, args.precision, args.optimizer, compile),
              "plain": Plain(expert, background)}
     times = interleaved_times(impls, args.blocks, args.steps)
     med = {k: statistics.median(v) for k, v in times.items()}
     speedup = statistics.median(args.runs * p / s for s, p in zip(times["stacked"], times["plain"]))
-    print(f"threads={torch.get_num_threads()} batch={BATCH} hidden={HIDDEN} bins={BINS} runs={args.runs} "
+    print(f"device={DEVICE} threads={torch.get_num_threads()} batch={BATCH} hidden={HIDDEN} bins={BINS} runs={args.runs} "
           f"precision={args.precision} optimizer={args.optimizer} blocks={args.blocks}x{args.steps} steps")
     print(f"plain PyTorch loop (1 run, fp32): {1 / med['plain']:7.1f} updates/s ({1000 * med['plain']:.2f} ms/update)")
     print(f"stacked torchrl_vfo ({args.runs} runs, {args.precision}): {args.runs / med['stacked']:7.1f} aggregate "

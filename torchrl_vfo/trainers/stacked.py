@@ -318,9 +318,10 @@ class StackedVfOUpdater:
         optimizer (str): Adam's implementation: ``"fused"`` (default, one kernel for all
             tensors: 26.7 ms per update against 39.1 ms for ``"foreach"`` at 512 units,
             ``K = 4``, bf16, measured in one process), ``"foreach"`` or ``"for-loop"`` (what
-            ``VfOUpdater``'s default Adam runs on a CPU).
-        compile (bool): ``torch.compile`` the losses (forward and backward) on the first
-            :meth:`update`. Defaults to ``False``.
+            ``torch.optim.Adam`` runs by default on a CPU).
+        compile (bool or str): ``torch.compile`` the losses (forward and backward) on the first
+            :meth:`update`; a string is ``torch.compile``'s ``mode`` (``"reduce-overhead"``:
+            CUDA graphs on a GPU). Defaults to ``False``.
 
     Examples:
         >>> import torch
@@ -368,7 +369,7 @@ class StackedVfOUpdater:
         weight_decay: float = 0.0,
         precision: str = "fp32",
         optimizer: str = "fused",
-        compile: bool = False,
+        compile: bool | str = False,
     ) -> None:
         actors, value_networks = list(actors), list(value_networks)
         if not actors or len(actors) != len(value_networks):
@@ -446,7 +447,8 @@ class StackedVfOUpdater:
         self.failures: dict[int, str] = {}
         self._frozen: dict[int, dict] = {}
         self._refresh_lowp()
-        self._losses_fn = torch.compile(self._losses, dynamic=False) if compile else self._losses
+        mode = compile if isinstance(compile, str) else None
+        self._losses_fn = torch.compile(self._losses, dynamic=False, mode=mode) if compile else self._losses
 
     # ----------------------------------------------------------------------------- construction
     @classmethod
