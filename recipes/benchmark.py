@@ -18,7 +18,15 @@ The paper's robomimic hyperparameters::
     python recipes/benchmark.py +preset=robomimic task=Lift algorithm=vfo_bin level=5 name=robomimic
 
 (``network.num_cells=[1024,1024] loss.temperature=0.1 optim.weight_decay=0.1``, the file
-``config/preset/robomimic.yaml``).
+``config/preset/robomimic.yaml``). From camera images, on the datasets
+``recipes/sibench.py task=Lift images.enabled=true`` records::
+
+    MUJOCO_GL=egl python recipes/benchmark.py task=Lift images.enabled=true network.encoder=conv algorithm=vfo_bin level=5
+
+(every network reads the ``uint8`` images of ``images.cameras`` beside the observation; the
+policy is evaluated with the cameras rendered; ``runs.csv``'s ``data`` reads
+``sibench_images-agentview-robot0_eye_in_hand``; VfO-bin, VfO-disc, AWR, BC and BCO take images,
+the other algorithms are refused with the reason).
 
 Cells that share an algorithm and task are trained together in one process (``stack=true``,
 the default): ``-m`` sweeps ``seed=0,1,2`` and ``level=1,5`` become one job per other
@@ -28,7 +36,8 @@ level's datasets. ``stack=seeds`` groups the seeds only (one job per level, for 
 parallel launcher), ``stack=false`` nothing. Such a job still writes one row per cell and one
 directory per cell (``result.json`` and a single-run ``checkpoint.pt``), checkpoints the whole
 job under ``runs/<cell with level=1-5, seed=0-1-2>/`` and resumes from it; cells whose rows
-exist are not trained again.
+exist are not trained again. A job of image cells trains its cells one after the other (the
+stacked engines read one flat observation entry), each as its one-cell run.
 For clusters, the same grid runs with ``hydra/launcher=submitit_slurm`` (or ``submitit_local``).
 """
 from __future__ import annotations
@@ -51,9 +60,10 @@ from torchrl_vfo.checkpoint import (
 )
 from torchrl_vfo.data import evaluate_policy
 from torchrl_vfo.data.generation import action_spec_for
-from torchrl_vfo.data.sibench import cell_datasets, is_success_task
+from torchrl_vfo.data.sibench import is_success_task
 from torchrl_vfo.data.store import load_dataset
 from torchrl_vfo.envs import task_spec
+from torchrl_vfo.envs.robosuite import image_tag
 from torchrl_vfo.evaluation.results import append_run, has_run
 from torchrl_vfo.modules import make_discriminator
 from torchrl_vfo.threads import configure_threads, poll_threads
@@ -75,9 +85,16 @@ def _recipe_module(name: str):
     return importlib.import_module(name)
 
 
+def image_keys(cfg: DictConfig) -> tuple[str, ...]:
+    return _recipe_module("utils").image_keys(cfg)
+
+
 def cell_row(cfg: DictConfig, spec) -> dict:
+    """A cell's identity in ``runs.csv``; an image cell's ``data`` ends with its datasets' tag
+    (``sibench_images-agentview-robot0_eye_in_hand``), so it is never taken for the low-dimensional cell."""
     alpha = 1.0 if spec.background_only else (spec.default_alpha if cfg.loss.alpha is None else cfg.loss.alpha)
-    return {"task": cfg.task, "data": cfg.data, "level": cfg.level, "algorithm": cfg.algorithm,
+    return {"task": cfg.task, "data": cfg.data + image_tag(image_keys(cfg)), "level": cfg.level,
+            "algorithm": cfg.algorithm,
             "seed": cfg.seed, "temperature": cfg.loss.temperature, "alpha": alpha,
             "steps": cfg.optim.steps}
 
@@ -97,7 +114,7 @@ def main(cfg: DictConfig) -> dict | list | None:
     runs_csv = Path(cfg.runs_csv)
     seeds = [cfg.seed] if cfg.seeds is None else [int(s) for s in cfg.seeds]
     levels = [cfg.level] if cfg.get("levels") is None else list(cfg.levels)
-    paths = {level: cell_datasets(cfg.root, cfg.task, cfg.data, level, **cfg.datasets) for level in levels}
+    paths = _recipe_module("utils").benchmark_paths(cfg)
     rows = [cell_row(cfg, spec) | {"level": level, "seed": seed} for level in levels for seed in seeds]
     todo = [row for row in rows if not has_run(runs_csv, row)]
     for row in rows:
@@ -123,18 +140,42 @@ def load_cell_data(cfg: DictConfig, paths: dict) -> dict:
     actions, _ = load_dataset(paths["actions"])
     background, background_card = load_dataset(paths["background"], required_keys=("action",))
     obs_dim = task_spec(cfg.task).obs_dim
-    _recipe_module("validation").check_observation_width({f"expert ({paths['observations']})": expert,
-                                        f"background ({paths['background']})": background}, cfg.task, obs_dim)
+    named = {f"expert ({paths['observations']})": expert, f"background ({paths['background']})": background}
+    validation = _recipe_module("validation")
+    validation.check_observation_width(named, cfg.task, obs_dim)
+    keys = image_keys(cfg)
+    image_shape = validation.check_image_entries(named, keys) if keys else None
     return {"expert": expert, "expert_card": expert_card, "actions": actions, "background": background,
-            "background_card": background_card, "obs_dim": obs_dim}
+            "background_card": background_card, "obs_dim": obs_dim, "image_keys": keys, "image_shape": image_shape}
 
 
-def build_cell(cfg: DictConfig, seed: int):
-    """``(updater, actor)`` of one cell, its initial weights drawn from ``seed``."""
+def network_images(cfg: DictConfig, data: dict) -> dict:
+    """The image keywords of the networks (``encoder="conv"``: the cameras, the datasets' image
+    shape, the convolution stack), ``{}`` for a low-dimensional cell."""
+    if not data["image_keys"]:
+        return {}
+    return {"image_keys": data["image_keys"], "image_shape": data["image_shape"],
+            "conv_kwargs": {k: (tuple(v) if not isinstance(v, int) else v) for k, v in cfg.network.conv.items()}}
+
+
+def eval_settings(cfg: DictConfig, data: dict) -> dict:
+    """How a cell's policy is evaluated: the horizon, and for an image cell its cameras rendered at
+    the datasets' size (the policy reads them as it did in training)."""
+    out = {"num_envs": cfg.eval.num_envs, "exploration": cfg.eval.exploration,
+           "max_episode_steps": cfg.eval.max_episode_steps}
+    if data["image_keys"]:
+        out.update(image_keys=data["image_keys"], camera_size=data["image_shape"][0])
+    return out
+
+
+def build_cell(cfg: DictConfig, seed: int, data: dict | None = None):
+    """``(updater, actor)`` of one cell, its initial weights drawn from ``seed`` (``data``: the
+    cell's datasets, whose images an image cell's networks read)."""
     torch.manual_seed(seed)  # after the data: the same weights and batches however it was obtained
     return build_algorithm(
         cfg.algorithm, task_spec(cfg.task).obs_dim, action_spec_for(cfg.task), head=cfg.network.head,
-        num_cells=tuple(cfg.network.num_cells), encoder=cfg.network.encoder, gamma=cfg.loss.gamma,
+        num_cells=tuple(cfg.network.num_cells), encoder=cfg.network.encoder,
+        **({} if data is None else network_images(cfg, data)), gamma=cfg.loss.gamma,
         lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay, temperature=cfg.loss.temperature,
         max_weight=cfg.loss.max_weight,
         target_update_interval=cfg.loss.target_update_interval, pretrain_steps=cfg.bco.pretrain_steps,
@@ -147,7 +188,8 @@ def cell_discriminator(cfg: DictConfig, spec, data: dict, run_dir: Path):
     pre-trained on a 50/50 mixture with no reward transform (the discriminator gives the reward)."""
     if spec.reward not in ("disc", "log_ratio"):
         return None
-    discriminator = make_discriminator(data["obs_dim"], tuple(cfg.network.num_cells), encoder=cfg.network.encoder)
+    discriminator = make_discriminator(data["obs_dim"], tuple(cfg.network.num_cells), encoder=cfg.network.encoder,
+                                       **network_images(cfg, data))
     plain = make_sampler(algorithm_spec("vfo_disc"), data["expert"], data["background"], alpha=0.5,
                          batch_size=cfg.optim.batch_size)
     pretrained_discriminator(discriminator, run_dir / "discriminator.pt", plain.sample,
@@ -181,7 +223,7 @@ def record(cfg: DictConfig, spec, data: dict, row: dict, final: dict, run_dir: P
     write_json(run_dir / "result.json", {**row, "history": history, "updates_per_s": updates_per_s, **extra})
     append_run(Path(cfg.runs_csv), row)
     what, f = ("success rate ", ".2f") if is_success_task(cfg.task) else ("", ".1f")
-    print(f"{spec.label} on {cfg.task} {cfg.data}={row['level']} seed {row['seed']}: {what}"
+    print(f"{spec.label} on {cfg.task} {row['data']}={row['level']} seed {row['seed']}: {what}"
           f"{final['return_mean']:{f}} ± {final['return_std']:{f}} (background {row['background_return']:{f}}, "
           f"improvement {row['improvement']:+{f}}) -> {cfg.runs_csv}")
     return row
@@ -191,15 +233,15 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
     start_job(cfg, run_dir)
     data = load_cell_data(cfg, paths)
     expert, background, actions = data["expert"], data["background"], data["actions"]
-    updater, actor = build_cell(cfg, row["seed"])
+    updater, actor = build_cell(cfg, row["seed"], data)
     kwargs = {"alpha": row["alpha"], "batch_size": cfg.optim.batch_size, "expert_actions": actions}
     discriminator = cell_discriminator(cfg, spec, data, run_dir)
     rb = make_sampler(spec, expert, background, discriminator=discriminator, **kwargs)
+    settings = eval_settings(cfg, data)
 
     def evaluate(step: int) -> dict:
         poll_threads()
-        res = evaluate_policy(cfg.task, actor, cfg.eval.episodes, seed=10_000 + step,
-                              num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration)
+        res = evaluate_policy(cfg.task, actor, cfg.eval.episodes, seed=10_000 + step, **settings)
         res.pop("returns")
         return res
 
@@ -207,8 +249,7 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
                  checkpoint_every=cfg.checkpoint.every, eval_every=cfg.eval.every, evaluate=evaluate,
                  desc=f"{spec.label} {cfg.task} {cfg.data}={row['level']} s{row['seed']}")
     poll_threads()
-    final = evaluate_policy(cfg.task, actor, cfg.eval.final_episodes, seed=FINAL_SEED,
-                            num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration)
+    final = evaluate_policy(cfg.task, actor, cfg.eval.final_episodes, seed=FINAL_SEED, **settings)
     return record(cfg, spec, data, row, final, run_dir, result["history"], result["updates_per_s"], t0)
 
 
@@ -227,16 +268,20 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
     """The cells ``rows`` (one per level and seed) trained as one stacked job: each run starts
     from the weights its one-cell run starts from, draws its batches from a generator seeded
     with its seed and trains on its level's datasets (``paths[level]``). Algorithms without a
-    stacked engine train their cells one after the other in this process."""
+    stacked engine, and image cells, train their cells one after the other in this process."""
     from torchrl_vfo.trainers.multirun import StackedRuns, gather_runs, run_histories, stack_frozen
     from torchrl_vfo.trainers.stacked_baselines import StackedBaselineSampler, stack_updaters
 
+    run_dirs = [Path(cfg.results_dir) / "runs" / run_name(row) for row in rows]
+    if image_keys(cfg):
+        print(f"image cells do not stack (the stacked engines read one flat observation entry): "
+              f"the {len(rows)} cells train one after the other")
+        return run_one_by_one(cfg, spec, paths, rows, run_dirs)
     start_job(cfg, job_dir)
     levels = list(dict.fromkeys(row["level"] for row in rows))
     datas = {level: load_cell_data(cfg, paths[level]) for level in levels}
     seeds = [row["seed"] for row in rows]
     k = len(rows)
-    run_dirs = [Path(cfg.results_dir) / "runs" / run_name(row) for row in rows]
     updaters, discs = [], []
     for row, run_dir in zip(rows, run_dirs):  # in the order of a one-cell run: weights, discriminator
         updaters.append(build_cell(cfg, row["seed"])[0])
@@ -247,12 +292,7 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
         engine = stack_updaters(updaters, precision=cfg.precision, **extra)
     except NotImplementedError as err:
         print(f"{spec.label} has no stacked engine ({err}): its {k} cells train one after the other")
-        done = []
-        for row, run_dir in zip(rows, run_dirs):
-            if not has_run(Path(cfg.runs_csv), row):
-                with exclusive_lock(run_dir):
-                    done.append(run_cell(cfg, spec, paths[row["level"]], row, run_dir, time.time()))
-        return done
+        return run_one_by_one(cfg, spec, paths, rows, run_dirs)
     del updaters
     discriminator = None if discs[0] is None else stack_frozen(discs)
 
@@ -272,7 +312,7 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
     def evaluate_all(episodes: int, seed: int) -> list[dict]:
         poll_threads()
         return job.evaluate(cfg.task, episodes, seed=seed, num_envs=cfg.eval.num_envs,
-                            exploration=cfg.eval.exploration)
+                            exploration=cfg.eval.exploration, max_episode_steps=cfg.eval.max_episode_steps)
 
     def evaluate(step: int) -> dict:
         return gather_runs(evaluate_all(cfg.eval.episodes, 10_000 + step))
@@ -292,6 +332,16 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
         out.append(record(cfg, spec, datas[row["level"]], row, finals[run], run_dir, history, result["updates_per_s"], t0,
                           stacked_runs=k, precision=cfg.precision, failed=engine.failures.get(run)))
     return out
+
+
+def run_one_by_one(cfg: DictConfig, spec, paths: dict, rows: list[dict], run_dirs: list[Path]) -> list:
+    """A job's cells trained one after the other, each as its one-cell run (those whose rows exist skipped)."""
+    done = []
+    for row, run_dir in zip(rows, run_dirs):
+        if not has_run(Path(cfg.runs_csv), row):
+            with exclusive_lock(run_dir):
+                done.append(run_cell(cfg, spec, paths[row["level"]], row, run_dir, time.time()))
+    return done
 
 
 if __name__ == "__main__":

@@ -251,14 +251,25 @@ def check_resumable(cfg: DictConfig, previous_config_path: Path) -> None:
 
 
 # ------------------------------------------------------------------------------ benchmark grid
-def benchmark_paths(cfg: DictConfig) -> list[dict]:
-    """The datasets a benchmark job reads, one entry per level (``levels``, or ``[level]``; see
-    :func:`torchrl_vfo.data.sibench.cell_datasets`)."""
+def image_keys(cfg: DictConfig) -> tuple[str, ...]:
+    """The camera entries (``"<camera>_image"``) a benchmark cell trains on: ``images.cameras``'
+    with ``images.enabled=true``, else none (the low-dimensional datasets)."""
+    images = cfg.get("images")
+    if images is None or not images.enabled:
+        return ()
+    return tuple(f"{camera}_image" for camera in images.cameras)
+
+
+def benchmark_paths(cfg: DictConfig) -> dict:
+    """The datasets a benchmark job reads, ``{level: paths}`` for each of its levels (``levels``,
+    or ``[level]``; see :func:`torchrl_vfo.data.sibench.cell_datasets`; with
+    ``images.enabled=true`` those recorded with ``images.cameras``)."""
     from torchrl_vfo.data.sibench import cell_datasets
 
     validation.check_benchmark(cfg)
     levels = [cfg.level] if cfg.get("levels") is None else list(cfg.levels)
-    return [cell_datasets(cfg.root, cfg.task, cfg.data, level, **cfg.datasets) for level in levels]
+    return {level: cell_datasets(cfg.root, cfg.task, cfg.data, level, image_keys=image_keys(cfg), **cfg.datasets)
+            for level in levels}
 
 
 def check_benchmark_grid(argv: list[str], config_dir: Path, config_name: str = "benchmark") -> None:

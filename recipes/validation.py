@@ -24,7 +24,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 from torchrl_vfo.data.mixture import STORAGES
 from torchrl_vfo.data.sibench import DATA_KINDS, SIBENCH_TASKS, TASK_GROUPS
 from torchrl_vfo.envs import LOCOMOTION_TASKS
-from torchrl_vfo.modules.networks import ENCODERS, POLICY_HEADS
+from torchrl_vfo.modules.networks import ENCODERS, IMAGE_ENCODERS, POLICY_HEADS
 from torchrl_vfo.objectives.value import LOSS_FUNCTIONS
 from torchrl_vfo.trainers.multirun import seed_tag
 
@@ -294,6 +294,12 @@ PRETRAINING = {
     "bco.pretrain_steps": NON_NEGATIVE,
 }
 
+# camera names, whose images are the "<camera>_image" entries (a camera the task lacks is named
+# when its env is built)
+CAMERA_LIST = Rule("a non-empty list of distinct camera names, e.g. [agentview, robot0_eye_in_hand]",
+                   lambda v: isinstance(v, (list, ListConfig)) and len(v) > 0 and len(set(v)) == len(v)
+                   and all(isinstance(c, str) and c != "" and not c.endswith("_image") for c in v))
+
 BENCHMARK = {
     "name": string(),
     "algorithm": Rule("one of the benchmark's algorithms (torchrl_vfo.trainers.ALGORITHMS)",
@@ -311,10 +317,19 @@ BENCHMARK = {
     **_datasets("demos", "ladder", "bimodal"),
     "datasets.demos_episodes": integer(1, optional=True),  # null: the task's default (100, robosuite 200)
     **ALGORITHM_SETTINGS,
+    # the benchmark also trains on camera images (images.enabled=true, robosuite tasks)
+    "network.encoder": choice(*ENCODERS, *IMAGE_ENCODERS),
+    "network.conv.num_cells": int_list(),
+    "network.conv.kernel_sizes": int_list(),
+    "network.conv.strides": int_list(),
+    "network.conv.out_features": POSITIVE,
+    "images.enabled": boolean(),
+    "images.cameras": CAMERA_LIST,
     "optim.weight_decay": number(0),
     "optim.steps": POSITIVE,
     **PRETRAINING,
     **EVAL,
+    "eval.max_episode_steps": integer(1, optional=True),
     "checkpoint.every": POSITIVE,
     "results_dir": string(),
     "runs_csv": string(),
@@ -341,14 +356,44 @@ def check_benchmark(cfg: DictConfig) -> None:
     if _get(cfg, "precision") == "bf16" and _get(cfg, "seeds") is None and _get(cfg, "levels") is None:
         extra.append("precision=bf16 is the stacked jobs' precision: give the seeds as a list (seeds=[0]) or "
                      "sweep seed=... with stack=true; a one-seed cell trains in fp32")
+    extra += image_errors(cfg)
+    if _valid(cfg, BENCHMARK, "network.conv.num_cells", "network.conv.kernel_sizes", "network.conv.strides"):
+        sizes = {k: len(cfg.network.conv[k]) for k in ("num_cells", "kernel_sizes", "strides")}
+        if len(set(sizes.values())) > 1:
+            extra.append(f"network.conv: num_cells has {sizes['num_cells']}, kernel_sizes {sizes['kernel_sizes']} and "
+                         f"strides {sizes['strides']} entries: expected one per convolution in each")
     validate(cfg, BENCHMARK, extra)
 
 
-# camera names, whose images are the "<camera>_image" entries (a camera the task lacks is named
-# when its env is built)
-CAMERA_LIST = Rule("a non-empty list of distinct camera names, e.g. [agentview, robot0_eye_in_hand]",
-                   lambda v: isinstance(v, (list, ListConfig)) and len(v) > 0 and len(set(v)) == len(v)
-                   and all(isinstance(c, str) and c != "" and not c.endswith("_image") for c in v))
+def image_errors(cfg: DictConfig) -> list[str]:
+    """The benchmark's image settings checked against each other: images only on a robosuite
+    task, with the image encoder (and the image encoder only with images), with an algorithm
+    that takes them, and not with bf16 (image cells do not stack)."""
+    from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS
+
+    images, encoder, task = _get(cfg, "images.enabled"), _get(cfg, "network.encoder"), _get(cfg, "task")
+    errors = []
+    if images is True:
+        if task in SIBENCH_TASKS and task not in ROBOSUITE_TASKS:
+            errors.append(f"images.enabled=true with task={task}: camera images are recorded on the robosuite "
+                          f"tasks only ({', '.join(ROBOSUITE_TASKS)})")
+        if encoder in ENCODERS:
+            errors.append(f"images.enabled=true with network.encoder={encoder}: the {encoder!r} networks read the "
+                          "low-dimensional observation only; set network.encoder=conv (one convolution per "
+                          "camera beside the multi-scale encoder), or images.enabled=false")
+        algorithm = _get(cfg, "algorithm")
+        if algorithm in _algorithms() and _algorithms()[algorithm].no_images:
+            errors.append(f"algorithm={algorithm} with images.enabled=true: {_algorithms()[algorithm].no_images}; "
+                          "the algorithms that train on images are "
+                          + ", ".join(a for a, spec in _algorithms().items() if not spec.no_images))
+        if _get(cfg, "precision") == "bf16":
+            errors.append("precision=bf16 with images.enabled=true: image cells train one at a time in fp32 "
+                          "(the stacked engines read one flat observation entry)")
+    elif encoder in IMAGE_ENCODERS:
+        errors.append(f"network.encoder={encoder} reads camera images: set images.enabled=true (robosuite tasks, "
+                      "on the datasets of recipes/sibench.py images.enabled=true)")
+    return errors
+
 
 SIBENCH = {
     "task": Rule(f"a known task, one of {', '.join(map(repr, SIBENCH_TASKS))}, "
@@ -472,6 +517,42 @@ def check_observation_width(datasets: Mapping[str, Any], task: str, obs_dim: int
     if errors:
         raise ConfigError(f"{task} observations are {obs_dim} wide, but the " + "; the ".join(errors)
                           + ". Was the dataset built for another task?")
+
+
+def check_image_entries(datasets: Mapping[str, Any], image_keys) -> tuple[int, int, int]:
+    """Refuses datasets without ``uint8`` ``[N, H, W, 3]`` images under every camera key and its
+    ``("next", key)``, or whose images differ in size or are not square (the evaluation renders
+    square cameras), naming each dataset and entry, before any of them reaches a network.
+    Returns the ``(H, W, 3)`` they share.
+
+    ``datasets``: ``{name: TensorDict}``.
+    """
+    import torch
+
+    if not image_keys:
+        raise ValueError("check_image_entries needs at least one camera key.")
+    errors, shapes = [], {}
+    for name, data in datasets.items():
+        for key in image_keys:
+            for entry in (key, ("next", key)):
+                value = data.get(entry, None)
+                label = entry if isinstance(entry, str) else "/".join(entry)
+                if value is None:
+                    errors.append(f"the {name} dataset has no {label!r}")
+                elif value.dtype != torch.uint8 or value.ndim != 4 or value.shape[-1] != 3:
+                    errors.append(f"the {name} dataset's {label!r} is {str(value.dtype).replace('torch.', '')} "
+                                  f"{list(value.shape[1:])}, expected uint8 [H, W, 3]")
+                else:
+                    shapes.setdefault(tuple(value.shape[1:]), []).append(f"{name} {label!r}")
+    if not errors and len(shapes) > 1:
+        errors.append("the images differ in size (" + "; ".join(f"{list(s)}: {', '.join(w)}" for s, w in shapes.items())
+                      + ")")
+    if not errors and next(iter(shapes))[0] != next(iter(shapes))[1]:
+        errors.append(f"the images are {list(next(iter(shapes)))}: the evaluation renders square cameras")
+    if errors:
+        raise ConfigError(f"Camera images {list(image_keys)}: " + "; ".join(errors)
+                          + ". Were the datasets recorded with these cameras (recipes/sibench.py images.enabled=true)?")
+    return next(iter(shapes))
 
 
 def _names_or_list(values: Callable[[], Any]) -> Callable[[Any], bool]:

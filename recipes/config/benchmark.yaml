@@ -8,6 +8,8 @@
 # paper's robomimic hyperparameters are the preset `+preset=robomimic` (config/preset/robomimic.yaml:
 # network.num_cells=[1024,1024] loss.temperature=0.1 optim.weight_decay=0.1), e.g.
 #   python recipes/benchmark.py +preset=robomimic task=Lift algorithm=vfo_bin level=5
+# and from camera images (the datasets of recipes/sibench.py images.enabled=true):
+#   MUJOCO_GL=egl python recipes/benchmark.py task=Lift images.enabled=true network.encoder=conv algorithm=vfo_bin level=5
 name: cpu_small
 algorithm: vfo_bin        # vfo_bin | vfo_disc | awr | bc | bco | smodice | dilo | sqil
 task: HalfCheetah-v5      # a locomotion task, or Lift | PickPlaceCan | NutAssemblySquare (scripted demos)
@@ -28,10 +30,22 @@ datasets:                 # how recipes/sibench.py built them (defaults = its de
   ladder_head: discrete
   bimodal_episodes: 50
   bimodal_seed: 0
+images:
+  # robosuite tasks only: train on the datasets recorded with these cameras (recipes/sibench.py
+  # images.enabled=true, directories ending _images-<cameras>), with network.encoder=conv; runs.csv's
+  # data column then reads e.g. sibench_images-agentview-robot0_eye_in_hand. VfO-bin, VfO-disc, AWR,
+  # BC and BCO take images (SMODICE, DILO and SQIL are refused); a sweep's cells train one at a time
+  enabled: false
+  cameras: [agentview, robot0_eye_in_hand]   # robomimic's; entries <camera>_image
 network:
   head: discrete
   num_cells: [512, 512]
-  encoder: multiscale     # the paper's (Appendix A) | none
+  encoder: multiscale     # the paper's (Appendix A) | none | conv (images.enabled=true: the multi-scale low-dimensional encoder and one convolution per camera)
+  conv:                   # network.encoder=conv: each camera's convolution stack (the Nature-DQN stack, this project's choice: the paper names no image encoder)
+    num_cells: [32, 64, 64]
+    kernel_sizes: [8, 4, 3]
+    strides: [4, 2, 1]
+    out_features: 64      # features per camera (linear + LayerNorm + tanh after the convolutions)
 loss:
   alpha: null             # background share; null: the algorithm's default (SQIL 0.9, others 0.5)
   gamma: 0.99
@@ -53,6 +67,7 @@ eval:
   final_episodes: 20
   exploration: random
   num_envs: 10
+  max_episode_steps: null # the evaluation horizon; null: the task's (robomimic's 400 on robosuite, gymnasium's on locomotion)
 checkpoint:
   every: 5_000
 results_dir: results/${name}

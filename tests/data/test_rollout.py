@@ -84,3 +84,46 @@ def test_evaluate_policies_errors():
         evaluate_policies("Hopper-v5", None, 2, 2)
     with pytest.raises(ValueError, match="expected \\[2, 2, A\\]"):
         evaluate_policies("Hopper-v5", lambda obs: torch.zeros(4, 3), 2, 2, num_envs=2)
+
+
+def test_evaluation_horizon():
+    """``max_episode_steps`` truncates every evaluated episode there, in both evaluations."""
+    calls = []
+
+    def zero(obs):
+        calls.append(obs.shape)
+        return torch.zeros(*obs.shape[:-1], 6)
+
+    res = evaluate_policy("HalfCheetah-v5", zero, 2, num_envs=1, max_episode_steps=4)
+    assert res["num_episodes"] == 2 and len(calls) == 8  # HalfCheetah never terminates
+    calls.clear()
+    evaluate_policies("HalfCheetah-v5", zero, 2, 1, num_envs=1, max_episode_steps=3)
+    assert calls == [(2, 1, 17)] * 3
+    with pytest.raises(ValueError, match="max_episode_steps must be a positive integer"):
+        evaluate_policy("HalfCheetah-v5", zero, 1, max_episode_steps=0)
+    with pytest.raises(ValueError, match="camera_size=32 without image_keys"):
+        evaluate_policy("HalfCheetah-v5", zero, 1, camera_size=32)
+
+
+def test_an_image_policy_is_evaluated_with_its_cameras():
+    """With ``image_keys`` the evaluated policy reads the uint8 images beside the observation."""
+    pytest.importorskip("robosuite")
+    from tensordict import TensorDict
+
+    from torchrl_vfo.envs.robosuite import RobosuiteGymEnv
+
+    try:
+        RobosuiteGymEnv("Lift", image_keys=["agentview_image"], camera_size=16, max_episode_steps=1).close()
+    except Exception as err:  # noqa: BLE001 - any failure to render means no offscreen GL here
+        pytest.skip(f"offscreen rendering is unavailable (MUJOCO_GL=egl needs libEGL): {type(err).__name__}: {err}")
+
+    seen = []
+
+    def policy(td: TensorDict) -> torch.Tensor:
+        seen.append({k: (v.dtype, tuple(v.shape)) for k, v in td.items()})
+        return torch.zeros(td.batch_size[0], 7)
+
+    res = evaluate_policy("Lift", policy, 1, num_envs=1, max_episode_steps=2, image_keys=["agentview_image"],
+                          camera_size=16)
+    assert res["num_episodes"] == 1 and res["return_mean"] == 0.0
+    assert seen == [{"observation": (torch.float32, (1, 19)), "agentview_image": (torch.uint8, (1, 16, 16, 3))}] * 2

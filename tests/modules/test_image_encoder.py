@@ -86,3 +86,27 @@ def test_image_keys_without_an_image_encoder_are_refused():
         make_value_network(4, (8,), encoder="multiscale", image_keys=KEYS)
     with pytest.raises(ValueError, match="needs image_keys"):
         make_actor("discrete", 4, spec, (8,), encoder="conv")
+
+
+def test_the_inverse_model_reads_both_steps_cameras():
+    from torchrl_vfo.modules import make_inverse_dynamics_model
+
+    spec = Bounded(-torch.ones(2), torch.ones(2), (2,))
+    kw = {"encoder": "conv", "image_keys": KEYS, "image_shape": SHAPE, "conv_kwargs": CONV}
+    model = make_inverse_dynamics_model("discrete", 4, spec, (8,), **kw)
+    assert model.in_keys == ["observation", ("next", "observation"), *KEYS, *(("next", k) for k in KEYS)]
+    td = batch()
+    td["next"] = batch().exclude("next")
+    model(td.clone())["logits"].sum().backward()
+    convs = [m for m in model.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert len(convs) == 2 * 2 * len(KEYS)  # two layers per camera and step
+    assert all(c.weight.grad.abs().sum() > 0 for c in convs)
+    # the two observations are concatenated before the multi-scale encoder, not taken for an image
+    net = model.module[0].module
+    assert net.low_dim_inputs == 2 and net.encoder.obs_dim == 8
+
+
+def test_a_convolution_stack_too_large_for_the_images_is_refused():
+    with pytest.raises(ValueError, match=r"leaves no output for 32x32 images: use smaller kernels or strides"):
+        ImageEncoder((32, 32, 3))  # the Nature-DQN stack needs 36x36
+    assert ImageEncoder((36, 36, 3)).out_features == 64

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import copy
+import re
 
 import pytest
 import torch
@@ -137,3 +138,52 @@ def test_a_loss_updater_refuses_a_deep_copy_and_its_state_dict_makes_a_working_o
     batch = TensorDict(observation=torch.randn(16, 17), action=torch.rand(16, 6) * 2 - 1, batch_size=[16])
     other.update(batch)
     assert any(not torch.equal(b, p) for b, p in zip(before, other.loss.actor_network_params.values(True, True)))
+
+
+CAMERAS = ("agentview_image", "robot0_eye_in_hand_image")
+CONV = {"num_cells": (4,), "kernel_sizes": (3,), "strides": (2,), "out_features": 8}
+IMAGE_NETWORKS = {"encoder": "conv", "image_keys": CAMERAS, "image_shape": (12, 12, 3), "conv_kwargs": CONV}
+
+
+def with_images(td):
+    """``td`` with uint8 camera images under every key and ``("next", key)``: step ``t``'s next
+    image is step ``t + 1``'s image, as the image rollouts record them."""
+    n = td.batch_size[0]
+    for key in CAMERAS:
+        frames = torch.randint(0, 256, (n + 1, 12, 12, 3), dtype=torch.uint8)
+        td[key], td["next", key] = frames[:-1], frames[1:]
+    return td
+
+
+@pytest.mark.parametrize("name", [n for n, a in ALGORITHMS.items() if not a.no_images])
+def test_each_image_algorithm_trains_through_the_cameras(name, spec):
+    """uint8 images go through the sampler (the mixture's gather, the reward transform, with
+    ``("next", key)`` for the targets) into networks whose convolutions train."""
+    expert, background, actions = (with_images(d) if i < 2 else d for i, d in enumerate(datasets()))
+    algo = algorithm_spec(name)
+    updater, actor = build_algorithm(name, OBS, spec, num_cells=(16,), pretrain_steps=1, **IMAGE_NETWORKS)
+    disc = None
+    if algo.reward in ("disc", "log_ratio"):
+        disc = make_discriminator(OBS, (8,), **IMAGE_NETWORKS).requires_grad_(False)
+        assert disc.in_keys == ["observation", *CAMERAS]
+    rb = make_sampler(algo, expert, background, batch_size=16, expert_actions=actions, discriminator=disc)
+    batch = rb.sample()
+    for key in (*CAMERAS, *(("next", k) for k in CAMERAS)):
+        assert batch[key].dtype == torch.uint8 and batch[key].shape == (16, 12, 12, 3)
+    images = torch.cat([expert[CAMERAS[0]], background[CAMERAS[0]]])
+    assert all(bool((images == image).all((1, 2, 3)).any()) for image in batch[CAMERAS[0]])  # the datasets' rows
+    assert actor.in_keys[:3] == ["observation", *CAMERAS]
+    convs = [m for m in actor.modules() if isinstance(m, torch.nn.Conv2d)]
+    before = [c.weight.detach().clone() for c in convs]
+    for _ in range(3):
+        out = updater.update(rb.sample())
+        assert all(bool(torch.isfinite(v).all()) for k, v in out.items() if k.startswith("loss"))
+    assert len(convs) == 2 and all(not torch.equal(b, c.weight) for b, c in zip(before, convs))
+
+
+@pytest.mark.parametrize("name", [n for n, a in ALGORITHMS.items() if a.no_images])
+def test_an_algorithm_that_cannot_read_images_is_refused_with_the_reason(name, spec):
+    reason = re.escape(f"cannot train on camera images (encoder='conv'): {ALGORITHMS[name].no_images}")
+    with pytest.raises(ValueError, match=reason):
+        build_algorithm(name, OBS, spec, num_cells=(16,), **IMAGE_NETWORKS)
+    assert {n for n, a in ALGORITHMS.items() if a.no_images} == {"smodice", "dilo", "sqil"}

@@ -6,7 +6,7 @@ module is paid once per ``num_envs`` transitions instead of once per transition.
 """
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
@@ -249,18 +249,65 @@ def evaluate_policy(
     seed: int = 1_000_000,
     num_envs: int = 16,
     exploration: str = "random",
+    max_episode_steps: int | None = None,
+    image_keys: Sequence[str] = (),
+    camera_size: int | None = None,
 ) -> dict:
     """Mean, std, min and max undiscounted return of ``policy`` over ``num_episodes``.
+
+    Episode ``i`` is reset with seed ``seed + i`` (:func:`rollout_episodes`).
+
+    Args:
+        task (str): gymnasium or robosuite task name.
+        policy: a TorchRL policy module, a callable, or ``None`` (uniform random actions), as
+            :func:`rollout_episodes` (with ``image_keys``:
+            :func:`~torchrl_vfo.data.image_rollout.rollout_image_episodes`) takes it.
+        num_episodes (int): episodes to roll out.
+
+    Keyword Args:
+        seed (int): base seed.
+        num_envs (int): environments stepped in lockstep.
+        exploration (str): ``"random"`` (sample the policy) or ``"deterministic"``.
+        max_episode_steps (int, optional): the horizon (a truncation) instead of the task's
+            (gymnasium's registered one; robomimic's 400 on robosuite).
+        image_keys (sequence of str): a robosuite task's cameras (``"<camera>_image"``): the
+            episodes are rolled out with them, and the policy reads the ``uint8`` images beside
+            ``"observation"``, as it did in its image datasets. Default: none.
+        camera_size (int, optional): the images' height and width (default robomimic's 84);
+            with ``image_keys`` only.
 
     Examples:
         >>> from torchrl_vfo.data import evaluate_policy
         >>> sorted(evaluate_policy("HalfCheetah-v5", None, 2, num_envs=2))
         ['num_episodes', 'return_max', 'return_mean', 'return_min', 'return_std', 'returns']
+        >>> evaluate_policy("HalfCheetah-v5", None, 1, max_episode_steps=5)["num_episodes"]
+        1
     """
-    _, returns = rollout_episodes(
-        task, policy, num_episodes, num_envs=num_envs, seed=seed, exploration=exploration, store=False
-    )
-    return summarize_returns(returns)
+    if image_keys:
+        from torchrl_vfo.data.image_rollout import rollout_image_episodes
+
+        kwargs = {} if camera_size is None else {"camera_size": camera_size}
+        _, returns = rollout_image_episodes(
+            task, policy, num_episodes, image_keys=image_keys, num_envs=num_envs, seed=seed,
+            exploration=exploration, max_episode_steps=max_episode_steps, store=False, **kwargs,
+        )
+        return summarize_returns(returns)
+    if camera_size is not None:
+        raise ValueError(f"camera_size={camera_size} without image_keys: no camera is rendered.")
+    if num_episodes <= 0:
+        raise ValueError(f"num_episodes must be positive, got {num_episodes}.")
+    _, returns = _run_episodes(task, _as_action_fn(policy), 1, num_episodes, num_envs=num_envs, seed=seed,
+                               exploration=exploration, env_kwargs=_horizon(max_episode_steps))
+    return summarize_returns(returns[0])
+
+
+def _horizon(max_episode_steps: int | None) -> dict:
+    """The environments' keyword of a horizon other than the task's (none for ``None``)."""
+    if max_episode_steps is None:
+        return {}
+    if isinstance(max_episode_steps, bool) or not isinstance(max_episode_steps, int) or max_episode_steps < 1:
+        raise ValueError(f"max_episode_steps must be a positive integer or None, got {max_episode_steps!r}.")
+    return {"max_episode_steps": max_episode_steps}
 
 
 def evaluate_policies(
@@ -272,8 +319,10 @@ def evaluate_policies(
     seed: int = 1_000_000,
     num_envs: int = 16,
     exploration: str = "random",
+    max_episode_steps: int | None = None,
 ) -> list[dict]:
-    """:func:`evaluate_policy` of ``num_policies`` policies at once, one batched call per step.
+    """:func:`evaluate_policy` of ``num_policies`` policies at once, one batched call per step
+    (``max_episode_steps``: a horizon other than the task's, as there).
 
     ``policy`` maps ``[num_policies, num_envs, O]`` observations to ``[num_policies, num_envs, A]``
     actions, e.g. a stacked engine's ``policy_action``
@@ -311,7 +360,7 @@ def evaluate_policies(
         return checked(obs)
 
     _, returns = _run_episodes(task, act, num_policies, num_episodes, num_envs=num_envs, seed=seed,
-                               exploration=exploration)
+                               exploration=exploration, env_kwargs=_horizon(max_episode_steps))
     return [summarize_returns(r) for r in returns]
 
 

@@ -431,13 +431,17 @@ def cell_datasets(
     ladder_head: str = "discrete",
     bimodal_episodes: int = 50,
     bimodal_seed: int = 0,
+    image_keys: Sequence[str] = (),
 ) -> dict:
     """The datasets of one benchmark cell: ``{"observations", "actions", "background"}`` paths.
 
     ``data="sibench"``: ``level`` is the ladder's ``d``; ``data="bimodal"``: the expert fraction.
     ``demos_episodes=None``: the task's default (:func:`default_demos_episodes`: 100, or 200
     scripted demonstrations on a robosuite task, whose expert set is
-    :func:`expert_demos_path`'s ``scripted_n{N}_s{seed}``).
+    :func:`expert_demos_path`'s ``scripted_n{N}_s{seed}``). With ``image_keys`` (a robosuite
+    task's cameras, robomimic's ``"<camera>_image"`` names) the paths are those of the datasets
+    recorded with these cameras (names ending with :func:`~torchrl_vfo.envs.robosuite.image_tag`,
+    built by ``recipes/sibench.py images.enabled=true``); a locomotion task has none.
     Raises naming the bad setting, or the missing datasets and the ``recipes/sibench.py``
     command that builds them. The keyword defaults are ``recipes/sibench.py``'s.
 
@@ -449,25 +453,37 @@ def cell_datasets(
         ... except FileNotFoundError as err:
         ...     print(str(err).split("Build them with: ")[1].split(" root=")[0])
         python recipes/sibench.py task=Lift
+        >>> try:
+        ...     cell_datasets(tempfile.mkdtemp(), "Lift", "sibench", 5, image_keys=["agentview_image"])
+        ... except FileNotFoundError as err:
+        ...     print(str(err).split("Build them with: ")[1].split(" root=")[0])
+        ...     print(str(err).split("images.enabled")[1])
+        MUJOCO_GL=egl python recipes/sibench.py task=Lift
+        =true 'images.cameras=[agentview]' chunk_episodes=10
     """
     task_spec(task)
     if data not in DATA_KINDS:
         raise ValueError(f"data={data!r}: expected one of {DATA_KINDS}.")
+    image_keys = tuple(image_keys)
+    _check_images(task, image_keys)
     if demos_episodes is None:
         demos_episodes = default_demos_episodes(task)
-    demos = expert_demos_path(root, task, demos_episodes, demos_seed, demos_exploration)
+    demos = expert_demos_path(root, task, demos_episodes, demos_seed, demos_exploration, image_keys)
     if data == "sibench":
         if float(level) != int(level) or int(level) <= 0:
             raise ValueError(f"level={level}: a SIBench level is a positive number of demonstrations.")
-        background = ladder_path(root, task, int(level), ladder_episodes, ladder_seed, ladder_head)
+        background = ladder_path(root, task, int(level), ladder_episodes, ladder_seed, ladder_head, image_keys)
         build = (f"python recipes/sibench.py task={task} root={root} 'ladder.levels=[{int(level)}]' "
                  f"ladder.episodes={ladder_episodes} demos.episodes={demos_episodes}")
     else:
         if not 0.0 <= float(level) <= 1.0:
             raise ValueError(f"level={level}: a bimodal level is an expert fraction in [0, 1].")
-        background = bimodal_path(root, task, float(level), bimodal_episodes, bimodal_seed)
+        background = bimodal_path(root, task, float(level), bimodal_episodes, bimodal_seed, image_keys)
         build = (f"python recipes/sibench.py task={task} root={root} bimodal.episodes={bimodal_episodes} "
                  "bimodal.points=<a sweep with this fraction>")
+    if image_keys:  # rendered offscreen; a shard of image episodes is held in memory while it is rolled out
+        cameras = ",".join(key[: -len("_image")] for key in image_keys)
+        build = f"MUJOCO_GL=egl {build} images.enabled=true 'images.cameras=[{cameras}]' chunk_episodes=10"
     paths = {"observations": demos / "observations", "actions": demos / "actions", "background": background}
     missing = [str(p) for p in paths.values() if not dataset_exists(p)]
     if missing:

@@ -121,7 +121,14 @@ class ImageEncoder(nn.Module):
                             activation_class=nn.ReLU)
         height, width, channels = image_shape
         with torch.no_grad():
-            conv_features = self.conv(torch.zeros(1, channels, height, width)).shape[-1]
+            try:
+                conv_features = self.conv(torch.zeros(1, channels, height, width)).shape[-1]
+            except RuntimeError as err:
+                raise ValueError(
+                    f"The convolution stack (kernel_sizes={list(kernel_sizes)}, strides={list(strides)}) "
+                    f"leaves no output for {height}x{width} images: use smaller kernels or strides, or fewer "
+                    f"layers (the default Nature-DQN stack needs images of at least 36x36)."
+                ) from err
         self.project = nn.Sequential(nn.Linear(conv_features, out_features), nn.LayerNorm(out_features), nn.Tanh())
         self.out_features = int(out_features)
 

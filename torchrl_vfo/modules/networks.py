@@ -63,6 +63,11 @@ class EncodedNetwork(nn.Module):
     shapes (a low-dimensional observation and camera images), which cannot be concatenated
     before encoding as :class:`ConcatInputs` does.
 
+    Keyword Args:
+        low_dim_inputs (int): how many leading inputs are low-dimensional vectors, concatenated
+            along their last dimension into the encoder's first input (``(s, s')`` of an inverse
+            model); the remaining inputs are passed on as they are. Defaults to ``1``.
+
     Examples:
         >>> import torch
         >>> from torch import nn
@@ -74,12 +79,18 @@ class EncodedNetwork(nn.Module):
         torch.Size([2, 1])
     """
 
-    def __init__(self, encoder: nn.Module, head: nn.Module) -> None:
+    def __init__(self, encoder: nn.Module, head: nn.Module, *, low_dim_inputs: int = 1) -> None:
         super().__init__()
+        if low_dim_inputs < 0:
+            raise ValueError(f"low_dim_inputs must be >= 0, got {low_dim_inputs}.")
         self.encoder = encoder
         self.head = head
+        self.low_dim_inputs = int(low_dim_inputs)
 
     def forward(self, *inputs: torch.Tensor) -> torch.Tensor:
+        k = self.low_dim_inputs
+        if k > 1:
+            inputs = (torch.cat(inputs[:k], -1), *inputs[k:])
         return self.head(self.encoder(*inputs))
 
 
@@ -104,7 +115,7 @@ def _network(obs_dim: int, out_features: int, num_cells: Sequence[int], encoder:
         enc = _image_encoder(obs_dim, image_keys, image_shape, conv_kwargs)
         mlp = MLP(in_features=enc.out_features, out_features=out_features, num_cells=list(num_cells),
                   activation_class=nn.ReLU)
-        return EncodedNetwork(enc, mlp), list(in_keys) + list(image_keys)
+        return EncodedNetwork(enc, mlp, low_dim_inputs=len(in_keys)), list(in_keys) + list(image_keys)
     _check_no_images(encoder, image_keys)
     return _reads(make_mlp(obs_dim, out_features, num_cells, encoder=encoder), in_keys), list(in_keys)
 
@@ -300,7 +311,8 @@ def make_discretized_actor(
         enc = _image_encoder(obs_dim, image_keys, image_shape, conv_kwargs)
         trunk = MLP(in_features=enc.out_features, out_features=num_cells[-1], num_cells=list(num_cells[:-1]),
                     activation_class=nn.ReLU, activate_last_layer=True)
-        net, keys = EncodedNetwork(enc, nn.Sequential(trunk, head)), list(in_keys) + list(image_keys)
+        net = EncodedNetwork(enc, nn.Sequential(trunk, head), low_dim_inputs=len(in_keys))
+        keys = list(in_keys) + list(image_keys)
     else:
         _check_no_images(encoder, image_keys)
         enc, width = make_encoder(obs_dim, encoder)
@@ -358,7 +370,7 @@ def make_tanh_normal_actor(
     if encoder in IMAGE_ENCODERS:
         inner, keys = _network(obs_dim, 2 * action_dim, num_cells, encoder, in_keys, image_keys, image_shape,
                                conv_kwargs)
-        net = EncodedNetwork(inner.encoder, nn.Sequential(inner.head, extractor))
+        net = EncodedNetwork(inner.encoder, nn.Sequential(inner.head, extractor), low_dim_inputs=inner.low_dim_inputs)
     else:
         _check_no_images(encoder, image_keys)
         net = nn.Sequential(make_mlp(obs_dim, 2 * action_dim, num_cells, encoder=encoder), extractor)
@@ -420,6 +432,10 @@ def make_inverse_dynamics_model(
     of the VfO paper): an actor of head ``head`` reading ``observation`` and
     ``("next", "observation")``.
 
+    With ``encoder="conv"`` and ``image_keys`` it also reads the cameras at both steps: every
+    key and its ``("next", key)``, each through its own convolution (keywords as
+    :func:`make_discretized_actor`'s).
+
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
@@ -431,5 +447,8 @@ def make_inverse_dynamics_model(
         >>> model(td)["action"].shape
         torch.Size([4, 2])
     """
+    image_keys = tuple(kwargs.pop("image_keys", ()))
+    if image_keys:  # the cameras at s, then at s'
+        kwargs["image_keys"] = (*image_keys, *(("next", key) for key in image_keys))
     return make_actor(head, 2 * obs_dim, action_spec, num_cells,
                       in_keys=("observation", ("next", "observation")), **kwargs)

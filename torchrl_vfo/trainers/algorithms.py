@@ -20,6 +20,7 @@ from torchrl_vfo.modules import (
     make_pair_value_network,
     make_value_network,
 )
+from torchrl_vfo.modules.networks import IMAGE_ENCODERS
 from torchrl_vfo.objectives import BCOLoss, DILOLoss, OfflineSQILLoss, SMODICELoss
 from torchrl_vfo.objectives.common import detach_output
 from torchrl_vfo.trainers.finite import FiniteCheck
@@ -45,6 +46,8 @@ class AlgorithmSpec:
             Appendix A convention for VfO's rewards, "continue receiving the same reward");
             otherwise ``0``. The AWR oracle's true reward has no such continuation (a Hopper fall
             is not worth running forward forever): its terminal states have value ``0``.
+        no_images: why the algorithm cannot train on camera images (``encoder="conv"``), or
+            ``None`` when its networks take them.
     """
 
     name: str
@@ -56,6 +59,7 @@ class AlgorithmSpec:
     initial_observation: bool = False
     default_alpha: float = 0.5
     terminal_bootstrap: bool = False
+    no_images: str | None = None
 
 
 ALGORITHMS = {
@@ -66,10 +70,17 @@ ALGORITHMS = {
         AlgorithmSpec("awr", "AWR (true reward)", "env", background_only=True, default_alpha=1.0),
         AlgorithmSpec("bc", "BC", None, background_only=True, default_alpha=1.0),
         AlgorithmSpec("bco", "BCO", None),
-        AlgorithmSpec("smodice", "SMODICE", "log_ratio", initial_observation=True),
-        AlgorithmSpec("dilo", "DILO", None, next_next=True),
+        AlgorithmSpec("smodice", "SMODICE", "log_ratio", initial_observation=True,
+                      no_images="SMODICELoss evaluates its value network on one observation entry (s, s' and "
+                                "the initial observations s_0 stacked), and its s_0 samples "
+                                "(InitialObservationSampler) carry no images"),
+        AlgorithmSpec("dilo", "DILO", None, next_next=True,
+                      no_images="DILO's pair value V(s, s') reads two observation entries and its s'' "
+                                "(with_next_next_observation) is built from the flat observation only"),
         AlgorithmSpec("sqil", "SQIL (expert actions)", "bin", expert_actions=True, default_alpha=0.9,
-                      terminal_bootstrap=True),
+                      terminal_bootstrap=True,
+                      no_images="OfflineSQILLoss reads Q(s, a) from exactly (observation, action) and samples "
+                                "the policy on the flat observation of s' alone"),
     )
 }
 
@@ -205,6 +216,9 @@ def build_algorithm(
     head: str = "discrete",
     num_cells: Sequence[int] = (512, 512),
     encoder: str = "none",
+    image_keys: Sequence = (),
+    image_shape: Sequence[int] = (84, 84, 3),
+    conv_kwargs: dict | None = None,
     gamma: float = 0.99,
     lr: float = 3e-4,
     weight_decay: float = 0.0,
@@ -223,21 +237,36 @@ def build_algorithm(
     ``num_steps`` updates (checked by :func:`check_schedule` when ``num_steps`` is given);
     ``weight_decay > 0`` makes every optimiser AdamW with that decay (paper: 0.1 on robomimic).
 
+    With ``encoder="conv"`` every network (policy, value, BCO's inverse model) also reads the
+    ``uint8`` camera images at ``image_keys`` (``[..., H, W, C]`` of ``image_shape``, through
+    :class:`~torchrl_vfo.modules.encoders.ImageObservationEncoder` with ``conv_kwargs``); an
+    algorithm whose :attr:`AlgorithmSpec.no_images` says why it cannot is refused.
+
     Examples:
         >>> from torchrl_vfo.data.generation import action_spec_for
         >>> from torchrl_vfo.trainers.algorithms import build_algorithm
         >>> updater, actor = build_algorithm("dilo", 17, action_spec_for("HalfCheetah-v5"), num_cells=(16,))
         >>> type(updater.loss).__name__
         'DILOLoss'
+        >>> conv = {"num_cells": (4,), "kernel_sizes": (3,), "strides": (2,), "out_features": 8}
+        >>> updater, actor = build_algorithm("vfo_bin", 19, action_spec_for("Lift"), num_cells=(16,), encoder="conv",
+        ...                                  image_keys=["agentview_image"], image_shape=(16, 16, 3), conv_kwargs=conv)
+        >>> actor.in_keys
+        ['observation', 'agentview_image']
     """
     spec = algorithm_spec(name)
     if num_steps is not None:
         check_schedule(name, num_steps, pretrain_steps)
+    images = {}
+    if encoder in IMAGE_ENCODERS or image_keys:  # the network builders refuse a half-given image setting
+        if spec.no_images:
+            raise ValueError(f"{spec.label} cannot train on camera images (encoder={encoder!r}): {spec.no_images}.")
+        images = {"image_keys": tuple(image_keys), "image_shape": tuple(image_shape), "conv_kwargs": conv_kwargs}
     act_dim = action_spec.shape[-1]
     cells = tuple(num_cells)
-    actor = make_actor(head, obs_dim, action_spec, cells, encoder=encoder, **actor_kwargs)
+    actor = make_actor(head, obs_dim, action_spec, cells, encoder=encoder, **images, **actor_kwargs)
     if spec.name in ("vfo_bin", "vfo_disc", "awr"):
-        value = make_value_network(obs_dim, cells, encoder=encoder)
+        value = make_value_network(obs_dim, cells, encoder=encoder, **images)
         return VfOUpdater(actor, value, gamma=gamma, temperature=temperature, max_weight=max_weight,
                           terminal_bootstrap=spec.terminal_bootstrap,
                           target_update_interval=target_update_interval, lr=lr,
@@ -246,7 +275,8 @@ def build_algorithm(
         loss = SingleForwardBCLoss(actor)
         return LossUpdater(loss, {"loss_bc": loss.actor_network_params}, lr=lr, weight_decay=weight_decay), actor
     if spec.name == "bco":
-        inverse = make_inverse_dynamics_model(head, obs_dim, action_spec, cells, encoder=encoder, **actor_kwargs)
+        inverse = make_inverse_dynamics_model(head, obs_dim, action_spec, cells, encoder=encoder, **images,
+                                              **actor_kwargs)
         loss = BCOLoss(actor, inverse)
         groups = {"loss_inverse": loss.inverse_model_params, "loss_actor": loss.actor_network_params}
         phases = [(pretrain_steps, ["loss_inverse"]), (1, ["loss_actor"])]
