@@ -904,6 +904,26 @@ def _gather(leaf: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
     return torch.index_select(leaf, 0, index.reshape(-1)).reshape(*index.shape, *leaf.shape[1:])
 
 
+def distinct_sources(items: Sequence, same) -> tuple[list, list[int]]:
+    """``(distinct items, index of each item among them)``, ``same(a, b)`` telling equal ones."""
+    distinct, where = [], []
+    for item in items:
+        index = next((i for i, d in enumerate(distinct) if same(d, item)), None)
+        if index is None:
+            index = len(distinct)
+            distinct.append(item)
+        where.append(index)
+    return distinct, where
+
+
+def source_offsets(lengths: Sequence[int], where: Sequence[int]) -> tuple[list[int], list[int]]:
+    """Where each run's source starts in the concatenation of the distinct sources of ``lengths``
+    rows, and its length: ``([offset of run k], [length of run k])`` for run ``k`` on source
+    ``where[k]``."""
+    starts = [sum(lengths[:i]) for i in range(len(lengths))]
+    return [starts[i] for i in where], [lengths[i] for i in where]
+
+
 def _storage_leaves(name: str, rb) -> dict:
     """The entries of a TorchRL buffer's whole storage (refused: a buffer that is not a plain
     ``TensorStorage`` with a ``RandomSampler`` and no transform of its own)."""
@@ -949,7 +969,7 @@ def _concatenate(name: str, datasets: list[dict]) -> dict:
 def _check_same_layout(buffers: list, split: tuple[int, int]) -> None:
     """Refuses runs' buffers whose batches would not share one ``[K, B]`` layout."""
     first = buffers[0]
-    kinds = [type(t).__name__ for t in _transforms(first)]
+    kinds = [type(t).__name__ for t in buffer_transforms(first)]
     for i, rb in enumerate(buffers[1:], 1):
         if rb.split() != split:
             raise ValueError(f"Buffer {i} gives {rb.split()} (expert, background) rows per batch and "
@@ -959,13 +979,14 @@ def _check_same_layout(buffers: list, split: tuple[int, int]) -> None:
                              f"{first.is_expert_key!r}.")
         if (rb.expert is None) != (first.expert is None) or (rb.background is None) != (first.background is None):
             raise ValueError(f"Buffer {i} does not have the datasets (expert, background) the first has.")
-        theirs = [type(t).__name__ for t in _transforms(rb)]
+        theirs = [type(t).__name__ for t in buffer_transforms(rb)]
         if theirs != kinds:
             raise ValueError(f"Buffer {i}'s transforms {theirs} are not the first's {kinds}: the first "
                              "buffer's transform is applied to every run's batch.")
 
 
-def _transforms(rb) -> list:
+def buffer_transforms(rb) -> list:
+    """The transforms of a buffer, in order (a ``Compose``'s parts; ``[]`` without one)."""
     transform = getattr(rb, "transform", None)
     if transform is None:
         return []
@@ -1044,21 +1065,14 @@ class StackedMixtureSampler:
             if rbs[0] is None or n == 0:
                 leaves[name] = None
                 continue
-            datasets, where, seen = [], [], {}
-            for rb in rbs:
-                if id(rb) not in seen:  # the same buffer, or a copy of the same data: stored once
-                    leaves_k = _storage_leaves(name, rb)
-                    same = next((i for i, d in enumerate(datasets) if _same_data(d, leaves_k)), None)
-                    if same is None:
-                        same = len(datasets)
-                        datasets.append(leaves_k)
-                    seen[id(rb)] = same
-                where.append(seen[id(rb)])
-            lengths = [next(iter(d.values())).shape[0] for d in datasets]
+            # the same buffer, or a copy of the same data, is stored once
+            unique = list({id(rb): rb for rb in rbs}.values())
+            datasets, where = distinct_sources([_storage_leaves(name, rb) for rb in unique], _same_data)
+            source = {id(rb): i for rb, i in zip(unique, where)}
+            where = [source[id(rb)] for rb in rbs]
             leaves[name] = _concatenate(name, datasets)
-            starts = [sum(lengths[:i]) for i in range(len(lengths))]
-            self._offsets[name] = [starts[i] for i in where]
-            self._run_lengths[name] = [lengths[i] for i in where]
+            self._offsets[name], self._run_lengths[name] = source_offsets(
+                [next(iter(d.values())).shape[0] for d in datasets], where)
         exp, bg = leaves["expert"], leaves["background"]
         if exp is not None and bg is not None:
             self._common = sorted(set(exp) & set(bg), key=str)

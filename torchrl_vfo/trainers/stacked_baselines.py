@@ -44,7 +44,6 @@ from collections.abc import Sequence
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl._utils import logger as torchrl_logger
-from torchrl.envs import Compose
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.objectives import HardUpdate
 
@@ -64,17 +63,20 @@ from torchrl_vfo.trainers.stacked import (
     StackedMixtureSampler,
     StackedVfOUpdater,
     _per_run,
+    buffer_transforms,
     check_engine_options,
     check_run_index,
     check_stacked_batch,
     clip_groups,
+    distinct_sources,
     per_run_advantage_weights,
     run_view,
     shared_expert_flag,
+    source_offsets,
     stack_modules,
     stacked_policy_action,
 )
-from torchrl_vfo.trainers.vfo import VfOUpdater
+from torchrl_vfo.trainers.vfo import ADAM_FLAGS, VfOUpdater
 from torchrl_vfo.transforms import InitialObservationSampler
 
 __all__ = [
@@ -258,7 +260,6 @@ class StackedLossUpdater:
         self._all_params = [p for named in self._params.values() for p in named.values()]
         device = self._all_params[0].device
         self._device = device
-        flags = {"fused": {"fused": True}, "foreach": {"foreach": True}, "for-loop": {"foreach": False}}
         self.optimizers = {}
         self._lr_scale = {}
         for key, net in self._groups.items():
@@ -266,7 +267,7 @@ class StackedLossUpdater:
             # the template's class: AdamW's decoupled weight decay is not Adam's L2 term
             opt_class = type(template.optimizers[key])
             self.optimizers[key] = opt_class(params, lr=max(self.lr[key]), **self._adam_kwargs[key],
-                                             **flags[optimizer])
+                                             **ADAM_FLAGS[optimizer])
             top = max(self.lr[key])
             self._lr_scale[key] = (None if len(set(self.lr[key])) == 1 else
                                    torch.tensor([r / top for r in self.lr[key]], device=device))
@@ -1314,23 +1315,12 @@ class StackedBaselineSampler(StackedMixtureSampler):
         self._pool = self._pool_offsets = self._pool_lengths = None
         if self._initial is not None:
             run_initials = initials * len(self.seeds) if len(initials) == 1 else initials
-            pools, where = [], []
-            for init in run_initials:
-                obs = init.initial_observations
-                for i, pool in enumerate(pools):
-                    if pool is obs:
-                        where.append(i)
-                        break
-                else:
-                    where.append(len(pools))
-                    pools.append(obs)
+            pools, where = distinct_sources([init.initial_observations for init in run_initials],
+                                            lambda a, b: a is b)
             if len({(tuple(p.shape[1:]), p.dtype) for p in pools}) > 1:
                 raise ValueError("The runs' initial observations have different shapes or dtypes.")
-            lengths = [p.shape[0] for p in pools]
-            starts = [sum(lengths[:i]) for i in range(len(lengths))]
             self._pool = pools[0] if len(pools) == 1 else torch.cat(pools)
-            self._pool_offsets = [starts[i] for i in where]
-            self._pool_lengths = [lengths[i] for i in where]
+            self._pool_offsets, self._pool_lengths = source_offsets([p.shape[0] for p in pools], where)
             device = self._pool.device
             for s in self.seeds:
                 seed = int(torch.randint(2**62, (1,), generator=torch.Generator().manual_seed(s)))
@@ -1339,11 +1329,7 @@ class StackedBaselineSampler(StackedMixtureSampler):
     @staticmethod
     def _split_initial(buffer):
         """``(buffer seen without its InitialObservationSampler, that sampler or None)``."""
-        transform = buffer.transform
-        if transform is None:
-            parts = []
-        else:
-            parts = list(transform.transforms) if isinstance(transform, Compose) else [transform]
+        parts = buffer_transforms(buffer)
         initial = [t for t in parts if isinstance(t, InitialObservationSampler)]
         if len(initial) > 1 or (initial and parts[-1] is not initial[0]):
             raise NotImplementedError("StackedBaselineSampler supports one InitialObservationSampler, as the last "

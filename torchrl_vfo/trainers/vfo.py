@@ -21,6 +21,8 @@ from torchrl_vfo.trainers.averaging import ActorWeightAverage
 from torchrl_vfo.trainers.finite import FiniteCheck, NonFiniteError
 
 OPTIMIZERS = ("fused", "foreach", "for-loop")
+# torch.optim.Adam's keyword arguments for each implementation
+ADAM_FLAGS = {"fused": {"fused": True}, "foreach": {"foreach": True}, "for-loop": {"foreach": False}}
 
 
 def make_adam(params, *, lr: float, weight_decay: float = 0.0, optimizer: str = "fused") -> torch.optim.Optimizer:
@@ -38,9 +40,8 @@ def make_adam(params, *, lr: float, weight_decay: float = 0.0, optimizer: str = 
     """
     if optimizer not in OPTIMIZERS:
         raise ValueError(f"optimizer={optimizer!r}: expected one of {', '.join(map(repr, OPTIMIZERS))}.")
-    flags = {"fused": {"fused": True}, "foreach": {"foreach": True}, "for-loop": {"foreach": False}}[optimizer]
     opt = torch.optim.AdamW if weight_decay > 0 else torch.optim.Adam
-    return opt(params, lr=lr, weight_decay=float(weight_decay), **flags)
+    return opt(params, lr=lr, weight_decay=float(weight_decay), **ADAM_FLAGS[optimizer])
 
 
 class VfOUpdater:
