@@ -31,6 +31,7 @@ from torchrl_vfo.trainers.stacked import (
     StackedLinear,
     StackedMixtureSampler,
     StackedVfOUpdater,
+    batch_stream_seed,
     run_view,
     stack_modules,
 )
@@ -107,12 +108,14 @@ def test_stack_modules_computes_each_module_and_refuses_what_it_cannot_stack():
 
 def test_sampler_gives_each_run_its_own_single_run_stream():
     """Run k's batches are what the single-run MixtureReplayBuffer draws with a generator seeded
-    like run k's (ReplayBuffer.set_rng), entry for entry, NaN fill and flag included."""
+    like run k's (ReplayBuffer.set_rng, seeded batch_stream_seed(seed): not the initialisation's
+    stream), entry for entry, NaN fill and flag included."""
     rb = make_rb()
     sampler = StackedMixtureSampler(rb, seeds=[3, 7])
     references = []
     for seed in (3, 7):
-        gen = torch.Generator().manual_seed(seed)
+        assert batch_stream_seed(seed) != seed
+        gen = torch.Generator().manual_seed(batch_stream_seed(seed))
         rb.expert.set_rng(gen)
         rb.background.set_rng(gen)
         references.append([rb.sample() for _ in range(3)])
@@ -131,7 +134,7 @@ def test_one_run_reproduces_vfo_updater(spec, optimizer):
     """K = 1, fp32, the same batches: the weights, target weights, Adam moments and counter of
     VfOUpdater after each step (to ATOL, see the module docstring), and the same diagnostics."""
     upd = make_updater(spec, 0)
-    engine = StackedVfOUpdater.from_updaters([copy.deepcopy(upd)], optimizer=optimizer)
+    engine = StackedVfOUpdater.from_updaters([upd], optimizer=optimizer)
     sampler = StackedMixtureSampler(make_rb(), seeds=[0])
     for _ in range(STEPS):
         batch = sampler.sample()
@@ -156,7 +159,7 @@ def test_stacked_runs_reproduce_separate_updaters(spec):
                 dict(temperature=2.0, max_weight=None, lr=1e-3)]
     updaters = [make_updater(spec, seed, encoder="multiscale", **s) for seed, s in enumerate(settings)]
     updaters[1].target_updater.counter = 2  # a run whose target refreshes at other steps
-    engine = StackedVfOUpdater.from_updaters([copy.deepcopy(u) for u in updaters])
+    engine = StackedVfOUpdater.from_updaters(updaters)
     sampler = StackedMixtureSampler(make_rb(), seeds=[0, 1, 2])
     for _ in range(STEPS):
         batch = sampler.sample()
@@ -175,8 +178,8 @@ def test_stacked_runs_equal_one_run_engines(spec):
     """A run's result does not depend on the runs stacked with it: K runs and K one-run engines
     agree (to ATOL: a [K, ...] GEMM may round like K [1, ...] GEMMs or not, by shape)."""
     updaters = [make_updater(spec, seed) for seed in range(3)]
-    engine = StackedVfOUpdater.from_updaters([copy.deepcopy(u) for u in updaters])
-    singles = [StackedVfOUpdater.from_updaters([copy.deepcopy(u)]) for u in updaters]
+    engine = StackedVfOUpdater.from_updaters(updaters)
+    singles = [StackedVfOUpdater.from_updaters([u]) for u in updaters]
     sampler = StackedMixtureSampler(make_rb(), seeds=[0, 1, 2])
     for _ in range(STEPS):
         batch = sampler.sample()
@@ -192,8 +195,8 @@ def test_a_non_finite_batch_stops_its_run_only(spec, where):
     """A NaN in run 1's batch: run 1 is reported by index and keeps its state from before that
     step; runs 0 and 2 are bitwise what they are when run 1's batch is clean."""
     updaters = [make_updater(spec, seed) for seed in range(3)]
-    engine = StackedVfOUpdater.from_updaters([copy.deepcopy(u) for u in updaters])
-    clean = StackedVfOUpdater.from_updaters([copy.deepcopy(u) for u in updaters])
+    engine = StackedVfOUpdater.from_updaters(updaters)
+    clean = StackedVfOUpdater.from_updaters(updaters)
     sampler = StackedMixtureSampler(make_rb(), seeds=[0, 1, 2])
     batches = [sampler.sample() for _ in range(6)]
     for batch in batches[:3]:
@@ -266,8 +269,8 @@ def test_bf16_precision_keeps_float32_weights_and_losses(spec):
     diagnostics; the first step's losses are the fp32 engine's to bf16 accuracy, and the target
     network computes in bf16 from a copy refreshed with it (the encoder's gains stay float32)."""
     updaters = [make_updater(spec, seed, cells=(32, 32), encoder="multiscale") for seed in range(2)]
-    fp32 = StackedVfOUpdater.from_updaters([copy.deepcopy(u) for u in updaters])
-    bf16 = StackedVfOUpdater.from_updaters([copy.deepcopy(u) for u in updaters], precision="bf16")
+    fp32 = StackedVfOUpdater.from_updaters(updaters)
+    bf16 = StackedVfOUpdater.from_updaters(updaters, precision="bf16")
     sampler = StackedMixtureSampler(make_rb(), seeds=[0, 1])
     batch = sampler.sample()
     a, b = fp32.update(batch), bf16.update(batch)
@@ -363,7 +366,7 @@ def test_engine_trains_runs_on_their_own_datasets(spec):
     """K runs on K datasets reproduce K VfOUpdaters, each on its own buffer and stream."""
     rbs = make_rbs([40, 90])
     updaters = [make_updater(spec, s) for s in (0, 1)]
-    engine = StackedVfOUpdater.from_updaters([copy.deepcopy(u) for u in updaters])
+    engine = StackedVfOUpdater.from_updaters(updaters)
     sampler = StackedMixtureSampler(rbs, seeds=[0, 1])
     singles = [StackedMixtureSampler(rb, seeds=[s]) for rb, s in zip(rbs, (0, 1))]
     for _ in range(STEPS):

@@ -55,7 +55,7 @@ CLASSES = {"bc": StackedBCUpdater, "bco": StackedBCOUpdater, "sqil": StackedSQIL
 # what each algorithm's runs may differ in besides lr (one value per run of a 3-run engine)
 PER_RUN = {"sqil": {"temperature": [0.5, 1.0, 2.0], "max_weight": [None, 1.5, None]},
            "dilo": {"temperature": [10.0, 0.5, 2.0], "max_weight": [None, 1.2, None]},
-           "smodice": {"max_weight": [None, 1.2, None]}}
+           "smodice": {"max_weight": [None, 1.1, None]}}
 
 
 def _data():
@@ -221,7 +221,7 @@ def test_stacked_runs_reproduce_separate_updaters(spec, name):
         assert engine.run_updater(1).target_updater.counter == updaters[1].target_updater.counter != \
             updaters[0].target_updater.counter
     if name == "smodice":  # the clipped run's weights were clipped
-        assert out["weight_max"][1] <= 1.2 < max(out["weight_max"][0], out["weight_max"][2])
+        assert out["weight_max"][1] <= 1.1 < max(out["weight_max"][0], out["weight_max"][2])
 
 
 def test_dilo_runs_count_their_own_valid_rows(spec):

@@ -58,6 +58,25 @@ def test_update_output_is_the_two_loss_outputs(spec):
         assert not out[key].requires_grad and out[key].shape == ()
 
 
+def test_a_deep_copy_is_refused_and_its_state_dict_makes_a_working_one(spec):
+    """A deep copy of the losses duplicates their parameter tensordicts but not the optimisers'
+    references, so it would never learn: refused, with the way to copy an updater instead."""
+    import copy
+
+    upd = make_updater(spec)
+    with pytest.raises(TypeError, match="cannot be deep-copied.*load_state_dict"):
+        copy.deepcopy(upd)
+    rb = make_rb()
+    upd.update(rb.sample())
+    other = make_updater(spec)
+    other.load_state_dict(upd.state_dict())
+    batch = rb.sample()
+    upd.update(batch)
+    other.update(batch)
+    for (name, a), b in zip(upd.actor.named_parameters(), other.actor.parameters()):
+        assert torch.equal(a, b), name
+
+
 def test_fit_resumes_exactly(tmp_path, spec):
     rb = make_rb()
     ckpt = tmp_path / "ckpt.pt"

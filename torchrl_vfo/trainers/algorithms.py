@@ -6,6 +6,7 @@ optimiser per ``loss_*`` output, which :func:`~torchrl_vfo.trainers.fit` then dr
 """
 from __future__ import annotations
 
+import copy
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -181,8 +182,8 @@ class LossUpdater:
 
     def load_state_dict(self, state: dict) -> None:
         self.loss.load_state_dict(state["loss"])
-        for key, opt in self.optimizers.items():
-            opt.load_state_dict(state["optimizers"][key])
+        for key, opt in self.optimizers.items():  # copied: torch keeps the given moment tensors
+            opt.load_state_dict(copy.deepcopy(state["optimizers"][key]))
         self.step_count = int(state["step_count"])
         if self.target_updater is not None and state.get("target_counter") is not None:
             self.target_updater.counter = int(state["target_counter"])

@@ -17,6 +17,7 @@ import functools
 import math
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
@@ -993,14 +994,30 @@ def buffer_transforms(rb) -> list:
     return list(getattr(transform, "transforms", [transform]))
 
 
+def batch_stream_seed(seed: int) -> int:
+    """The seed of the generator a run of seed ``seed`` draws its batch indices from.
+
+    Derived from ``seed`` (NumPy's ``SeedSequence([seed, 0])``), not ``seed`` itself: a generator
+    seeded ``seed`` would replay, as row indices, the very numbers ``torch.manual_seed(seed)``
+    drew the run's initial weights from, tying the first thousands of batches to the weights.
+
+    Examples:
+        >>> from torchrl_vfo.trainers.stacked import batch_stream_seed
+        >>> batch_stream_seed(0) != 0, batch_stream_seed(0) == batch_stream_seed(0)
+        (True, True)
+    """
+    return int(np.random.SeedSequence([int(seed), 0]).generate_state(1)[0])
+
+
 class StackedMixtureSampler:
     """``[K, B]`` batches for :class:`StackedVfOUpdater`: run ``k``'s batch is what a
     :class:`~torchrl_vfo.data.MixtureReplayBuffer` would draw with its own generator.
 
     Run ``k`` draws its expert indices then its background indices from ``generators[k]``
-    (``torch.Generator().manual_seed(seeds[k])``), exactly as the buffer's samplers draw them
-    from a generator given by ``ReplayBuffer.set_rng`` (so run ``k``'s batches are those of that
-    single-run buffer), then every entry of all runs is gathered at once from the buffer's
+    (``torch.Generator().manual_seed(batch_stream_seed(seeds[k]))``: a stream apart from the one
+    ``torch.manual_seed(seeds[k])`` initialised the run's networks from), exactly as the buffer's
+    samplers draw them from a generator given by ``ReplayBuffer.set_rng`` (so run ``k``'s batches
+    are those of that single-run buffer), then every entry of all runs is gathered at once from the buffer's
     storages (``[K, n]`` indices, one gather per entry) and the buffer's transform is applied to
     the ``[K, B]`` batch. The layout is the buffer's: expert rows first, background-only entries
     NaN (``-1``, ``False``) on expert rows, the ``"is_expert"`` flag. Per step the host work that
@@ -1083,7 +1100,7 @@ class StackedMixtureSampler:
         self._expert, self._background = exp, bg
         device = next(iter((exp or bg).values())).device
         self._device = device
-        self.generators = [torch.Generator(device=device).manual_seed(s) for s in self.seeds]
+        self.generators = [torch.Generator(device=device).manual_seed(batch_stream_seed(s)) for s in self.seeds]
         flag = torch.zeros(self.n_expert + self.n_background, 1, dtype=torch.bool, device=device)
         flag[: self.n_expert] = True
         self._flag = flag.expand(k, *flag.shape)

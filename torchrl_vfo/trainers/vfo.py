@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 import time
 from collections.abc import Callable
@@ -180,6 +181,14 @@ class VfOUpdater:
             return contextlib.nullcontext(self.actor)
         return self.actor_average.swapped_in()
 
+    def __deepcopy__(self, memo):
+        # the losses train the tensors of their own parameter tensordicts, which a deep copy
+        # duplicates apart from the optimisers' references (those follow the networks'
+        # parameters): the copy would compute with one set of tensors and step another
+        raise TypeError("A VfOUpdater cannot be deep-copied (the copy's optimisers would step tensors "
+                        "its losses do not read): build another one with the same networks' architecture "
+                        "and load_state_dict this one's state_dict() into it.")
+
     def state_dict(self) -> dict:
         state = {
             "value_loss": self.value_loss.state_dict(),
@@ -195,8 +204,10 @@ class VfOUpdater:
     def load_state_dict(self, state: dict) -> None:
         self.value_loss.load_state_dict(state["value_loss"])
         self.actor_loss.load_state_dict(state["actor_loss"])
-        self.value_optim.load_state_dict(state["value_optim"])
-        self.actor_optim.load_state_dict(state["actor_optim"])
+        # torch's Optimizer.load_state_dict keeps the given moment tensors (no copy): copied, so
+        # that loading another live updater's state_dict() does not tie the two updaters' moments
+        self.value_optim.load_state_dict(copy.deepcopy(state["value_optim"]))
+        self.actor_optim.load_state_dict(copy.deepcopy(state["actor_optim"]))
         self.target_updater.counter = int(state["target_counter"])
         if self.actor_average is not None:
             if "actor_average" in state:
