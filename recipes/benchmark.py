@@ -238,6 +238,12 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
     discriminator = cell_discriminator(cfg, spec, data, run_dir)
     rb = make_sampler(spec, expert, background, discriminator=discriminator, **kwargs)
     settings = eval_settings(cfg, data)
+    sampler = None
+    if not image_keys(cfg):  # the batches this cell's run draws in a stacked job (image cells do not stack)
+        from torchrl_vfo.trainers.stacked import OneRunSampler
+        from torchrl_vfo.trainers.stacked_baselines import StackedBaselineSampler
+
+        sampler = OneRunSampler(StackedBaselineSampler(rb, seeds=[row["seed"]]))
 
     def evaluate(step: int) -> dict:
         poll_threads()
@@ -245,8 +251,9 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
         res.pop("returns")
         return res
 
-    result = fit(updater, rb.sample, cfg.optim.steps, checkpoint_path=run_dir / "checkpoint.pt",
-                 checkpoint_every=cfg.checkpoint.every, eval_every=cfg.eval.every, evaluate=evaluate,
+    result = fit(updater, rb.sample if sampler is None else sampler.sample, cfg.optim.steps, sampler=sampler,
+                 checkpoint_path=run_dir / "checkpoint.pt", checkpoint_every=cfg.checkpoint.every,
+                 eval_every=cfg.eval.every, evaluate=evaluate,
                  desc=f"{spec.label} {cfg.task} {cfg.data}={row['level']} s{row['seed']}")
     poll_threads()
     final = evaluate_policy(cfg.task, actor, cfg.eval.final_episodes, seed=FINAL_SEED, **settings)

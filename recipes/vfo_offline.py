@@ -17,7 +17,9 @@ With ``env.seeds=[0,1,2]`` the seeds train together in one process, their networ
 (:class:`~torchrl_vfo.trainers.StackedVfOUpdater`, ``precision=bf16`` for bf16 autocast): one
 checkpoint for the job, and under ``output_dir/seed_<s>/`` each seed's ``results.json``,
 learning curve, logs and a single-run ``checkpoint.pt`` + ``config.yaml`` (that directory then
-resumes as a one-seed run). ``output_dir/results.json`` gathers the seeds (mean and std).
+resumes as a one-seed run). ``output_dir/results.json`` gathers the seeds (mean and std). A
+seed's run is the same either way: a one-seed run draws the batches its seed draws in a
+stacked job (:class:`~torchrl_vfo.trainers.OneRunSampler`), from the same initial weights.
 
 Every setting is checked before any work (``recipes/validation.py``). One process at a time
 writes an ``output_dir`` (a second is refused, naming the first's PID). A run killed and
@@ -45,6 +47,7 @@ from torchrl_vfo.data import evaluate_policy
 from torchrl_vfo.evaluation import plot_learning_curve
 from torchrl_vfo.threads import poll_threads
 from torchrl_vfo.trainers import (
+    OneRunSampler,
     StackedMixtureSampler,
     StackedVfOUpdater,
     fit,
@@ -94,6 +97,7 @@ def run(cfg: DictConfig, out_dir: Path, t_start: float) -> dict:
     if cfg.loss.reward == "bin":
         rb.transform = ObservationRewardTransform()
     elif cfg.loss.reward == "disc":
+        utils.seed_training(cfg.env.seed)  # as the stacked job seeds each run's discriminator
         disc = utils.make_discriminator_net(cfg)
         stats = pretrained_discriminator(disc, out_dir / "discriminator.pt", rb.sample,
                                          cfg.discriminator.steps, lr=cfg.optim.lr, resume=cfg.resume)
@@ -112,8 +116,10 @@ def run(cfg: DictConfig, out_dir: Path, t_start: float) -> dict:
 
     if cfg.compile.enabled:
         updater.update = torch.compile(updater.update, mode=cfg.compile.mode)
+    # the batches the run of this seed draws in a stacked job (env.seeds): the same run either way
+    sampler = OneRunSampler(StackedMixtureSampler(rb, seeds=[cfg.env.seed]))
     result = fit(
-        updater, rb.sample, cfg.optim.steps,
+        updater, sampler.sample, cfg.optim.steps, sampler=sampler,
         checkpoint_path=ckpt_path, checkpoint_every=cfg.checkpoint.every, resume=cfg.resume,
         eval_every=cfg.eval.every, evaluate=evaluate,
         log=lambda m, s: utils.log_metrics(logger, m, s), log_every=cfg.logger.log_every,

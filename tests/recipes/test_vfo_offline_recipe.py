@@ -259,3 +259,27 @@ def test_stacked_bf16_and_one_seed_stacked(tmp_path, expert_dir):
     run(tmp_path, expert_dir, "env.seeds=[0]", "precision=bf16", "optim.steps=6", "eval.every=6")
     res = json.loads((tmp_path / "out" / "seed_0" / "results.json").read_text())
     assert res["precision"] == "bf16" and res["steps"] == 6 and res["stacked_runs"] == 1
+
+
+def test_a_one_seed_run_is_its_seed_of_a_stacked_job(tmp_path, expert_dir):
+    """A one-seed run draws the batches its seed draws in a stacked job, from the same initial
+    weights: env.seed=5, env.seeds=[5] and env.seeds=[3,5]'s seed 5 train the same run (to the
+    rounding of the stacked engine's batched GEMMs), and a stacked run exported at step 6 goes on
+    as a one-seed run on its own stream (the exported checkpoint holds it)."""
+    from torchrl_vfo.checkpoint import load_checkpoint
+
+    def actor(path):
+        state = load_checkpoint(path)["updater"]["actor_loss"]
+        return {k: v for k, v in state.items() if k.startswith("actor_network_params")}
+
+    common = ("optim.steps=12", "eval.every=6")
+    run(tmp_path, expert_dir, "env.seed=5", *common, out="single")
+    run(tmp_path, expert_dir, "env.seeds=[5]", *common, out="k1")
+    run(tmp_path, expert_dir, "env.seeds=[3,5]", *common, out="k2")
+    run(tmp_path, expert_dir, "env.seeds=[5]", "optim.steps=6", "eval.every=6", out="half")
+    run(tmp_path, expert_dir, "env.seed=5", *common, out="half/seed_5")
+    ref = actor(tmp_path / "single" / "checkpoint.pt")
+    for other in ("k1/seed_5", "k2/seed_5", "half/seed_5"):
+        torch.testing.assert_close(actor(tmp_path / other / "checkpoint.pt"), ref, atol=1e-6, rtol=1e-5, msg=other)
+    seed_3 = actor(tmp_path / "k2" / "seed_3" / "checkpoint.pt")
+    assert any(not torch.allclose(seed_3[k], ref[k], atol=1e-4) for k in ref), "another seed, another run"

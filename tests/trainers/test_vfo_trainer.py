@@ -97,6 +97,43 @@ def test_fit_resumes_exactly(tmp_path, spec):
     )
 
 
+def test_fit_checkpoints_the_batch_stream_of_a_sampler(tmp_path, spec):
+    """fit(sampler=OneRunSampler): the stream's state is checkpointed and restored, so a resumed
+    run draws the batches the uninterrupted one draws (whatever the global RNG then holds); a
+    checkpoint without a stream resumes with a warning, another sampler's state is refused."""
+    from torchrl_vfo.trainers import OneRunSampler, StackedMixtureSampler
+
+    def sampler():
+        return OneRunSampler(StackedMixtureSampler(make_rb(), seeds=[4]))
+
+    full, s_full = make_updater(spec), sampler()
+    fit(full, s_full.sample, 10, sampler=s_full, eval_every=50)
+    part, s_part = make_updater(spec), sampler()
+    fit(part, s_part.sample, 6, sampler=s_part, checkpoint_path=tmp_path / "c.pt", checkpoint_every=3, eval_every=50)
+    torch.manual_seed(123)  # the global stream is elsewhere now; the batches do not come from it
+    resumed, s_res = make_updater(spec), sampler()
+    fit(resumed, s_res.sample, 10, sampler=s_res, checkpoint_path=tmp_path / "c.pt", eval_every=50)
+    torch.testing.assert_close(resumed.actor_loss.actor_network_params.to_dict(),
+                               full.actor_loss.actor_network_params.to_dict(), rtol=0, atol=0)
+    with pytest.raises(CheckpointError, match="another batch stream"):
+        two = StackedMixtureSampler(make_rb(), seeds=[4, 5])
+        fit(make_updater(spec), two.sample, 12, sampler=two, checkpoint_path=tmp_path / "c.pt", eval_every=50)
+    fit(make_updater(spec), make_rb().sample, 6, checkpoint_path=tmp_path / "old.pt", eval_every=50)
+    import logging
+
+    from torchrl._utils import logger as torchrl_logger
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    torchrl_logger.addHandler(handler)
+    try:
+        s_old = sampler()
+        fit(make_updater(spec), s_old.sample, 8, sampler=s_old, checkpoint_path=tmp_path / "old.pt", eval_every=50)
+    finally:
+        torchrl_logger.removeHandler(handler)
+    assert any("holds no batch-stream state" in r.getMessage() for r in records)
+
+
 def test_actor_ema_averages_without_changing_training(spec):
     """The average is e_k = decay * e_{k-1} + (1 - decay) * w_k, computed here by hand from the
     weights after each step; the trained weights are those of an updater without an average."""

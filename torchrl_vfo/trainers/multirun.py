@@ -144,9 +144,11 @@ class StackedRuns:
 
     def run_checkpoint(self, run: int, *, step: int, history: list) -> dict:
         """Run ``run`` as a single-run :func:`~torchrl_vfo.trainers.fit` checkpoint (its
-        updater's state, the step, its evaluation history): a single-run job resumes it."""
-        return {"updater": self.engine.run_state_dict(run), "step": int(step), "history": list(history),
-                "rng": torch.get_rng_state()}
+        updater's state, its batch stream, the step, its evaluation history): a single-run job
+        drawing from a :class:`~torchrl_vfo.trainers.stacked.OneRunSampler` resumes it where the
+        stacked run was."""
+        return {"updater": self.engine.run_state_dict(run), "sampler": self.sampler.run_state_dict(run),
+                "step": int(step), "history": list(history), "rng": torch.get_rng_state()}
 
 
 def gather_runs(results: Sequence[dict]) -> dict:

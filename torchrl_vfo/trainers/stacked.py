@@ -1145,8 +1145,65 @@ class StackedMixtureSampler:
     def state_dict(self) -> dict:
         return {"seeds": list(self.seeds), "generators": [g.get_state() for g in self.generators]}
 
+    def run_state_dict(self, run: int) -> dict:
+        """Run ``run``'s stream as the :meth:`state_dict` of a one-seed sampler of its seed (what
+        its exported single-run checkpoint resumes from)."""
+        return {"seeds": [self.seeds[run]], "generators": [self.generators[run].get_state()]}
+
     def load_state_dict(self, state: dict) -> None:
         if len(state["generators"]) != self.num_runs:
             raise ValueError(f"The state has {len(state['generators'])} runs, this sampler {self.num_runs}.")
         for gen, s in zip(self.generators, state["generators"]):
             gen.set_state(s)
+
+
+class OneRunSampler:
+    """The ``[B]`` batches of a one-seed stacked sampler: how a run trained on its own draws the
+    very batches that the run of its seed draws inside a stacked job.
+
+    ``sample()`` is ``sampler.sample()[0]``: with :class:`StackedMixtureSampler` (or
+    :class:`~torchrl_vfo.trainers.stacked_baselines.StackedBaselineSampler`) of one seed, a
+    one-seed run and the stacked run of that seed train on the same batches, and differ only by
+    the rounding of the stacked computation (none at ``K = 1``). Its state, the run's
+    generators, is what :func:`~torchrl_vfo.trainers.fit` checkpoints (``fit(..., sampler=)``).
+
+    Args:
+        sampler (StackedMixtureSampler): a stacked sampler of one seed.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_vfo.data import MixtureReplayBuffer
+        >>> from torchrl_vfo.trainers.stacked import OneRunSampler, StackedMixtureSampler
+        >>> def data(n, action):
+        ...     td = TensorDict({"observation": torch.randn(n, 3), ("next", "observation"): torch.randn(n, 3),
+        ...                      ("next", "terminated"): torch.zeros(n, 1, dtype=torch.bool)}, [n])
+        ...     if action:
+        ...         td["action"] = torch.rand(n, 2)
+        ...     return td
+        >>> rb = MixtureReplayBuffer(data(50, False), data(50, True), batch_size=8)
+        >>> one = OneRunSampler(StackedMixtureSampler(rb, seeds=[3]))
+        >>> stacked = StackedMixtureSampler(rb, seeds=[5, 3])
+        >>> torch.equal(one.sample()["observation"], stacked.sample()[1]["observation"])
+        True
+    """
+
+    def __init__(self, sampler) -> None:
+        if sampler.num_runs != 1:
+            raise ValueError(f"OneRunSampler takes a sampler of one seed, got {sampler.num_runs} "
+                             f"(seeds {sampler.seeds}).")
+        self.sampler = sampler
+
+    @property
+    def seed(self) -> int:
+        return self.sampler.seeds[0]
+
+    def sample(self) -> TensorDictBase:
+        """The next ``[B]`` batch."""
+        return self.sampler.sample()[0]
+
+    def state_dict(self) -> dict:
+        return self.sampler.state_dict()
+
+    def load_state_dict(self, state: dict) -> None:
+        self.sampler.load_state_dict(state)

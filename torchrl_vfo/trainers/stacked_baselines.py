@@ -1362,6 +1362,10 @@ class StackedBaselineSampler(StackedMixtureSampler):
     def state_dict(self) -> dict:
         return {**super().state_dict(), "initial_generators": [g.get_state() for g in self.initial_generators]}
 
+    def run_state_dict(self, run: int) -> dict:
+        initial = [self.initial_generators[run].get_state()] if self.initial_generators else []
+        return {**super().run_state_dict(run), "initial_generators": initial}
+
     def load_state_dict(self, state: dict) -> None:
         initial = state.get("initial_generators", [])
         if len(initial) != len(self.initial_generators):

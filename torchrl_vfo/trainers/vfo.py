@@ -229,14 +229,17 @@ def fit(
     log: Callable[[dict, int], None] | None = None,
     log_every: int = 500,
     extra_state: dict | None = None,
+    sampler=None,
     desc: str = "VfO",
 ) -> dict:
     """Runs ``num_steps`` updates with periodic evaluation, logging and resumable checkpoints.
 
     ``updater`` has ``update(batch)``, ``state_dict()`` and ``load_state_dict()`` (e.g.
     :class:`VfOUpdater`). The checkpoint holds the updater, the step, the evaluation history,
-    the torch RNG state and ``extra_state`` (e.g. a discriminator's weights); with
-    ``resume=True`` an existing checkpoint is continued. Returns ``{"history": [...], "step":
+    the torch RNG state, ``extra_state`` (e.g. a discriminator's weights) and, when ``sampler``
+    is given (an object with ``state_dict``/``load_state_dict`` whose generators ``sample``
+    draws from, e.g. :class:`~torchrl_vfo.trainers.stacked.OneRunSampler`), the batch stream's
+    state; with ``resume=True`` an existing checkpoint is continued. Returns ``{"history": [...], "step":
     ..., "updates_per_s": ...}``.
 
     A non-finite loss or gradient (raised by the updater's check) or evaluation result stops
@@ -268,6 +271,18 @@ def fit(
                 ) from err
             step, history = int(state["step"]), list(state["history"])
             torch.set_rng_state(state["rng"])
+            if sampler is not None:
+                if "sampler" in state:
+                    try:
+                        sampler.load_state_dict(state["sampler"])
+                    except (KeyError, ValueError) as err:
+                        raise CheckpointError(
+                            f"Checkpoint {checkpoint_path} holds another batch stream than this run's sampler: "
+                            f"{err}. It was left in place; use another output directory or resume=false."
+                        ) from err
+                else:  # written without a sampler (an older checkpoint): the stream starts afresh
+                    torchrl_logger.warning(f"{checkpoint_path} holds no batch-stream state: resuming at step "
+                                           f"{step} with the sampler's stream from its start.")
         else:
             stamp = int(time.time())
             keep_aside(checkpoint_path, checkpoint_path.with_name(f"{checkpoint_path.name}.bak-{stamp}"))
@@ -283,6 +298,7 @@ def fit(
                     "step": step,
                     "history": history,
                     "rng": torch.get_rng_state(),
+                    **({"sampler": sampler.state_dict()} if sampler is not None else {}),
                     **(extra_state or {}),
                 },
             )
