@@ -47,7 +47,7 @@ from torchrl_vfo.data import MixtureReplayBuffer
 from torchrl_vfo.data.generation import action_spec_for
 from torchrl_vfo.modules import make_discretized_actor, make_value_network
 from torchrl_vfo.trainers import VfOUpdater
-from torchrl_vfo.trainers.stacked import StackedMixtureSampler, StackedVfOUpdater
+from torchrl_vfo.trainers.stacked import OneRunSampler, StackedMixtureSampler, StackedVfOUpdater
 from torchrl_vfo.transforms import ObservationRewardTransform
 
 OBS, ACT, BINS, HIDDEN, BATCH, GAMMA, N = 17, 6, 101, 512, 256, 0.99, 100_000
@@ -81,11 +81,12 @@ class Library:
         actor = make_discretized_actor(OBS, action_spec_for("HalfCheetah-v5"), (HIDDEN, HIDDEN), num_bins=BINS)
         value = make_value_network(OBS, (HIDDEN, HIDDEN))
         self.updater = VfOUpdater(actor.to(DEVICE), value.to(DEVICE), gamma=GAMMA, max_weight=100.0)  # Plain's clip
-        self.rb = MixtureReplayBuffer(expert, background, alpha=0.5, batch_size=BATCH,
-                                      transform=ObservationRewardTransform())
+        rb = MixtureReplayBuffer(expert, background, alpha=0.5, batch_size=BATCH,
+                                 transform=ObservationRewardTransform())
+        self.sampler = OneRunSampler(StackedMixtureSampler(rb, seeds=[0]))  # the recipes' one-seed stream
 
     def step(self):
-        self.updater.update(self.rb.sample())
+        self.updater.update(self.sampler.sample())
 
 
 class Stacked:
