@@ -85,7 +85,7 @@ def test_killed_run_resumes_bitwise(tmp_path):
     assert (buffers[0] == buffers[1]).all()
     cards = [json.loads((d / "Hopper-v5.json").read_text()) for d in (killed, straight)]
     assert cards[0]["return_mean"] == cards[1]["return_mean"] and cards[0]["frames"] == TOTAL
-    assert [s["start_frames"] for s in cards[0]["sessions"]] == [0, checkpointed]
+    assert [s["start_frames"] for s in cards[0]["starts"]] == [0, checkpointed]
     assert "train_expert.py" in cards[0]["command"] and cards[0]["eval_mode"] == "deterministic"
     steps = [r.split(",")[0] for r in (killed / "logs/sac_expert/scalars/train/alpha.csv").read_text().split()]
     assert len(steps) == len(set(steps))  # the re-run steps were not logged twice

@@ -230,7 +230,7 @@ class ResumableSAC:
         self.frames = self.chunk = self.last_eval = 0
         self.env_seeds: list[int] = []
         self.eval_history: list[dict] = []
-        self.sessions: list[dict] = []
+        self.starts: list[dict] = []  # each start of the command: the frames it began at, and when
         self.train_time_s = 0.0
         self._clock = time.time()
         self.last_metrics: dict = {}
@@ -286,7 +286,7 @@ class ResumableSAC:
             "chunk": self.chunk, "last_eval": self.last_eval, "loss": self.loss.state_dict(),
             "optim": self.optim.state_dict(), "rng": rng_state(), "env_seeds": list(self.env_seeds),
             "buffer": self._buffer_state(), "eval_history": list(self.eval_history),
-            "train_time_s": self.train_time_s, "sessions": list(self.sessions),
+            "train_time_s": self.train_time_s, "starts": list(self.starts),
         }
 
     def save(self) -> Path:
@@ -310,7 +310,8 @@ class ResumableSAC:
         self._restore_buffer(state["buffer"])
         self.frames, self.chunk, self.last_eval = state["frames"], state["chunk"], state["last_eval"]
         self.env_seeds, self.eval_history = list(state["env_seeds"]), list(state["eval_history"])
-        self.train_time_s, self.sessions = float(state["train_time_s"]), list(state["sessions"])
+        self.train_time_s = float(state["train_time_s"])
+        self.starts = list(state["starts"] if "starts" in state else state["sessions"])  # older checkpoints
         set_rng_state(state["rng"])
 
     def start(self, resume: bool = True) -> bool:
@@ -332,7 +333,7 @@ class ResumableSAC:
                     keep_aside(self.buffer_dir, self.run_dir / f"buffer.bak-{stamp}")
             shutil.rmtree(self.buffer_dir, ignore_errors=True)
             self.rb = self._make_buffer()
-        self.sessions.append({"start_frames": self.frames, "started": time.strftime("%Y-%m-%dT%H:%M:%S")})
+        self.starts.append({"start_frames": self.frames, "started": time.strftime("%Y-%m-%dT%H:%M:%S")})
         self._clock = time.time()
         return resumed
 
@@ -424,7 +425,7 @@ class ResumableSAC:
             "return_std": final["return_std"],
             "frames": self.frames,
             "train_time_s": round(self.train_time_s, 1),
-            "sessions": list(self.sessions),
+            "starts": list(self.starts),
             "eval_history": list(self.eval_history),
             "versions": {"torch": torch.__version__, "torchrl": torchrl.__version__},
             "command": command,
