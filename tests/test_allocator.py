@@ -37,16 +37,16 @@ def _faults(mode: str) -> int:
 
 @glibc
 def test_freed_blocks_are_reused():
+    # what keep_freed_memory prevents: glibc trims the heap's freed top (above 2x its dynamic
+    # mmap threshold) and the next round page-faults it in again. Whether it does depends on
+    # the process's history of allocations (a suite run once measured none), so the comparison
+    # is made only where the defaults do fault
+    default = _faults("default")
+    if default < 10 * 4 * 2048:
+        pytest.skip(f"glibc's defaults did not page-fault this pattern here ({default} faults in 20 rounds)")
     # a round holds 8192 pages of 4 KiB (32 MiB, or 24 MiB): reused, none faults in again
     kept = _faults("keep")
-    assert kept < 2048, f"{kept} page faults in 20 rounds of reused blocks"
-
-
-@glibc
-def test_default_malloc_faults_each_time():
-    # what keep_freed_memory prevents: glibc trims the heap's freed top (above 2x its dynamic
-    # mmap threshold) and the next round page-faults it in again (the test above can fail)
-    assert _faults("default") > 10 * 4 * 2048
+    assert kept < 2048, f"{kept} page faults in 20 rounds of reused blocks (defaults: {default})"
 
 
 @glibc
