@@ -1,6 +1,7 @@
 """The learning-equivalence table: the separate fp32 runs of results/vfo_offline_fidelity (the
 main job's settings, same data, same 1000 evaluation episodes) and the arms given on the
-command line, each ``LABEL=DIR``: a stacked job's output directory (``DIR/results.json``), or,
+command line, each ``LABEL=DIR``: a stacked job's output directory (``DIR/results.json``;
+``DIR1+DIR2`` pools several jobs' runs), or,
 with ``--separate LABEL=DIR``, one single-run job per seed (``DIR/seed_<s>/results.json``, seeds
 0, 1, 2). Then the paired differences of the first two stacked arms (same seeds), each stacked
 arm against the first separate one, and a Welch t statistic of every arm against the pooled
@@ -33,7 +34,8 @@ while args:
         arms[label] = [json.loads((path / f"seed_{s}" / "results.json").read_text()) for s in (0, 1, 2)]
         separate_names.append(label)
     else:
-        arms[label] = json.loads((path / "results.json").read_text())["runs"]
+        # DIR1+DIR2: the runs of several stacked jobs as one arm
+        arms[label] = [r for part in str(path).split("+") for r in json.loads((Path(part) / "results.json").read_text())["runs"]]
         stacked_names.append(label)
 
 print("| arm | seeds | stochastic, per seed | mean ± std (improvement) | updates/s |")
@@ -43,7 +45,7 @@ for name, runs in arms.items():
     imp = v.mean() - runs[0]["background_return"]
     ups = runs[0]["updates_per_s"]
     stacked = runs[0].get("stacked_runs")
-    rate = f"{ups:.1f}" + (f" x {len(runs)} = {ups * len(runs):.1f}" if stacked else " each")
+    rate = f"{ups:.1f}" + (f" x {stacked} = {ups * stacked:.1f}" if stacked else " each")
     print(f"| {name} | {', '.join(str(r['seed']) for r in runs)} | {' / '.join(f'{x:.0f}' for x in v)} | "
           f"{v.mean():.0f} ± {v.std(ddof=1):.0f} ({imp:+.0f}) | {rate} |")
 
@@ -53,7 +55,7 @@ def paired(a: str, b: str) -> None:
     print(f"paired by seed, {a} - {b}: {d.mean():+.0f} ± {d.std(ddof=1) / math.sqrt(len(d)):.0f} (mean ± s.e.)")
 
 
-if len(stacked_names) >= 2:
+if len(stacked_names) >= 2 and [r["seed"] for r in arms[stacked_names[0]]] == [r["seed"] for r in arms[stacked_names[1]]]:
     paired(stacked_names[0], stacked_names[1])
 if len(separate_names) >= 2:
     for name in stacked_names[:2]:
