@@ -145,3 +145,31 @@ def test_d4rl_experience_replay_unpickles_what_its_directory_holds(tmp_path):
     except Exception:  # noqa: BLE001 - whatever it makes of the data, the payload already ran
         pass
     assert marker.exists(), "TorchRL no longer unpickles on load: drop item 4 of _torchrl_fixes"
+
+
+def test_a_deep_copied_loss_no_longer_shares_its_networks_parameters():
+    """Item 5: the original loss computes with its network's parameters; its deep copy holds
+    separate tensors for the two, so stepping the copied network's parameters changes nothing
+    that the copied loss reads (what VfOUpdater and LossUpdater refuse to deep-copy for)."""
+    import copy
+
+    from torch import nn
+    from torchrl.data import OneHot
+    from torchrl.modules import QValueActor
+    from torchrl.objectives import DQNLoss
+
+    loss = DQNLoss(QValueActor(nn.Linear(3, 2), in_keys=["observation"], spec=OneHot(2)),
+                   action_space="one-hot", delay_value=False)
+
+    def shared(module):
+        params = [p.data_ptr() for p in module.value_network_params.values(True, True)]
+        return all(p.data_ptr() in params for p in module.value_network.parameters())
+
+    assert shared(loss)
+    clone = copy.deepcopy(loss)
+    assert not shared(clone), "fixed upstream: the deep copy keeps the sharing (item 5 can go)"
+    with torch.no_grad():
+        for p in clone.value_network.parameters():
+            p.add_(1.0)
+    assert all(torch.equal(a, b) for a, b in zip(clone.value_network_params.values(True, True),
+                                                 loss.value_network_params.values(True, True)))

@@ -29,6 +29,15 @@
    ``allow_pickle=False``).
    ``tests/test_torchrl_fixes.py::test_d4rl_experience_replay_unpickles_what_its_directory_holds``
    shows the payload running (upstream fix: ``load_memmap(path, allow_pickle=False)``).
+5. ``copy.deepcopy`` of a TorchRL loss module (0.15.0) copies its parameter tensordicts
+   (``value_network_params``, ...) apart from the networks it holds: in the original,
+   ``loss.value_network``'s parameters are the tensors the loss computes with; in the copy they
+   are other tensors. An object holding a loss and an optimiser over those networks' parameters
+   (an updater) therefore deep-copies into one whose optimiser steps tensors its loss never reads:
+   it trains nothing, silently. ``VfOUpdater`` and ``LossUpdater`` refuse a deep copy and say to
+   build another and ``load_state_dict`` into it.
+   ``tests/test_torchrl_fixes.py::test_a_deep_copied_loss_no_longer_shares_its_networks_parameters``
+   shows it (upstream fix: a ``__deepcopy__`` that keeps the sharing through ``memo``).
 """
 from __future__ import annotations
 
