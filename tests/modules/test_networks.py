@@ -99,3 +99,25 @@ def test_unknown_head(spec):
         make_actor("gmm", 3, spec)
     with pytest.raises(TypeError, match="Bounded"):
         make_discretized_actor(3, object())
+
+
+@pytest.mark.parametrize("head", ["discrete", "tanh_normal"])
+def test_the_first_weights_drawn_are_the_trunks_first_layer(head):
+    """Networks draw their initial weights input side first (encoder, trunk, head): a reordered
+    constructor would silently change every seed's initial network, and with it every BC
+    background dataset a fresh machine builds (the cached ones would no longer be rebuilt)."""
+    from torch import nn
+
+    from torchrl_vfo.data.generation import action_spec_for
+    from torchrl_vfo.modules import make_actor
+
+    torch.manual_seed(0)
+    actor = make_actor(head, 17, action_spec_for("HalfCheetah-v5"), (8, 8))
+    torch.manual_seed(0)
+    first = nn.Linear(17, 8)
+    weights = [v for k, v in actor.state_dict().items() if k.endswith("weight")]
+    assert torch.equal(weights[0], first.weight)
+    torch.manual_seed(0)
+    nn.Linear(17, 8), nn.Linear(8, 8)
+    last = nn.Linear(8, weights[-1].shape[0])
+    assert torch.equal(weights[-1], last.weight), "the head's weights are drawn last"

@@ -306,12 +306,16 @@ def make_discretized_actor(
     """
     _check_action_spec(action_spec)
     action_dim = action_spec.shape[-1]
-    head = GaussianKernelHead(num_cells[-1], action_dim, num_bins, kernel_width=kernel_width)
+    # built in the order encoder, trunk, head: the order their initial weights are drawn in
+    # (changing it changes every seed's initial actor, and so every BC background dataset)
+    def head():
+        return GaussianKernelHead(num_cells[-1], action_dim, num_bins, kernel_width=kernel_width)
+
     if encoder in IMAGE_ENCODERS:
         enc = _image_encoder(obs_dim, image_keys, image_shape, conv_kwargs)
         trunk = MLP(in_features=enc.out_features, out_features=num_cells[-1], num_cells=list(num_cells[:-1]),
                     activation_class=nn.ReLU, activate_last_layer=True)
-        net = EncodedNetwork(enc, nn.Sequential(trunk, head), low_dim_inputs=len(in_keys))
+        net = EncodedNetwork(enc, nn.Sequential(trunk, head()), low_dim_inputs=len(in_keys))
         keys = list(in_keys) + list(image_keys)
     else:
         _check_no_images(encoder, image_keys)
@@ -323,7 +327,7 @@ def make_discretized_actor(
             activation_class=nn.ReLU,
             activate_last_layer=True,
         )
-        net, keys = _reads(nn.Sequential(enc, trunk, head), in_keys), list(in_keys)
+        net, keys = _reads(nn.Sequential(enc, trunk, head()), in_keys), list(in_keys)
     module = TensorDictModule(net, in_keys=keys, out_keys=["logits"])
     return ProbabilisticActor(
         module,
