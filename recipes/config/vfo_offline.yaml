@@ -47,7 +47,7 @@ optim:
   lr: 3.0e-4
   weight_decay: 0.0
   batch_size: 256
-  steps: 80_000              # ~15 min at 2 threads here; the paper's 10^6 ~3 h
+  steps: 80_000              # ~20 min at 2 threads here; the paper's 10^6 ~4 h
   actor_ema: null             # e.g. 0.9999: evaluate an average of the actor's weights (training unchanged)
 eval:
   every: 10_000

@@ -1,8 +1,9 @@
 env:
   task: HalfCheetah-v5
   seed: 0
+  seeds: null
 data:
-  root: /work/fresh_data
+  root: /work/runs/default_v3/data_cache
   expert_dir: null
   expert_source: null
   minari_root: null
@@ -64,7 +65,9 @@ checkpoint:
   every: 5000
 resume: true
 threads: 0
+precision: fp32
 flush_denormal: true
+keep_freed_memory: true
 compile:
   enabled: false
   mode: null
