@@ -1,0 +1,25 @@
+"""Evaluates a running expert training's checkpoint the way a card does: the actor's mode over 20
+episodes, episode i reset with seed 20,000 + i (train_expert.yaml's eval.final_seed, unseen by
+the evaluations during training). Reads the checkpoint only (no lock, the training may go on).
+
+Usage: python results/experts_training/eval_checkpoint.py Walker2d-v5 <output.dir of the run>
+"""
+import json
+import sys
+
+import torch
+
+from torchrl_vfo.checkpoint import load_checkpoint
+from torchrl_vfo.data import evaluate_policy
+from torchrl_vfo.trainers.expert import ResumableSAC, SACSettings
+
+task, run_dir = sys.argv[1], sys.argv[2]
+torch.set_num_threads(1)
+s = SACSettings(task=task, total_frames=10, init_random_frames=0, frames_per_batch=10, checkpoint_every_frames=10)
+t = ResumableSAC(s, "/tmp/eval_unused")
+state = load_checkpoint(f"{run_dir}/checkpoint.pt")
+t.loss.load_state_dict(state["loss"])
+res = evaluate_policy(task, t.actor, 20, seed=20_000, exploration="deterministic")
+r = res.pop("returns")
+print(json.dumps({"frames": state["frames"], **{k: v for k, v in res.items() if isinstance(v, (int, float))},
+                  "min": float(min(r)), "returns": [round(float(x)) for x in r]}))
