@@ -1194,10 +1194,6 @@ class OneRunSampler:
                              f"(seeds {sampler.seeds}).")
         self.sampler = sampler
 
-    @property
-    def seed(self) -> int:
-        return self.sampler.seeds[0]
-
     def sample(self) -> TensorDictBase:
         """The next ``[B]`` batch."""
         return self.sampler.sample()[0]
