@@ -46,7 +46,7 @@ def make_settings(cfg: DictConfig) -> SACSettings:
         task=cfg.env.task, seed=cfg.env.seed, total_frames=cfg.collector.total_frames,
         init_random_frames=cfg.collector.init_random_frames, frames_per_batch=cfg.collector.frames_per_batch,
         checkpoint_every_frames=cfg.checkpoint.every_frames, buffer_size=cfg.replay_buffer.size,
-        batch_size=cfg.replay_buffer.batch_size, num_cells=tuple(cfg.network.num_cells), lr=cfg.optim.lr,
+        batch_size=cfg.replay_buffer.batch_size, num_cells=tuple(cfg.network.num_cells), lr=cfg.optim.lr, fused_adam=cfg.optim.fused,
         utd_ratio=cfg.optim.utd_ratio, gamma=cfg.loss.gamma, target_update_polyak=cfg.loss.target_update_polyak,
         eval_every_frames=cfg.eval.every_frames, eval_episodes=cfg.eval.episodes, eval_seed=cfg.eval.seed,
         eval_exploration=cfg.eval.exploration,

@@ -473,6 +473,7 @@ TRAIN_EXPERT = {
     "replay_buffer.batch_size": POSITIVE,
     "network.num_cells": int_list(),
     "optim.lr": LEARNING_RATE,
+    "optim.fused": boolean(),
     "optim.utd_ratio": number(0, low_open=True),
     "loss.gamma": GAMMA,
     "loss.target_update_polyak": number(0, 1, low_open=True, high_open=True),

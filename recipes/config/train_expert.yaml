@@ -14,6 +14,7 @@ network:
   num_cells: [256, 256]
 optim:
   lr: 3.0e-4
+  fused: true   # torch's fused Adam (one kernel); the HalfCheetah expert predates it (false)
   utd_ratio: 1.0
 loss:
   gamma: 0.99

@@ -86,6 +86,7 @@ class SACSettings:
     batch_size: int = 256
     num_cells: tuple = (256, 256)
     lr: float = 3.0e-4
+    fused_adam: bool = True
     utd_ratio: float = 1.0
     gamma: float = 0.99
     target_update_polyak: float = 0.995
@@ -224,7 +225,9 @@ class ResumableSAC:
         self.loss.make_value_estimator(gamma=s.gamma)
         self.target_updater = SoftUpdate(self.loss, eps=s.target_update_polyak)
         # one Adam over actor, critics and log_alpha: each loss_* reaches its own parameters only
-        self.optim = torch.optim.Adam(self.loss.parameters(), lr=s.lr)
+        # fused: one kernel for every parameter's step, 23 -> 19 ms per update of Walker2d's
+        # 256-unit SAC at 1 thread (benchmarks/sac_update_speed.py); the same Adam arithmetic
+        self.optim = torch.optim.Adam(self.loss.parameters(), lr=s.lr, fused=s.fused_adam)
         env.close()
         self.rb = None
         self.frames = self.chunk = self.last_eval = 0
@@ -295,6 +298,7 @@ class ResumableSAC:
 
     def _check_settings(self, saved: dict) -> None:
         now = self.settings.to_dict()
+        saved = {"fused_adam": False, **saved}  # checkpoints from before the setting: foreach Adam
         diff = {k: (saved.get(k), now.get(k)) for k in sorted(set(saved) | set(now))
                 if k not in RESUMABLE_CHANGES and saved.get(k) != now.get(k)}
         if diff:
