@@ -6,6 +6,9 @@ Resumable: the run checkpoints everything under ``output.dir`` every
 ``checkpoint.every_frames`` frames (:class:`torchrl_vfo.trainers.expert.ResumableSAC`), and
 re-running the same command after a kill continues where it stopped, bit for bit on CPU with a
 fixed ``threads``. ``resume=false`` keeps an old checkpoint aside and starts afresh.
+``checkpoint.portable=<file>`` also writes a copy of each checkpoint without the replay buffer
+(a few MB, small enough to commit); the same command on a machine without ``output.dir``
+continues from it, with a refilled buffer (not bit-exact).
 
 The exported checkpoint holds only the actor's weights (``torch.load(..., weights_only=True)``
 loads it) and a JSON card with the settings, the training command, frames, wall time and the
@@ -58,7 +61,7 @@ def train(cfg: DictConfig, settings: SACSettings) -> None:
     torch.set_flush_denormal(True)  # denormal weights/moments slow CPU training down
     keep_freed_memory()  # freed blocks reused: no page faults per update
     out_dir = Path(cfg.output.dir)
-    trainer = ResumableSAC(settings, out_dir)
+    trainer = ResumableSAC(settings, out_dir, portable_path=cfg.checkpoint.portable)
     resumed = trainer.start(resume=cfg.resume)
     logger = make_logger(cfg, cfg.logger.exp_name, resume_from=trainer.frames if resumed else None,
                          log_dir=out_dir / "logs")

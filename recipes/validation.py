@@ -484,6 +484,7 @@ TRAIN_EXPERT = {
     "eval.final_seed": NON_NEGATIVE,
     "eval.exploration": choice(*EXPLORATIONS),
     "checkpoint.every_frames": POSITIVE,
+    "checkpoint.portable": OPTIONAL_PATH,
     "resume": boolean(),
     "output.dir": string(),
     "output.export_to": OPTIONAL_PATH,

@@ -31,6 +31,9 @@ checkpoint:
   # checkpointed under output.dir every every_frames frames; each chunk starts from a reset of
   # a fresh env seeded from (env.seed, chunk index), so a resumed run matches an uninterrupted one
   every_frames: 10_000
+  # a file that each checkpoint is also copied to without the replay buffer (~3 MB); a run whose
+  # output.dir holds no checkpoint continues from it (buffer refilled by the policy: not bit-exact)
+  portable: null
 resume: true   # re-running the same command continues a killed run; false: keep it aside, start afresh
 output:
   dir: experts_out/${env.task}

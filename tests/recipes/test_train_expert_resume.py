@@ -121,3 +121,41 @@ def test_resume_refuses_other_settings_and_fresh_start_keeps_it_aside(tmp_path):
     assert longer.start() is True and longer.frames == 50 and longer.train().frames == 150
     assert ResumableSAC(_tiny(), tmp_path).start(resume=False) is False
     assert list(tmp_path.glob("checkpoint.bak-*.pt")) and list(tmp_path.glob("buffer.bak-*"))
+
+
+def test_a_run_continues_from_its_portable_checkpoint_with_a_refilled_buffer(tmp_path):
+    portable = tmp_path / "carry" / "Hopper-v5.pt"
+    settings = dict(init_random_frames=50, frames_per_batch=25, checkpoint_every_frames=50)
+    first = ResumableSAC(_tiny(total_frames=100, **settings), tmp_path / "a", portable_path=portable)
+    first.start()
+    first.train()
+    state = load_checkpoint(portable)  # weights_only
+    assert state["buffer"] is None and state["frames"] == 100
+    assert portable.stat().st_size < (tmp_path / "a" / "checkpoint.pt").stat().st_size
+
+    # another machine: only the portable file came along
+    second = ResumableSAC(_tiny(total_frames=200, **settings), tmp_path / "b", portable_path=portable)
+    assert second.start() is True and second.frames == 100 and len(second.rb) == 0
+    for key, value in first.loss.state_dict().items():
+        assert torch.equal(second.loss.state_dict()[key], value), key
+    assert second.starts[-1]["from_portable"] == str(portable)
+    buffer_lengths, update = [], second._update
+    second._update = lambda n: (buffer_lengths.append(len(second.rb)), update(n))[1]
+    second.run_chunk()
+    assert buffer_lengths == [50]  # no update on the first 25 rows the policy collected
+    second.save()
+    assert load_checkpoint(portable)["frames"] == 150  # the portable copy follows the run
+    third = ResumableSAC(_tiny(total_frames=200, **settings), tmp_path / "b", portable_path=portable)
+    assert third.start() is True and len(third.rb) == 50  # its own checkpoint first, buffer and all
+    assert "from_portable" not in third.starts[-1]
+
+    with pytest.raises(CheckpointError, match=r"carry.*lr"):
+        ResumableSAC(_tiny(lr=1e-3, **settings), tmp_path / "c", portable_path=portable).start()
+    portable.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="corrupt"):
+        ResumableSAC(_tiny(**settings), tmp_path / "d", portable_path=portable).start()
+
+
+def test_settings_refuse_a_buffer_smaller_than_the_random_frames():
+    with pytest.raises(ValueError, match="buffer_size=40: expected at least init_random_frames=50"):
+        _tiny(buffer_size=40)

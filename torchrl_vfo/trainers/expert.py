@@ -24,6 +24,14 @@ extra episode cut per chunk; the cut transition keeps its true ``("next", "obser
 
 Bit-exact resumption needs the same thread count (``threads`` fixed, not ``0``) and the same
 library versions: thread count changes the order of CPU reductions.
+
+A run can also go on where its run directory cannot follow (a new machine with only the
+repository): with ``portable_path``, every checkpoint also writes a *portable* copy without the
+replay buffer (~3 MB for a 256-unit SAC, against ~0.25 GB with the buffer at 10^6 frames), and a
+run whose directory holds no checkpoint starts from it. Such a continuation is not bit-exact: its
+buffer starts empty and updates wait until the current policy has collected
+``init_random_frames`` rows again (no random actions this time); :attr:`ResumableSAC.starts`
+records it, and so does the expert's card.
 """
 from __future__ import annotations
 
@@ -101,6 +109,9 @@ class SACSettings:
         if not (isinstance(every, int) and every > 0 and every % fpb == 0):
             raise ValueError(f"checkpoint_every_frames={every}: expected a positive multiple of "
                              f"frames_per_batch={fpb}")
+        if self.buffer_size < self.init_random_frames:
+            raise ValueError(f"buffer_size={self.buffer_size}: expected at least init_random_frames="
+                             f"{self.init_random_frames} (updates start once the buffer holds that many rows)")
         if self.eval_exploration not in ("deterministic", "random"):
             raise ValueError(f"eval_exploration={self.eval_exploration!r}: expected 'deterministic' or 'random'")
 
@@ -186,6 +197,9 @@ class ResumableSAC:
     Args:
         settings (SACSettings): the training settings.
         run_dir (path): where the checkpoint and the replay buffer live.
+        portable_path (path, optional): where each checkpoint also writes its portable copy
+            (everything but the replay buffer), and where a run whose ``run_dir`` has no
+            checkpoint starts from when the file exists (see the module docstring).
 
     Examples:
         >>> import tempfile
@@ -203,9 +217,10 @@ class ResumableSAC:
         (True, 200)
     """
 
-    def __init__(self, settings: SACSettings, run_dir: str | Path):
+    def __init__(self, settings: SACSettings, run_dir: str | Path, portable_path: str | Path | None = None):
         self.settings = s = settings
         self.run_dir = Path(run_dir)
+        self.portable_path = None if portable_path is None else Path(portable_path)
         self.checkpoint_path = self.run_dir / CHECKPOINT_NAME
         self.buffer_dir = self.run_dir / BUFFER_DIR
         torch.manual_seed(s.seed)  # numpy and python too: all three are checkpointed
@@ -280,7 +295,8 @@ class ResumableSAC:
         self.rb.sampler.load_state_dict(state["sampler"])
 
     # -------------------------------------------------------------- checkpoint
-    def state_dict(self) -> dict:
+    def state_dict(self, *, portable: bool = False) -> dict:
+        """The checkpoint; ``portable=True``: without the replay buffer (``"buffer": None``)."""
         now = time.time()
         self.train_time_s += now - self._clock
         self._clock = now
@@ -288,30 +304,40 @@ class ResumableSAC:
             "format": FORMAT, "settings": self.settings.to_dict(), "frames": self.frames,
             "chunk": self.chunk, "last_eval": self.last_eval, "loss": self.loss.state_dict(),
             "optim": self.optim.state_dict(), "rng": rng_state(), "env_seeds": list(self.env_seeds),
-            "buffer": self._buffer_state(), "eval_history": list(self.eval_history),
+            "buffer": None if portable else self._buffer_state(), "eval_history": list(self.eval_history),
             "train_time_s": self.train_time_s, "starts": list(self.starts),
         }
 
     def save(self) -> Path:
-        """Writes the checkpoint atomically (the buffer's memmaps are flushed to disk first)."""
-        return save_checkpoint(self.checkpoint_path, self.state_dict())
+        """Writes the checkpoint atomically (the buffer's memmaps are flushed to disk first), and
+        its portable copy to ``portable_path`` when there is one."""
+        state = self.state_dict()
+        if self.portable_path is not None:
+            save_checkpoint(self.portable_path, {**state, "buffer": None})
+        return save_checkpoint(self.checkpoint_path, state)
 
-    def _check_settings(self, saved: dict) -> None:
+    def _check_settings(self, saved: dict, source: Path) -> None:
         now = self.settings.to_dict()
         saved = {"fused_adam": False, **saved}  # checkpoints from before the setting: foreach Adam
         diff = {k: (saved.get(k), now.get(k)) for k in sorted(set(saved) | set(now))
                 if k not in RESUMABLE_CHANGES and saved.get(k) != now.get(k)}
         if diff:
-            raise CheckpointError(f"{self.checkpoint_path} was trained with other settings (saved, now): {diff}. "
+            raise CheckpointError(f"{source} was trained with other settings (saved, now): {diff}. "
                                   "Use another run directory, or start afresh (resume=false).")
 
-    def load_state_dict(self, state: dict) -> None:
+    def load_state_dict(self, state: dict, *, source: Path | None = None) -> None:
+        """Restores a checkpoint; a portable one (``"buffer": None``) leaves the buffer empty."""
+        source = self.checkpoint_path if source is None else source
         if state.get("format") != FORMAT:
-            raise CheckpointError(f"{self.checkpoint_path}: unknown checkpoint format {state.get('format')!r}.")
-        self._check_settings(state["settings"])
+            raise CheckpointError(f"{source}: unknown checkpoint format {state.get('format')!r}.")
+        self._check_settings(state["settings"], source)
         self.loss.load_state_dict(state["loss"])
         self.optim.load_state_dict(state["optim"])
-        self._restore_buffer(state["buffer"])
+        if state["buffer"] is None:
+            shutil.rmtree(self.buffer_dir, ignore_errors=True)
+            self.rb = self._make_buffer()
+        else:
+            self._restore_buffer(state["buffer"])
         self.frames, self.chunk, self.last_eval = state["frames"], state["chunk"], state["last_eval"]
         self.env_seeds, self.eval_history = list(state["env_seeds"]), list(state["eval_history"])
         self.train_time_s = float(state["train_time_s"])
@@ -319,16 +345,25 @@ class ResumableSAC:
         set_rng_state(state["rng"])
 
     def start(self, resume: bool = True) -> bool:
-        """Resumes from the run directory's checkpoint (returns ``True``) or starts afresh.
+        """Resumes from the run directory's checkpoint (returns ``True``), else from the portable
+        checkpoint when there is one (returns ``True``; not bit-exact), or starts afresh.
 
         ``resume=False`` keeps an existing checkpoint and buffer aside (``*.bak-<time>``). A
         buffer left by a run killed before its first checkpoint is removed.
         """
         remove_temporaries(self.run_dir)
+        start = {}
         resumed = resume and self.checkpoint_path.exists()
+        portable = (resume and not resumed and self.portable_path is not None and self.portable_path.exists())
         if resumed:
             self.load_state_dict(load_checkpoint(self.checkpoint_path))
             torchrl_logger.info(f"Resuming {self.run_dir} at {self.frames} frames (chunk {self.chunk}).")
+        elif portable:
+            self.load_state_dict(load_checkpoint(self.portable_path), source=self.portable_path)
+            start = {"from_portable": str(self.portable_path), "buffer": "empty, refilled by the policy"}
+            torchrl_logger.info(f"Continuing from the portable checkpoint {self.portable_path} at {self.frames} "
+                                f"frames (chunk {self.chunk}) with an empty replay buffer: not bit-exact.")
+            resumed = True
         else:
             stamp = int(time.time())
             if self.checkpoint_path.exists():
@@ -337,7 +372,7 @@ class ResumableSAC:
                     keep_aside(self.buffer_dir, self.run_dir / f"buffer.bak-{stamp}")
             shutil.rmtree(self.buffer_dir, ignore_errors=True)
             self.rb = self._make_buffer()
-        self.starts.append({"start_frames": self.frames, "started": time.strftime("%Y-%m-%dT%H:%M:%S")})
+        self.starts.append({"start_frames": self.frames, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), **start})
         self._clock = time.time()
         return resumed
 
@@ -375,7 +410,9 @@ class ResumableSAC:
             for batch in collector:
                 self.rb.extend(batch.reshape(-1))
                 self.frames += batch.numel()
-                if self.frames < s.init_random_frames:
+                # len(buffer) = frames for a run from scratch; after a portable start the policy
+                # refills the empty buffer first
+                if len(self.rb) < s.init_random_frames:
                     continue
                 metrics = self._update(int(s.utd_ratio * batch.numel()))
                 ep_rew = batch["next", "episode_reward"][batch["next", "done"]]
