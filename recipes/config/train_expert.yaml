@@ -14,7 +14,7 @@ network:
   num_cells: [256, 256]
 optim:
   lr: 3.0e-4
-  fused: true   # torch's fused Adam (one kernel); the HalfCheetah expert predates it (false)
+  fused: true   # torch's fused Adam (no faster on a 2-core CPU); the HalfCheetah expert used false
   utd_ratio: 1.0
 loss:
   gamma: 0.99

@@ -240,8 +240,8 @@ class ResumableSAC:
         self.loss.make_value_estimator(gamma=s.gamma)
         self.target_updater = SoftUpdate(self.loss, eps=s.target_update_polyak)
         # one Adam over actor, critics and log_alpha: each loss_* reaches its own parameters only
-        # fused: one kernel for every parameter's step, 23 -> 19 ms per update of Walker2d's
-        # 256-unit SAC at 1 thread (benchmarks/sac_update_speed.py); the same Adam arithmetic
+        # fused: one kernel for all parameters' steps; measured no faster here (fused / default
+        # time 1.06 and 0.99 at 1 thread, ~21 ms per update, benchmarks/sac_update_speed.py)
         self.optim = torch.optim.Adam(self.loss.parameters(), lr=s.lr, fused=s.fused_adam)
         env.close()
         self.rb = None
