@@ -288,6 +288,20 @@ def test_bf16_precision_keeps_float32_weights_and_losses(spec):
     assert not torch.equal(bf16.target_value.get_parameter("1.0.weight"), fp32.target_value.get_parameter("1.0.weight"))
 
 
+@pytest.mark.parametrize("hardware", [True, False])
+def test_bf16_warns_on_a_cpu_without_bf16_matmuls(spec, monkeypatch, recwarn, hardware):
+    from torchrl_vfo.trainers import stacked
+
+    monkeypatch.setattr(stacked, "cpu_has_bf16_matmul", lambda: hardware)
+    updaters = [make_updater(spec, seed) for seed in range(2)]
+    StackedVfOUpdater.from_updaters(updaters)  # fp32: never
+    StackedVfOUpdater.from_updaters(updaters, precision="bf16")
+    slow = [w for w in recwarn.list if "bf16 matrix instructions" in str(w.message)]
+    assert len(slow) == (0 if hardware else 1)
+    if slow:
+        assert "precision='fp32'" in str(slow[0].message)
+
+
 def test_refuses_batches_it_cannot_stack(spec):
     engine = StackedVfOUpdater.from_updaters([make_updater(spec, 0), make_updater(spec, 1)])
     batch = StackedMixtureSampler(make_rb(), seeds=[0, 1]).sample()

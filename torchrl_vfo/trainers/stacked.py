@@ -15,6 +15,7 @@ from __future__ import annotations
 import copy
 import functools
 import math
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -161,13 +162,25 @@ def _per_run(name: str, value, num_runs: int, check) -> list:
     return [check(v) for v in values]
 
 
-def check_engine_options(precision: str, optimizer: str) -> None:
+def check_engine_options(precision: str, optimizer: str, device: torch.device | str = "cpu") -> None:
     """Refuses a stacked engine's ``precision`` or ``optimizer`` that is not one of
-    :data:`PRECISIONS` / :data:`OPTIMIZERS`."""
+    :data:`PRECISIONS` / :data:`OPTIMIZERS`; warns where bf16 on ``device`` would be slow."""
     if precision not in PRECISIONS:
         raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}.")
     if optimizer not in OPTIMIZERS:
         raise ValueError(f"optimizer must be one of {OPTIMIZERS}, got {optimizer!r}.")
+    if precision == "bf16" and torch.device(device).type == "cpu" and not cpu_has_bf16_matmul():
+        warnings.warn(
+            f"precision='bf16' on a CPU without bf16 matrix instructions (no AMX, no AVX512-BF16; "
+            f"{torch.backends.cpu.get_cpu_capability()}): bf16 matmuls are emulated there, measured "
+            "10-70x slower than fp32 (a 256x256x256 product on a 2-core AMD EPYC, AVX2). Use "
+            "precision='fp32' on this machine.", stacklevel=2)
+
+
+def cpu_has_bf16_matmul() -> bool:
+    """Whether this CPU multiplies bf16 matrices in hardware (AMX tiles or AVX512-BF16), where
+    ``precision="bf16"`` is the faster choice; without them bf16 is much slower than fp32."""
+    return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
 
 
 def check_run_index(run: int, num_runs: int) -> int:
@@ -376,7 +389,7 @@ class StackedVfOUpdater:
         if not actors or len(actors) != len(value_networks):
             raise ValueError(f"Got {len(actors)} actors and {len(value_networks)} value networks: "
                              "give one of each per run (at least one run).")
-        check_engine_options(precision, optimizer)
+        check_engine_options(precision, optimizer, next(iter(value_networks[0].parameters())).device)
         if target_update_interval < 1:
             raise ValueError(f"target_update_interval must be >= 1, got {target_update_interval}.")
         self.num_runs = k = len(actors)

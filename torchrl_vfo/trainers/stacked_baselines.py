@@ -210,7 +210,7 @@ class StackedLossUpdater:
             if type(upd) is not LossUpdater or type(upd.loss) is not self.loss_class:
                 raise TypeError(f"{name} stacks LossUpdaters of {self.loss_class.__name__}; updater {i} is a "
                                 f"{type(upd).__name__} of {type(getattr(upd, 'loss', None)).__name__}.")
-        check_engine_options(precision, optimizer)
+        check_engine_options(precision, optimizer, next(iter(updaters[0].loss.parameters())).device)
         self.num_runs = k = len(updaters)
         self.precision = precision
         self.optimizer_impl = optimizer
