@@ -66,6 +66,7 @@ from torchrl_vfo.envs import task_spec
 from torchrl_vfo.envs.robosuite import image_tag
 from torchrl_vfo.evaluation.results import append_run, has_run
 from torchrl_vfo.modules import make_discriminator
+from torchrl_vfo.seeding import derived_seed
 from torchrl_vfo.threads import configure_threads, poll_threads
 from torchrl_vfo.trainers import (
     algorithm_spec,
@@ -264,11 +265,9 @@ FINAL_SEED = 2_000_000  # the final evaluation's episode seeds, the same for eve
 
 
 def policy_sample_seed(seed: int) -> int:
-    """The seed of a stacked SQIL run's policy samples: derived from the run's seed, so that
-    they do not repeat the stream its batch indices are drawn from (seeded ``seed``)."""
-    import numpy as np
-
-    return int(np.random.SeedSequence([seed, 1]).generate_state(1)[0])
+    """The seed of a stacked SQIL run's policy samples: derived from the run's seed, apart from
+    its initial weights (``seed``) and its batch indices (``batch_stream_seed``, purpose 0)."""
+    return derived_seed(seed, 1)
 
 
 def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_dir: Path, t0: float) -> list:

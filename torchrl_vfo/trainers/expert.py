@@ -63,6 +63,7 @@ from torchrl_vfo.checkpoint import (
 from torchrl_vfo.data.rollout import evaluate_policy
 from torchrl_vfo.envs import make_env, task_spec
 from torchrl_vfo.modules import make_tanh_normal_actor
+from torchrl_vfo.seeding import derived_seed
 from torchrl_vfo.threads import poll_threads
 
 CHECKPOINT_NAME = "checkpoint.pt"
@@ -127,7 +128,7 @@ def chunk_seed(seed: int, chunk: int) -> int:
         >>> chunk_seed(0, 0) == chunk_seed(0, 0) != chunk_seed(0, 1)
         True
     """
-    return int(np.random.SeedSequence([seed, chunk]).generate_state(1)[0])
+    return derived_seed(seed, chunk)
 
 
 def rng_state() -> dict:

@@ -18,7 +18,6 @@ import math
 import warnings
 from collections.abc import Sequence
 
-import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
 from torch import nn
@@ -37,6 +36,7 @@ from torchrl_vfo.objectives.common import (
     num_rows,
     td_target,
 )
+from torchrl_vfo.seeding import derived_seed
 from torchrl_vfo.trainers.vfo import OPTIMIZERS, VfOUpdater, make_adam
 
 PRECISIONS = ("fp32", "bf16")
@@ -1019,7 +1019,7 @@ def batch_stream_seed(seed: int) -> int:
         >>> batch_stream_seed(0) != 0, batch_stream_seed(0) == batch_stream_seed(0)
         (True, True)
     """
-    return int(np.random.SeedSequence([int(seed), 0]).generate_state(1)[0])
+    return derived_seed(seed, 0)
 
 
 class StackedMixtureSampler:
