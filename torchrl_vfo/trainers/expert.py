@@ -22,8 +22,9 @@ exactly the same, so a resumed run and an uninterrupted one take the same steps.
 extra episode cut per chunk; the cut transition keeps its true ``("next", "observation")`` and
 ``terminated`` flag, so SAC's one-step targets are unaffected.
 
-Bit-exact resumption needs the same thread count (``threads`` fixed, not ``0``) and the same
-library versions: thread count changes the order of CPU reductions.
+Bit-exact resumption needs the same thread count (``threads`` fixed, not ``0``), the same
+library versions and the same CPU instruction set: thread count changes the order of CPU
+reductions, and AVX2 and AVX-512 kernels round differently.
 
 A run can also go on where its run directory cannot follow (a new machine with only the
 repository): with ``portable_path``, every checkpoint also writes a *portable* copy without the
