@@ -64,7 +64,7 @@ from torchrl_vfo.data.sibench import is_success_task
 from torchrl_vfo.data.store import load_dataset
 from torchrl_vfo.envs import task_spec
 from torchrl_vfo.envs.robosuite import image_tag
-from torchrl_vfo.evaluation.results import append_run, has_run
+from torchrl_vfo.evaluation.results import append_curve, append_run, has_run
 from torchrl_vfo.modules import make_discriminator
 from torchrl_vfo.seeding import derived_seed
 from torchrl_vfo.threads import configure_threads, poll_threads
@@ -223,6 +223,8 @@ def record(cfg: DictConfig, spec, data: dict, row: dict, final: dict, run_dir: P
         extra = {"return_is_success": True, **extra}
     write_json(run_dir / "result.json", {**row, "history": history, "updates_per_s": updates_per_s, **extra})
     append_run(Path(cfg.runs_csv), row)
+    if cfg.curves_csv:  # the run's evaluations during training, one line each
+        append_curve(Path(cfg.curves_csv), row, history)
     what, f = ("success rate ", ".2f") if is_success_task(cfg.task) else ("", ".1f")
     print(f"{spec.label} on {cfg.task} {row['data']}={row['level']} seed {row['seed']}: {what}"
           f"{final['return_mean']:{f}} ± {final['return_std']:{f}} (background {row['background_return']:{f}}, "

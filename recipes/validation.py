@@ -333,6 +333,7 @@ BENCHMARK = {
     "checkpoint.every": POSITIVE,
     "results_dir": string(),
     "runs_csv": string(),
+    "curves_csv": OPTIONAL_PATH,
     "threads": NON_NEGATIVE,
 }
 

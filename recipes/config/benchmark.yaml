@@ -74,6 +74,9 @@ results_dir: results/${name}
 # the table the final evaluations go to; another table over the same results_dir re-evaluates
 # finished cells from their checkpoints without training (e.g. with eval.exploration=deterministic)
 runs_csv: ${results_dir}/runs.csv
+# each finished run's evaluations during training (eval.every, eval.episodes), one line each:
+# the learning curves of recipes/benchmark_curves.py; null: not kept
+curves_csv: ${results_dir}/curves.csv
 threads: 1
 hydra:
   run:

@@ -51,6 +51,14 @@ def test_grid_runs_in_parallel_skips_finished_cells_and_draws_figures(tmp_path, 
     assert figs.returncode == 0, figs.stderr[-3000:]
     assert "| Hopper-v5 | sibench | 1 | VfO-bin | 1 | 0.5 | 6 | 1 |" in figs.stdout
     assert (results / "sibench_improvement.png").stat().st_size > 0 and (results / "sibench_absolute.png").exists()
+    # the runs' evaluations during training (steps 3 and 6), once each whatever the re-runs
+    curves = read_runs(results / "curves.csv")
+    assert len(curves) == 16 and {r["step"] for r in curves} == {3.0, 6.0}
+    drawn = subprocess.run([sys.executable, str(ROOT / "recipes" / "benchmark_curves.py"), str(results / "curves.csv")],
+                           capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert drawn.returncode == 0, drawn.stderr[-3000:]
+    assert "| Hopper-v5 | sibench | 1 | VfO-bin | 1 | 0.5 | 1 | 2 (3–6) |" in drawn.stdout
+    assert (results / "curves_Hopper-v5_sibench.png").stat().st_size > 0
 
 
 def test_other_algorithms_and_bimodal(tmp_path, data_root):
@@ -163,6 +171,16 @@ def test_a_seed_sweep_becomes_stacked_jobs_with_one_row_per_cell(tmp_path, data_
             assert (cell / "result.json").exists()
     by = {(r["algorithm"], r["seed"]): r["return_mean"] for r in rows}
     assert any(by[(a, 0)] != by[(a, 1)] for a in algorithms), "two seeds, two policies"
+    # each run's own evaluations during training, split out of the stacked job's
+    import json
+
+    curves = read_runs(results / "curves.csv")
+    for algorithm in algorithms:
+        for seed in (0, 1):
+            cell = next((results / "runs").glob(f"*algorithm={algorithm}_seed={seed}_*"))
+            history = json.loads((cell / "result.json").read_text())["history"]
+            mine = [(r["step"], r["return_mean"]) for r in curves if (r["algorithm"], r["seed"]) == (algorithm, seed)]
+            assert mine == [(float(h["step"]), h["return_mean"]) for h in history] and len(mine) == 2
     again = tiny_run(data_root, results, f"algorithm={','.join(algorithms)}", "seed=0,1", "level=1")
     assert again.returncode == 0 and again.stdout.count("skipped") == 2 * len(algorithms)
 

@@ -287,3 +287,46 @@ def plot_self_improvement(
             ax.axhline(float(np.mean(experts)), color="tab:green", ls=":", label="expert")
         _label_panel(ax, task, "self-improvement iteration", "policy return")
     return _finish_panels(plt, fig, path, title)
+
+
+def plot_benchmark_curves(
+    curves: list[dict],
+    path: str | Path,
+    *,
+    labels: dict | None = None,
+    title: str = "",
+) -> Path:
+    """Learning curves of benchmark runs: one panel per level, one curve per algorithm (the mean
+    over seeds ± one standard error, from :func:`~torchrl_vfo.evaluation.results.curve_summary`),
+    the level's background return dashed and each curve's plateau step marked. Saved as a PNG.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_vfo.evaluation.plots import plot_benchmark_curves
+        >>> curves = [{"level": 2.0, "algorithm": "bc", "seeds": 3, "steps_evaluated": [10, 20],
+        ...            "mean": [1.0, 2.0], "se": [0.1, 0.2], "plateau_step": 20, "background_return": 1.5}]
+        >>> plot_benchmark_curves(curves, tempfile.mkdtemp() + "/curves.png").suffix
+        '.png'
+    """
+    import numpy as np
+
+    plt = _pyplot()
+    levels = sorted({float(c["level"]) for c in curves})
+    path, fig, axes = _task_panels(plt, path, levels, 4.8)
+    algorithms = sorted({c["algorithm"] for c in curves})
+    for ax, level in zip(axes[0], levels):
+        mine = [c for c in curves if float(c["level"]) == level]
+        for c in sorted(mine, key=lambda c: c["algorithm"]):
+            color = f"C{algorithms.index(c['algorithm'])}"
+            steps, mean = np.array(c["steps_evaluated"]), np.array(c["mean"])
+            se = np.nan_to_num(np.array(c["se"], dtype=float))
+            ax.plot(steps, mean, marker=".", color=color,
+                    label=f"{(labels or {}).get(c['algorithm'], c['algorithm'])} ({c['seeds']} seeds)")
+            ax.fill_between(steps, mean - se, mean + se, color=color, alpha=0.2)
+            if c.get("plateau_step") is not None:
+                ax.axvline(c["plateau_step"], color=color, ls=":", lw=0.8)
+        backgrounds = [c["background_return"] for c in mine if c.get("background_return") is not None]
+        if backgrounds:
+            ax.axhline(float(np.mean(backgrounds)), color="tab:gray", ls="--", label="background data")
+        _label_panel(ax, f"level {level:g}", "gradient steps", "return (mean ± s.e. over seeds)")
+    return _finish_panels(plt, fig, path, title)

@@ -73,6 +73,51 @@ def append_run(path: str | Path, row: dict) -> bool:
     return True
 
 
+# a learning curve: one row per evaluation during training of a run (the run's identity first)
+CURVE_COLUMNS = (*KEY_COLUMNS, "step", "return_mean", "return_std", "eval_episodes", "background_return")
+
+
+def append_curve(path: str | Path, row: dict, history: list[dict]) -> bool:
+    """Appends the evaluation history of the finished run ``row`` to the curves table ``path``,
+    one line per evaluation (``step``, ``return_mean``, ``return_std``, ``eval_episodes``), under
+    the same lock discipline as :func:`append_run`; returns ``False`` without writing when that
+    run's curve is already there, or when ``history`` is empty.
+
+    Examples:
+        >>> import tempfile
+        >>> from torchrl_vfo.evaluation.results import append_curve, read_runs
+        >>> path = tempfile.mkdtemp() + "/curves.csv"
+        >>> run = {"task": "Hopper-v5", "data": "sibench", "level": 2, "algorithm": "bc", "seed": 0,
+        ...        "temperature": 1.0, "alpha": 0.5, "steps": 20, "background_return": 50.0}
+        >>> history = [{"step": 10, "return_mean": 10.0, "return_std": 1.0, "num_episodes": 5},
+        ...            {"step": 20, "return_mean": 12.0, "return_std": 1.5, "num_episodes": 5}]
+        >>> append_curve(path, run, history), append_curve(path, run, history)
+        (True, False)
+        >>> [(r["step"], r["return_mean"]) for r in read_runs(path)]
+        [(10.0, 10.0), (20.0, 12.0)]
+    """
+    if not history:
+        return False
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_suffix(".lock"), "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if has_run(path, row):
+            return False
+        new = not path.exists() or path.stat().st_size == 0
+        with path.open("a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=CURVE_COLUMNS, extrasaction="ignore")
+            if new:
+                writer.writeheader()
+            for entry in history:
+                writer.writerow({**{k: row.get(k, "") for k in CURVE_COLUMNS}, "step": entry["step"],
+                                 "return_mean": entry["return_mean"], "return_std": entry.get("return_std", ""),
+                                 "eval_episodes": entry.get("num_episodes", "")})
+            f.flush()
+            os.fsync(f.fileno())
+    return True
+
+
 def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> list[dict]:
     """Mean and std over seeds of ``return_mean``, ``improvement`` and ``background_return``,
     one entry per ``by`` group, sorted by it."""
@@ -90,3 +135,62 @@ def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> li
             entry[f"{col}_std"] = float(values.std())
         out.append(entry)
     return out
+
+
+def curve_summary(rows: list[dict]) -> list[dict]:
+    """Learning curves of a curves table (:func:`append_curve`), one entry per (task, data,
+    level, algorithm, temperature, alpha, steps): the evaluation steps every seed reached, the
+    mean over seeds at each, its standard error (std over seeds / sqrt(seeds)) and the
+    :func:`plateau_step`.
+
+    Examples:
+        >>> from torchrl_vfo.evaluation.results import curve_summary
+        >>> rows = [{"task": "T", "data": "sibench", "level": 2.0, "algorithm": "bc", "seed": s,
+        ...          "temperature": 1.0, "alpha": 0.5, "steps": 30.0, "step": t, "return_mean": r + s,
+        ...          "background_return": 5.0}
+        ...         for s in (0, 1) for t, r in ((10, 1.0), (20, 5.0), (30, 5.5))]
+        >>> c = curve_summary(rows)[0]
+        >>> c["steps_evaluated"], c["mean"], c["seeds"], c["plateau_step"]
+        ([10, 20, 30], [1.5, 5.5, 6.0], 2, 20)
+    """
+    by = ("task", "data", "level", "algorithm", "temperature", "alpha", "steps")
+    groups = defaultdict(list)
+    for row in rows:
+        groups[tuple(row.get(k) for k in by)].append(row)
+    out = []
+    for key in sorted(groups, key=lambda k: tuple(str(x) for x in k)):
+        members = groups[key]
+        per_seed = defaultdict(dict)
+        for r in members:
+            per_seed[r["seed"]][int(float(r["step"]))] = float(r["return_mean"])
+        steps = sorted(set.intersection(*(set(c) for c in per_seed.values())))
+        values = np.array([[per_seed[seed][t] for t in steps] for seed in sorted(per_seed)])
+        n = len(per_seed)
+        mean = values.mean(0)
+        se = values.std(0, ddof=1) / np.sqrt(n) if n > 1 else np.full(len(steps), np.nan)
+        background = [float(r["background_return"]) for r in members if r.get("background_return") not in (None, "")]
+        out.append({**dict(zip(by, key)), "seeds": n, "steps_evaluated": steps, "mean": mean.round(6).tolist(),
+                    "se": se.round(6).tolist(), "plateau_step": plateau_step(steps, mean, se),
+                    "background_return": float(np.mean(background)) if background else None})
+    return out
+
+
+def plateau_step(steps, mean, se, z: float = 2.0):
+    """The first evaluation step from which the curve stops rising: the first step ``s`` that no
+    later point exceeds by more than ``z`` standard errors of their difference
+    (``mean[t] - mean[s] <= z * sqrt(se[s]**2 + se[t]**2)`` for every later ``t``). This
+    project's rule (the paper gives none). Without standard errors (one seed), any rise counts.
+
+    Examples:
+        >>> from torchrl_vfo.evaluation.results import plateau_step
+        >>> plateau_step([1, 2, 3, 4], [0.0, 5.0, 9.0, 9.5], [1.0, 1.0, 1.0, 1.0])
+        3
+        >>> plateau_step([1, 2, 3], [0.0, 1.0, 2.0], [5.0, 5.0, 5.0])  # all within noise
+        1
+    """
+    mean, se = np.asarray(mean, dtype=float), np.nan_to_num(np.asarray(se, dtype=float))
+    for i, step in enumerate(steps):
+        later = slice(i + 1, None)
+        if np.all(mean[later] - mean[i] <= z * np.sqrt(se[i] ** 2 + se[later] ** 2)):
+            return int(step)
+    return None

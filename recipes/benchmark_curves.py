@@ -1,0 +1,60 @@
+"""Learning curves of the benchmark, from its ``curves.csv`` alone: how many updates each
+algorithm needs before its return stops rising.
+
+    python recipes/benchmark_curves.py results/<name>/curves.csv [--out results/<name>]
+
+``curves.csv`` holds every finished run's evaluations during training (``recipes/benchmark.py``
+appends them; ``eval.every`` and ``eval.episodes`` set the points). Writes one figure per task and
+data kind, ``curves_<task>_<data>.png`` (a panel per level, a curve per algorithm: mean over
+seeds ± one standard error, the plateau step dotted), and prints a markdown table with each
+curve's plateau step (:func:`torchrl_vfo.evaluation.results.plateau_step`: the first evaluation
+no later one exceeds by more than two standard errors).
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from torchrl_vfo.evaluation import plot_benchmark_curves
+from torchrl_vfo.evaluation.results import curve_summary, read_runs
+from torchrl_vfo.trainers import ALGORITHMS
+
+LABELS = {name: spec.label for name, spec in ALGORITHMS.items()}
+
+
+def markdown(curves: list[dict]) -> str:
+    lines = ["| task | data | level | algorithm | λ | α | seeds | evaluations (first–last step) | "
+             "last: mean ± s.e. | best: mean (step) | plateau step |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for c in curves:
+        steps, mean, se = c["steps_evaluated"], c["mean"], c["se"]
+        if not steps:
+            continue
+        best = max(range(len(mean)), key=mean.__getitem__)
+        plateau = "not reached" if c["plateau_step"] is None else f"{c['plateau_step']:,}"
+        lines.append(
+            f"| {c['task']} | {c['data']} | {float(c['level']):g} | {LABELS.get(c['algorithm'], c['algorithm'])} | "
+            f"{float(c['temperature']):g} | {float(c['alpha']):g} | {c['seeds']} | {len(steps)} ({steps[0]:,}–{steps[-1]:,}) | "
+            f"{mean[-1]:.0f} ± {se[-1]:.0f} | {mean[best]:.0f} ({steps[best]:,}) | {plateau} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("curves_csv")
+    parser.add_argument("--out", default=None, help="figure directory (default: beside the table)")
+    args = parser.parse_args()
+    rows = read_runs(args.curves_csv)
+    if not rows:
+        raise SystemExit(f"{args.curves_csv} holds no learning curves.")
+    out = Path(args.out) if args.out else Path(args.curves_csv).parent
+    curves = curve_summary(rows)
+    print(markdown(curves))
+    for task, data in sorted({(c["task"], c["data"]) for c in curves}):
+        mine = [c for c in curves if (c["task"], c["data"]) == (task, data)]
+        path = plot_benchmark_curves(mine, out / f"curves_{task}_{data}.png", labels=LABELS, title=f"{task}, {data}")
+        print(f"figure: {path}")
+
+
+if __name__ == "__main__":
+    main()
