@@ -222,9 +222,9 @@ def record(cfg: DictConfig, spec, data: dict, row: dict, final: dict, run_dir: P
         row["success_rate"] = final["return_mean"]
         extra = {"return_is_success": True, **extra}
     write_json(run_dir / "result.json", {**row, "history": history, "updates_per_s": updates_per_s, **extra})
+    if cfg.curves_csv:  # the run's evaluations during training, one line each; before its row,
+        append_curve(Path(cfg.curves_csv), row, history)  # which makes a re-run skip the cell
     append_run(Path(cfg.runs_csv), row)
-    if cfg.curves_csv:  # the run's evaluations during training, one line each
-        append_curve(Path(cfg.curves_csv), row, history)
     what, f = ("success rate ", ".2f") if is_success_task(cfg.task) else ("", ".1f")
     print(f"{spec.label} on {cfg.task} {row['data']}={row['level']} seed {row['seed']}: {what}"
           f"{final['return_mean']:{f}} ± {final['return_std']:{f}} (background {row['background_return']:{f}}, "

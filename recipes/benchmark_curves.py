@@ -35,7 +35,7 @@ def markdown(curves: list[dict]) -> str:
         lines.append(
             f"| {c['task']} | {c['data']} | {float(c['level']):g} | {LABELS.get(c['algorithm'], c['algorithm'])} | "
             f"{float(c['temperature']):g} | {float(c['alpha']):g} | {c['seeds']} | {len(steps)} ({steps[0]:,}–{steps[-1]:,}) | "
-            f"{mean[-1]:.0f} ± {se[-1]:.0f} | {mean[best]:.0f} ({steps[best]:,}) | {plateau} |")
+            f"{mean[-1]:.0f}{'' if c['seeds'] < 2 else f' ± {se[-1]:.0f}'} | {mean[best]:.0f} ({steps[best]:,}) | {plateau} |")
     return "\n".join(lines)
 
 

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import contextlib
 import fcntl
+import glob
 import json
 import math
 import os
@@ -110,10 +111,11 @@ def write_json(path: str | Path, obj) -> Path:
     return atomic_write(path, lambda tmp: tmp.write_text(text))
 
 
-def remove_temporaries(directory: str | Path) -> list[Path]:
+def remove_temporaries(directory: str | Path, name: str | None = None) -> list[Path]:
     """Removes the temporary files :func:`atomic_write` leaves in ``directory`` when its writer
     is killed between writing and renaming (``<name>.tmp-<pid>-<hex>``); returns them. Call it
     while holding the directory's :func:`exclusive_lock`: no other writer can be using them.
+    ``name``: only the temporaries of that file (a directory other writers share).
 
     Examples:
         >>> import tempfile
@@ -125,7 +127,7 @@ def remove_temporaries(directory: str | Path) -> list[Path]:
         ['checkpoint.pt.tmp-123-0a1b2c3d']
     """
     removed = []
-    for path in Path(directory).glob("*.tmp-*-*"):
+    for path in Path(directory).glob(f"{'*' if name is None else glob.escape(name)}.tmp-*-*"):
         pid, _, suffix = path.name.rsplit(".tmp-", 1)[-1].partition("-")
         if path.is_file() and pid.isdigit() and len(suffix) == 8:
             path.unlink(missing_ok=True)

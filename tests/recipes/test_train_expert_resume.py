@@ -149,8 +149,33 @@ def test_a_run_continues_from_its_portable_checkpoint_with_a_refilled_buffer(tmp
     assert third.start() is True and len(third.rb) == 50  # its own checkpoint first, buffer and all
     assert "from_portable" not in third.starts[-1]
 
-    with pytest.raises(CheckpointError, match=r"carry.*lr"):
+    with pytest.raises(CheckpointError, match=r"carry.*lr.*set checkpoint.portable to another file"):
         ResumableSAC(_tiny(lr=1e-3, **settings), tmp_path / "c", portable_path=portable).start()
+
+    # the run went on elsewhere (b, 150 frames): a's own checkpoint (100) is behind, kept aside
+    again = ResumableSAC(_tiny(total_frames=200, **settings), tmp_path / "a", portable_path=portable)
+    assert again.start() is True and again.frames == 150 and "from_portable" in again.starts[-1]
+    assert again.run_id == third.run_id == first.run_id and list((tmp_path / "a").glob("checkpoint.bak-*.pt"))
+
+    # another run never overwrites it: its own checkpoint is written, the portable file is not
+    other = ResumableSAC(_tiny(total_frames=200, **settings), tmp_path / "e")
+    other.start()
+    other.train()
+    other.portable_path = portable
+    with pytest.raises(CheckpointError, match="belongs to another run"):
+        other.save()
+    assert load_checkpoint(tmp_path / "e" / "checkpoint.pt")["frames"] == 200
+    assert load_checkpoint(portable)["frames"] == 150 and load_checkpoint(portable)["run_id"] == first.run_id
+    with pytest.raises(CheckpointError, match="belongs to another run"):  # nor resumes beside it
+        ResumableSAC(_tiny(total_frames=200, **settings), tmp_path / "e", portable_path=portable).start()
+
+    # resume=false keeps it aside with the rest; the temporaries of a killed write of it are removed
+    (portable.parent / f"{portable.name}.tmp-123-0a1b2c3d").write_bytes(b"half")
+    (portable.parent / "Walker2d-v5.pt.tmp-124-0a1b2c3d").write_bytes(b"another run's")
+    fresh = ResumableSAC(_tiny(**settings), tmp_path / "f", portable_path=portable)
+    assert fresh.start(resume=False) is False and not portable.exists()
+    assert len(list(portable.parent.glob("Hopper-v5.bak-*.pt"))) == 1
+    assert [p.name for p in portable.parent.glob("*.tmp-*")] == ["Walker2d-v5.pt.tmp-124-0a1b2c3d"]
     portable.write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="corrupt"):
         ResumableSAC(_tiny(**settings), tmp_path / "d", portable_path=portable).start()

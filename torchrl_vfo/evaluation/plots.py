@@ -313,15 +313,20 @@ def plot_benchmark_curves(
     plt = _pyplot()
     levels = sorted({float(c["level"]) for c in curves})
     path, fig, axes = _task_panels(plt, path, levels, 4.8)
-    algorithms = sorted({c["algorithm"] for c in curves})
+    knobs = ("temperature", "alpha", "steps")
+    variants = sorted({(c["algorithm"], *(c.get(k) for k in knobs)) for c in curves}, key=str)
     for ax, level in zip(axes[0], levels):
         mine = [c for c in curves if float(c["level"]) == level]
-        for c in sorted(mine, key=lambda c: c["algorithm"]):
-            color = f"C{algorithms.index(c['algorithm'])}"
+        for c in sorted(mine, key=lambda c: str((c["algorithm"], *(c.get(k) for k in knobs)))):
+            variant = (c["algorithm"], *(c.get(k) for k in knobs))
+            color = f"C{variants.index(variant) % 10}"
+            label = (labels or {}).get(c["algorithm"], c["algorithm"])
+            if sum(v[0] == c["algorithm"] for v in variants) > 1:  # a sweep: tell its curves apart
+                label += " (" + ", ".join(f"{k}={c.get(k):g}" for k in knobs if c.get(k) is not None) + ")"
             steps, mean = np.array(c["steps_evaluated"]), np.array(c["mean"])
             se = np.nan_to_num(np.array(c["se"], dtype=float))
             ax.plot(steps, mean, marker=".", color=color,
-                    label=f"{(labels or {}).get(c['algorithm'], c['algorithm'])} ({c['seeds']} seeds)")
+                    label=f"{label} ({c['seeds']} seed{'s' * (c['seeds'] > 1)})")
             ax.fill_between(steps, mean - se, mean + se, color=color, alpha=0.2)
             if c.get("plateau_step") is not None:
                 ax.axvline(c["plateau_step"], color=color, ls=":", lw=0.8)

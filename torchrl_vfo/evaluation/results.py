@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import fcntl
 import os
+import warnings
 from collections import defaultdict
 from pathlib import Path
 
@@ -139,9 +140,10 @@ def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> li
 
 def curve_summary(rows: list[dict]) -> list[dict]:
     """Learning curves of a curves table (:func:`append_curve`), one entry per (task, data,
-    level, algorithm, temperature, alpha, steps): the evaluation steps every seed reached, the
-    mean over seeds at each, its standard error (std over seeds / sqrt(seeds)) and the
-    :func:`plateau_step`.
+    level, algorithm, temperature, alpha, steps, eval_episodes), sorted by them (numbers as
+    numbers): the evaluation steps every seed reached (others are left out, with a warning, and
+    counted in ``dropped_points``), the mean over seeds at each, its standard error (std over
+    seeds / sqrt(seeds); NaN for one seed) and the :func:`plateau_step`.
 
     Examples:
         >>> from torchrl_vfo.evaluation.results import curve_summary
@@ -153,17 +155,21 @@ def curve_summary(rows: list[dict]) -> list[dict]:
         >>> c["steps_evaluated"], c["mean"], c["seeds"], c["plateau_step"]
         ([10, 20, 30], [1.5, 5.5, 6.0], 2, 20)
     """
-    by = ("task", "data", "level", "algorithm", "temperature", "alpha", "steps")
+    by = ("task", "data", "level", "algorithm", "temperature", "alpha", "steps", "eval_episodes")
     groups = defaultdict(list)
     for row in rows:
         groups[tuple(row.get(k) for k in by)].append(row)
     out = []
-    for key in sorted(groups, key=lambda k: tuple(str(x) for x in k)):
+    for key in sorted(groups, key=lambda k: tuple((0, x, "") if isinstance(x, float) else (1, 0.0, str(x)) for x in k)):
         members = groups[key]
         per_seed = defaultdict(dict)
         for r in members:
             per_seed[r["seed"]][int(float(r["step"]))] = float(r["return_mean"])
         steps = sorted(set.intersection(*(set(c) for c in per_seed.values())))
+        dropped = sum(len(c) for c in per_seed.values()) - len(steps) * len(per_seed)
+        if dropped:
+            warnings.warn(f"{dict(zip(by, key))}: {dropped} evaluations at steps not every seed reached "
+                          "were left out of the curve.", stacklevel=2)
         values = np.array([[per_seed[seed][t] for t in steps] for seed in sorted(per_seed)])
         n = len(per_seed)
         mean = values.mean(0)
@@ -171,15 +177,19 @@ def curve_summary(rows: list[dict]) -> list[dict]:
         background = [float(r["background_return"]) for r in members if r.get("background_return") not in (None, "")]
         out.append({**dict(zip(by, key)), "seeds": n, "steps_evaluated": steps, "mean": mean.round(6).tolist(),
                     "se": se.round(6).tolist(), "plateau_step": plateau_step(steps, mean, se),
-                    "background_return": float(np.mean(background)) if background else None})
+                    "background_return": float(np.mean(background)) if background else None,
+                    "dropped_points": dropped})
     return out
 
 
 def plateau_step(steps, mean, se, z: float = 2.0):
     """The first evaluation step from which the curve stops rising: the first step ``s`` that no
     later point exceeds by more than ``z`` standard errors of their difference
-    (``mean[t] - mean[s] <= z * sqrt(se[s]**2 + se[t]**2)`` for every later ``t``). This
+    (``mean[t] - mean[s] <= z * sqrt(se[s]**2 + se[t]**2)`` for every later ``t``); ``None``
+    when only the last evaluation qualifies (nothing after it shows the curve has stopped). This
     project's rule (the paper gives none). Without standard errors (one seed), any rise counts.
+    Each later point is tested on its own, so on a noisy curve the step comes out late rather
+    than early.
 
     Examples:
         >>> from torchrl_vfo.evaluation.results import plateau_step
@@ -187,9 +197,11 @@ def plateau_step(steps, mean, se, z: float = 2.0):
         3
         >>> plateau_step([1, 2, 3], [0.0, 1.0, 2.0], [5.0, 5.0, 5.0])  # all within noise
         1
+        >>> plateau_step([1, 2, 3], [0.0, 5.0, 10.0], [1.0, 1.0, 1.0]) is None  # still rising
+        True
     """
     mean, se = np.asarray(mean, dtype=float), np.nan_to_num(np.asarray(se, dtype=float))
-    for i, step in enumerate(steps):
+    for i, step in enumerate(steps[:-1]):
         later = slice(i + 1, None)
         if np.all(mean[later] - mean[i] <= z * np.sqrt(se[i] ** 2 + se[later] ** 2)):
             return int(step)

@@ -30,15 +30,18 @@ A run can also go on where its run directory cannot follow (a new machine with o
 repository): with ``portable_path``, every checkpoint also writes a *portable* copy without the
 replay buffer (~3 MB for a 256-unit SAC, against ~0.25 GB with the buffer at 10^6 frames), and a
 run whose directory holds no checkpoint starts from it. Such a continuation is not bit-exact: its
-buffer starts empty and updates wait until the current policy has collected
-``init_random_frames`` rows again (no random actions this time); :attr:`ResumableSAC.starts`
-records it, and so does the expert's card.
+buffer starts empty and updates wait until the policy has collected ``init_random_frames`` rows
+again (the current policy's actions, where the run was past its random frames; evaluations
+that fall due meanwhile are skipped); :attr:`ResumableSAC.starts` records it, and so does the
+expert's card. Each run has an identity (``run_id``, made at a fresh start and kept in both
+files), so a portable file is never overwritten by another run, nor by a run behind it.
 """
 from __future__ import annotations
 
 import dataclasses
 import os
 import random
+import secrets
 import shutil
 import time
 from dataclasses import dataclass
@@ -252,6 +255,7 @@ class ResumableSAC:
         self.eval_history: list[dict] = []
         self.starts: list[dict] = []  # each start of the command: the frames it began at, and when
         self.train_time_s = 0.0
+        self.run_id: str | None = None  # made at a fresh start, kept by every checkpoint of the run
         self._clock = time.time()
         self.last_metrics: dict = {}
 
@@ -307,35 +311,64 @@ class ResumableSAC:
             "chunk": self.chunk, "last_eval": self.last_eval, "loss": self.loss.state_dict(),
             "optim": self.optim.state_dict(), "rng": rng_state(), "env_seeds": list(self.env_seeds),
             "buffer": None if portable else self._buffer_state(), "eval_history": list(self.eval_history),
-            "train_time_s": self.train_time_s, "starts": list(self.starts),
+            "train_time_s": self.train_time_s, "starts": list(self.starts), "run_id": self.run_id,
         }
 
     def save(self) -> Path:
-        """Writes the checkpoint atomically (the buffer's memmaps are flushed to disk first), and
-        its portable copy to ``portable_path`` when there is one."""
+        """Writes the checkpoint atomically (the buffer's memmaps are flushed to disk first), then
+        its portable copy to ``portable_path`` when there is one. A portable file that another run
+        wrote, or that is further along than this run, is not overwritten (``CheckpointError``,
+        after the run's own checkpoint is safe)."""
         state = self.state_dict()
+        path = save_checkpoint(self.checkpoint_path, state)
         if self.portable_path is not None:
+            other = self._read_portable()
+            if other is not None:
+                self._check_portable_owner(other, self.run_id, self.frames)
             save_checkpoint(self.portable_path, {**state, "buffer": None})
-        return save_checkpoint(self.checkpoint_path, state)
+        return path
+
+    def _read_portable(self) -> dict | None:
+        return load_checkpoint(self.portable_path) if self.portable_path.exists() else None
+
+    def _check_portable_owner(self, portable: dict, run_id: str | None, frames: int) -> None:
+        """Refuses a portable file of another run, or one further along than ``frames``."""
+        theirs = portable.get("run_id")
+        if theirs is not None and run_id is not None and theirs != run_id:
+            raise CheckpointError(
+                f"{self.portable_path} belongs to another run (run {theirs}, {portable['frames']} frames), not "
+                f"to the run of {self.run_dir} (run {run_id}, {frames} frames); it was not overwritten. Give "
+                "each run its own checkpoint.portable (or null).")
+        if portable["frames"] > frames:
+            raise CheckpointError(
+                f"{self.portable_path} is further along ({portable['frames']} frames) than the run of "
+                f"{self.run_dir} ({frames} frames): it was continued elsewhere, and was not overwritten. Run "
+                "the command again to continue from it.")
 
     def _check_settings(self, saved: dict, source: Path) -> None:
         now = self.settings.to_dict()
-        saved = {"fused_adam": False, **saved}  # checkpoints from before the setting: foreach Adam
+        saved = {"fused_adam": False, **saved}  # checkpoints from before the setting: the for-loop Adam
         diff = {k: (saved.get(k), now.get(k)) for k in sorted(set(saved) | set(now))
                 if k not in RESUMABLE_CHANGES and saved.get(k) != now.get(k)}
         if diff:
-            raise CheckpointError(f"{source} was trained with other settings (saved, now): {diff}. "
-                                  "Use another run directory, or start afresh (resume=false).")
+            hint = (" Continue it with these settings (e.g. optim.fused=false for fused_adam=False), or"
+                    if list(diff) == ["fused_adam"] else "")
+            where = ("set checkpoint.portable to another file (or null)" if source == self.portable_path
+                     else "use another run directory")
+            raise CheckpointError(f"{source} was trained with other settings (saved, now): {diff}.{hint} "
+                                  f"To keep it, {where}; resume=false keeps it aside and starts afresh.")
 
     def load_state_dict(self, state: dict, *, source: Path | None = None) -> None:
-        """Restores a checkpoint; a portable one (``"buffer": None``) leaves the buffer empty."""
+        """Restores a checkpoint; a portable one (``"buffer": None``, or any checkpoint read from
+        ``portable_path``) leaves the buffer empty."""
         source = self.checkpoint_path if source is None else source
         if state.get("format") != FORMAT:
             raise CheckpointError(f"{source}: unknown checkpoint format {state.get('format')!r}.")
         self._check_settings(state["settings"], source)
         self.loss.load_state_dict(state["loss"])
         self.optim.load_state_dict(state["optim"])
-        if state["buffer"] is None:
+        self.run_id = state.get("run_id") or secrets.token_hex(8)  # older checkpoints: a new identity
+        if state["buffer"] is None or source == self.portable_path:
             shutil.rmtree(self.buffer_dir, ignore_errors=True)
             self.rb = self._make_buffer()
         else:
@@ -350,33 +383,54 @@ class ResumableSAC:
         """Resumes from the run directory's checkpoint (returns ``True``), else from the portable
         checkpoint when there is one (returns ``True``; not bit-exact), or starts afresh.
 
-        ``resume=False`` keeps an existing checkpoint and buffer aside (``*.bak-<time>``). A
-        buffer left by a run killed before its first checkpoint is removed.
+        When both exist, the portable checkpoint wins if it is further along (the run went on
+        elsewhere): the run directory's checkpoint and buffer are kept aside (``*.bak-<time>``);
+        a portable checkpoint of another run is refused. ``resume=False`` keeps an existing
+        checkpoint, buffer and portable checkpoint aside (``*.bak-<time>``). A buffer left by a
+        run killed before its first checkpoint is removed.
         """
         remove_temporaries(self.run_dir)
-        start = {}
-        resumed = resume and self.checkpoint_path.exists()
-        portable = (resume and not resumed and self.portable_path is not None and self.portable_path.exists())
-        if resumed:
-            self.load_state_dict(load_checkpoint(self.checkpoint_path))
+        if self.portable_path is not None:
+            remove_temporaries(self.portable_path.parent, name=self.portable_path.name)
+        start, stamp = {}, int(time.time())
+        local = load_checkpoint(self.checkpoint_path) if resume and self.checkpoint_path.exists() else None
+        portable = self._read_portable() if resume and self.portable_path is not None else None
+        if local is not None and portable is not None:
+            self._check_portable_owner(portable, local.get("run_id"), portable["frames"])
+            if portable["frames"] > local["frames"]:
+                torchrl_logger.info(f"{self.portable_path} ({portable['frames']} frames) is further along than "
+                                    f"{self.checkpoint_path} ({local['frames']}): continuing from it; the run "
+                                    f"directory's checkpoint and buffer are kept aside (*.bak-{stamp}).")
+                self._keep_run_dir_aside(stamp)
+                local = None
+            else:
+                portable = None
+        if local is not None:
+            self.load_state_dict(local)
             torchrl_logger.info(f"Resuming {self.run_dir} at {self.frames} frames (chunk {self.chunk}).")
-        elif portable:
-            self.load_state_dict(load_checkpoint(self.portable_path), source=self.portable_path)
+        elif portable is not None:
+            self.load_state_dict(portable, source=self.portable_path)
             start = {"from_portable": str(self.portable_path), "buffer": "empty, refilled by the policy"}
             torchrl_logger.info(f"Continuing from the portable checkpoint {self.portable_path} at {self.frames} "
                                 f"frames (chunk {self.chunk}) with an empty replay buffer: not bit-exact.")
-            resumed = True
         else:
-            stamp = int(time.time())
-            if self.checkpoint_path.exists():
-                keep_aside(self.checkpoint_path, self.run_dir / f"checkpoint.bak-{stamp}.pt")
-                if self.buffer_dir.exists():
-                    keep_aside(self.buffer_dir, self.run_dir / f"buffer.bak-{stamp}")
+            self._keep_run_dir_aside(stamp)
+            if self.portable_path is not None and self.portable_path.exists():
+                keep_aside(self.portable_path, self.portable_path.with_name(
+                    f"{self.portable_path.stem}.bak-{stamp}{self.portable_path.suffix}"))
             shutil.rmtree(self.buffer_dir, ignore_errors=True)
             self.rb = self._make_buffer()
+            self.run_id = secrets.token_hex(8)
+        resumed = local is not None or portable is not None
         self.starts.append({"start_frames": self.frames, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), **start})
         self._clock = time.time()
         return resumed
+
+    def _keep_run_dir_aside(self, stamp: int) -> None:
+        if self.checkpoint_path.exists():
+            keep_aside(self.checkpoint_path, self.run_dir / f"checkpoint.bak-{stamp}.pt")
+            if self.buffer_dir.exists():
+                keep_aside(self.buffer_dir, self.run_dir / f"buffer.bak-{stamp}")
 
     # ---------------------------------------------------------------- training
     def evaluate(self, num_episodes: int, seed: int) -> dict:

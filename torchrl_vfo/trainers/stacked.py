@@ -180,7 +180,10 @@ def check_engine_options(precision: str, optimizer: str, device: torch.device | 
 def cpu_has_bf16_matmul() -> bool:
     """Whether this CPU multiplies bf16 matrices in hardware (AMX tiles or AVX512-BF16), where
     ``precision="bf16"`` is the faster choice; without them bf16 is much slower than fp32."""
-    return bool(torch.cpu._is_amx_tile_supported() or torch.cpu._is_avx512_bf16_supported())
+    probes = [getattr(torch.cpu, name, None) for name in ("_is_amx_tile_supported", "_is_avx512_bf16_supported")]
+    if not all(callable(p) for p in probes):  # private torch APIs: unknown is not slow
+        return True
+    return any(bool(p()) for p in probes)
 
 
 def check_run_index(run: int, num_runs: int) -> int:
