@@ -88,6 +88,21 @@ def test_stopped_loop_resumes_without_redoing_iterations(tmp_path, data_root):
     assert again.returncode == 0 and len(table.rows()) == 3  # no duplicate rows
     assert "iteration 0" not in again.stderr  # nothing trained (fit's progress bar names the iteration)
 
+    # the table travelled, the run directory did not: a finished loop stays finished
+    import shutil
+
+    shutil.rmtree(results / "runs")
+    moved = tiny_loop(data_root, results, *args)
+    assert moved.returncode == 0, moved.stderr[-3000:]
+    assert len(table.rows()) == 3 and not list((results / "runs").glob("*/iter_*"))
+    # a loop whose rows outlived its files is refused, not silently trained again
+    rows = table.rows()
+    table.path.write_text(table.path.read_text().splitlines()[0] + "\n" + "\n".join(
+        table.path.read_text().splitlines()[1:3]) + "\n")  # iterations 0 and 1 of 3
+    lost = tiny_loop(data_root, results, *args)
+    assert lost.returncode != 0 and "holds iteration 0 of the vfo_bin seed 0 loop" in lost.stderr
+    assert "remove this loop's rows from the table" in lost.stderr and len(table.rows()) == 2 < len(rows)
+
 
 def test_killed_loop_continues_at_its_step(tmp_path, data_root):
     """SIGKILL during iteration 0's training: the re-run resumes from its checkpoint's step."""

@@ -267,14 +267,34 @@ class SelfImprovementLoop:
         self.check()
         with exclusive_lock(self.run_dir, what="self-improvement run directory"):
             remove_temporaries(self.run_dir)
+            # a loop whose every iteration is in the table is finished, run directory or not (the
+            # table travels with the results; the datasets and checkpoints may not)
+            finished = all(self.table.has(self.row_of(k)) for k in range(self.iterations))
             for k in range(self.iterations):
+                if finished:
+                    break
                 if not self.done(k):
+                    self._refuse_a_lost_iteration(k)
                     self._iteration(k)
                 if self.stop_after is not None and k >= self.stop_after:
                     break
         mine = {self.table.key(self.row_of(k)) for k in range(self.iterations)}
         rows = [r for r in self.table.rows() if self.table.key(r) in mine]
         return sorted(rows, key=lambda r: r["iteration"])
+
+    def _refuse_a_lost_iteration(self, k: int) -> None:
+        """Iteration ``k`` is in the table but the files that continuing from it needs are gone
+        (its checkpoint and evaluation: another machine, or a deleted run directory). Training it
+        again would give another policy than the one the table reports, and the loop would go on
+        from that one: refused, naming what to do."""
+        it_dir = self.iteration_dir(k)
+        kept = (it_dir / "checkpoint.pt").exists() and (it_dir / "evaluation.json").exists()
+        if self.table.has(self.row_of(k)) and not kept:
+            raise CheckpointError(
+                f"{self.table.path} holds iteration {k} of the {self.algorithm} seed {self.seed} loop, but "
+                f"{it_dir} lacks its checkpoint and evaluation (and the data of iteration {k + 1}), so the loop "
+                "cannot continue from the policy the table reports. Bring its run directory, or remove this "
+                "loop's rows from the table to run it again.")
 
     def _data(self, k: int):
         background, card = load_dataset(self.dataset_path(k), required_keys=("action",))
