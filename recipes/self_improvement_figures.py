@@ -3,7 +3,10 @@
     python recipes/self_improvement_figures.py results/self_improvement/iterations.csv [out.png]
 
 Policy return against iteration per algorithm (mean ± std over seeds), with the seed data's and
-the expert's returns as lines; prints the mean return per algorithm and iteration.
+the expert's returns as lines; prints the mean return per algorithm and iteration, and per
+algorithm the seed data's return, the SIBench improvement at the seed rung (iteration 0 minus
+``D_0``: the paper's proxy) and the self-improvement (the last iteration every seed finished,
+minus ``D_0``), mean ± standard error over seeds.
 """
 from __future__ import annotations
 
@@ -15,7 +18,7 @@ import numpy as np
 
 from torchrl_vfo.evaluation.plots import plot_self_improvement
 from torchrl_vfo.trainers import ALGORITHMS
-from torchrl_vfo.trainers.self_improvement import IterationTable
+from torchrl_vfo.trainers.self_improvement import IterationTable, summarize_iterations
 
 
 def main(argv: list[str]) -> None:
@@ -33,6 +36,13 @@ def main(argv: list[str]) -> None:
     print("| task | algorithm | iteration | seeds | policy return |\n|---|---|---|---|---|")
     for (task, algorithm, k), values in sorted(groups.items()):
         print(f"| {task} | {algorithm} | {k} | {len(values)} | {np.mean(values):.1f} ± {np.std(values):.1f} |")
+    print("\n| task | algorithm | seeds | seed data | iteration 0 − data (proxy) | last iteration | "
+          "last − data | best iteration |\n|---|---|---|---|---|---|---|---|")
+    for g in summarize_iterations(rows):
+        print(f"| {g['task']} | {g['algorithm']} | {g['seeds']} | {g['seed_data_return']:.1f} | "
+              f"{g['proxy_mean']:+.1f} ± {g['proxy_se']:.1f} | {g['last']} | "
+              f"{g['improvement_mean']:+.1f} ± {g['improvement_se']:.1f} | "
+              f"{g['best_iteration']} ({g['best_return']:.1f}) |")
     print(f"figure: {out}")
 
 

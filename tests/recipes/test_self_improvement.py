@@ -2,6 +2,7 @@
 resume, bad input refused before any work, the figure, and the Ray launcher and collector."""
 from __future__ import annotations
 
+import math
 import re
 import subprocess
 import sys
@@ -10,7 +11,11 @@ from pathlib import Path
 import pytest
 
 from torchrl_vfo.data.store import load_dataset
-from torchrl_vfo.trainers.self_improvement import ITERATION_COLUMNS, IterationTable
+from torchrl_vfo.trainers.self_improvement import (
+    ITERATION_COLUMNS,
+    IterationTable,
+    summarize_iterations,
+)
 
 ROOT = Path(__file__).resolve().parents[2]
 RUN = "Hopper-v5_{}_sibench_bc1_scratch_s{}"
@@ -67,6 +72,7 @@ def test_every_algorithm_two_iterations_table_cards_figure(tmp_path, data_root):
                           capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert figs.returncode == 0, figs.stderr[-3000:]
     assert (tmp_path / "again.png").stat().st_size > 0 and "| vfo_bin | 0 |" in figs.stdout
+    assert "last − data" in figs.stdout and "| Hopper-v5 | vfo_bin | 1 |" in figs.stdout
 
 
 def test_stopped_loop_resumes_without_redoing_iterations(tmp_path, data_root):
@@ -210,3 +216,22 @@ def test_previous_init_starts_from_the_last_iteration(tmp_path, data_root):
               for k in (0, 1)]
     assert counts == [4, 8]  # iteration 1 continued iteration 0's updater (weights, optimiser, counter)
     assert {r["init"] for r in IterationTable(results / "iterations.csv").rows()} == {"previous"}
+
+
+def test_summary_counts_only_iterations_every_seed_finished():
+    def row(seed, k, policy, data=50.0):
+        return {"task": "Hopper-v5", "algorithm": "vfo_bin", "seed": float(seed), "seed_data": "bc1",
+                "init": "scratch", "iteration": float(k), "dataset_return": data if k == 0 else 999.0,
+                "policy_return_mean": policy}
+
+    rows = [row(0, 0, 60.0), row(0, 1, 80.0), row(0, 2, 90.0),  # seed 0 is at iteration 2
+            row(1, 0, 40.0), row(1, 1, 100.0),                 # seed 1 still at iteration 1
+            {**row(2, 1, 500.0), "algorithm": "bc"}]           # no iteration 0: no D_0 to compare with
+    (summary,) = summarize_iterations(rows)
+    assert summary["algorithm"] == "vfo_bin" and summary["last"] == 1 and summary["seeds"] == 2
+    assert summary["seed_data_return"] == 50.0  # iteration 0's dataset, not the self-collected ones
+    assert summary["proxy_mean"] == pytest.approx(0.0) and summary["proxy_se"] == pytest.approx(10.0)
+    assert summary["improvement_mean"] == pytest.approx(40.0) and summary["improvement_se"] == pytest.approx(10.0)
+    assert summary["best_iteration"] == 1 and summary["best_return"] == pytest.approx(90.0)
+    (alone,) = summarize_iterations(rows[:3])
+    assert alone["last"] == 2 and alone["improvement_mean"] == pytest.approx(40.0) and math.isnan(alone["improvement_se"])

@@ -367,4 +367,65 @@ def load_json(path: str | Path) -> dict:
         raise CheckpointError(f"{path} is corrupt ({err}); delete it to evaluate the iteration again.") from err
 
 
-__all__ = ["INITS", "ITERATION_COLUMNS", "IterationTable", "SelfImprovementLoop"]
+def summarize_iterations(rows: list[dict]) -> list[dict]:
+    """What a self-improvement table says per (task, algorithm, seed data, init): the seed
+    data's return, the SIBench improvement at the seed rung (iteration 0's policy return minus
+    ``D_0``'s: the paper's proxy, since iteration 0 is a SIBench run on ``D_0``), and the
+    self-improvement (the last iteration's policy return minus ``D_0``'s), each as the mean and
+    standard error over seeds, with the best iteration's mean.
+
+    ``last`` is the last iteration every seed of the group has finished, so a loop still running
+    never mixes iterations; ``seeds`` counts the seeds that reached it.
+
+    Examples:
+        >>> from torchrl_vfo.trainers.self_improvement import summarize_iterations
+        >>> rows = [{"task": "Hopper-v5", "algorithm": "bc", "seed": s, "seed_data": "bc1", "init": "scratch",
+        ...          "iteration": k, "dataset_return": 100.0 if k == 0 else 0.0,
+        ...          "policy_return_mean": 100.0 + 10 * k + s}
+        ...         for s in (0, 1) for k in (0, 1, 2)]
+        >>> out = summarize_iterations(rows)[0]
+        >>> out["last"], out["seeds"], out["improvement_mean"], out["proxy_mean"]
+        (2, 2, 20.5, 0.5)
+        >>> round(out["improvement_se"], 3)
+        0.5
+    """
+    import math
+
+    groups: dict[tuple, dict[int, dict[int, dict]]] = {}
+    for r in rows:
+        key = (r["task"], r["algorithm"], r.get("seed_data", ""), r.get("init", ""))
+        groups.setdefault(key, {}).setdefault(int(float(r["seed"])), {})[int(float(r["iteration"]))] = r
+
+    def mean_se(values):
+        n = len(values)
+        mean = sum(values) / n
+        if n < 2:
+            return mean, float("nan")
+        var = sum((v - mean) ** 2 for v in values) / (n - 1)
+        return mean, math.sqrt(var / n)
+
+    out = []
+    for (task, algorithm, seed_data, init), seeds in sorted(groups.items()):
+        seeds = {s: its for s, its in seeds.items() if 0 in its}  # a seed without iteration 0 has no D_0
+        if not seeds:
+            continue
+        last = min(max(its) for its in seeds.values())
+        done = {s: its for s, its in seeds.items() if all(k in its for k in range(last + 1))}
+        if not done:
+            continue
+        data = [float(its[0]["dataset_return"]) for its in done.values()]
+        proxy = [float(its[0]["policy_return_mean"]) - d for its, d in zip(done.values(), data)]
+        gain = [float(its[last]["policy_return_mean"]) - d for its, d in zip(done.values(), data)]
+        by_iteration = [sum(float(its[k]["policy_return_mean"]) for its in done.values()) / len(done)
+                        for k in range(last + 1)]
+        best = max(range(last + 1), key=by_iteration.__getitem__)
+        row = {"task": task, "algorithm": algorithm, "seed_data": seed_data, "init": init, "seeds": len(done),
+               "last": last, "seed_data_return": sum(data) / len(data), "best_iteration": best,
+               "best_return": by_iteration[best], "last_return": by_iteration[last]}
+        row["proxy_mean"], row["proxy_se"] = mean_se(proxy)
+        row["improvement_mean"], row["improvement_se"] = mean_se(gain)
+        out.append(row)
+    return out
+
+
+__all__ = ["INITS", "ITERATION_COLUMNS", "IterationTable", "SelfImprovementLoop", "summarize_iterations"]
