@@ -38,10 +38,12 @@ def main(argv: list[str]) -> None:
         print(f"| {task} | {algorithm} | {k} | {len(values)} | {np.mean(values):.1f} ± {np.std(values):.1f} |")
     print("\n| task | algorithm | seeds | seed data | iteration 0 − data (proxy) | last iteration | "
           "last − data | best iteration |\n|---|---|---|---|---|---|---|---|")
+    def pm(mean, se):  # one seed has no spread over seeds
+        return f"{mean:+.1f} ± {se:.1f}" if np.isfinite(se) else f"{mean:+.1f} (1 seed)"
+
     for g in summarize_iterations(rows):
         print(f"| {g['task']} | {g['algorithm']} | {g['seeds']} | {g['seed_data_return']:.1f} | "
-              f"{g['proxy_mean']:+.1f} ± {g['proxy_se']:.1f} | {g['last']} | "
-              f"{g['improvement_mean']:+.1f} ± {g['improvement_se']:.1f} | "
+              f"{pm(g['proxy_mean'], g['proxy_se'])} | {g['last']} | {pm(g['improvement_mean'], g['improvement_se'])} | "
               f"{g['best_iteration']} ({g['best_return']:.1f}) |")
     print(f"figure: {out}")
 
