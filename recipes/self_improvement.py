@@ -82,6 +82,7 @@ def make_loop(cfg: DictConfig, algorithm: str, seed: int) -> SelfImprovementLoop
         eval_episodes=cfg.eval.episodes, eval_num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration,
         collector=cfg.collector, collect_num_envs=cfg.collect.num_envs, chunk_episodes=cfg.collect.chunk_episodes,
         collect_kwargs=collect_kwargs, seed_data_name=seed_data, table=cfg.table, stop_after=cfg.stop_after,
+        carry_dir=cfg.carry_dir,
     )
 
 

@@ -15,6 +15,9 @@ episodes: 1000            # collected per iteration; paper: "we collect 1,000 ep
 updates: 20_000           # per iteration; paper: 1e6 (Appendix A), this project's CPU budget (benchmark's)
 init: scratch             # scratch (fresh weights every iteration, the SIBench proxy's reading) | previous
 stop_after: null          # stop after this iteration (run again with null to continue)
+carry_dir: null           # e.g. ${results_dir}/carry: the last finished iteration's checkpoint, evaluation and
+                          # discriminator per loop (small), so a machine with the table and the carry but no
+                          # run directory continues the loop; removed once the loop is finished
 collector: rollout        # rollout (the batched gymnasium stepper, fastest on CPU) | torchrl (Collector) | ray (RayCollector)
 root: ${oc.env:TORCHRL_VFO_DATA,data_cache}
 datasets:                 # how recipes/sibench.py built them (defaults = its defaults)

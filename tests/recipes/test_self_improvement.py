@@ -106,7 +106,7 @@ def test_stopped_loop_resumes_without_redoing_iterations(tmp_path, data_root):
     table.path.write_text(table.path.read_text().splitlines()[0] + "\n" + "\n".join(
         table.path.read_text().splitlines()[1:3]) + "\n")  # iterations 0 and 1 of 3
     lost = tiny_loop(data_root, results, *args)
-    assert lost.returncode != 0 and "holds iteration 0 of the vfo_bin seed 0 loop" in lost.stderr
+    assert lost.returncode != 0 and "holds iteration 1 of the vfo_bin seed 0 loop" in lost.stderr
     assert "remove this loop's rows from the table" in lost.stderr and len(table.rows()) == 2 < len(rows)
 
 
@@ -203,6 +203,32 @@ def test_ray_launcher_and_collector(tmp_path, data_root):
     for seed in (0, 1):
         card = load_dataset(results / "runs" / RUN.format("bc", seed) / "iter_001" / "data")[1]
         assert card["collector"] == "ray" and card["episodes"] == 3
+
+
+@pytest.mark.parametrize("algorithm", ["vfo_bin", "vfo_disc"])
+def test_a_carried_loop_continues_without_its_run_directory(tmp_path, data_root, algorithm):
+    import shutil
+
+    reference, moved = tmp_path / "reference", tmp_path / "moved"
+    args = (f"algorithm={algorithm}", "iterations=3")
+    assert tiny_loop(data_root, reference, *args).returncode == 0
+    carry = moved / "carry"
+    first = tiny_loop(data_root, moved, *args, f"carry_dir={carry}", "stop_after=1")
+    assert first.returncode == 0, first.stderr[-4000:]
+    name = RUN.format(algorithm, 0)
+    assert sorted(p.name for p in (carry / name).iterdir()) == ["iter_001"]  # the last finished iteration only
+    carried = {p.name for p in (carry / name / "iter_001").iterdir()}
+    assert carried == {"checkpoint.pt", "evaluation.json"} | ({"discriminator.pt"} if algorithm == "vfo_disc" else set())
+    shutil.rmtree(moved / "runs")  # another machine: the table and the carry travelled, the datasets did not
+    again = tiny_loop(data_root, moved, *args, f"carry_dir={carry}")
+    assert again.returncode == 0, again.stderr[-4000:]
+    assert "iteration 0" not in again.stderr and "iteration 1 restored from" in again.stdout + again.stderr  # D_2 on
+    want, got = (IterationTable(d / "iterations.csv").rows() for d in (reference, moved))
+    assert len(got) == 3 and [r["policy_return_mean"] for r in got] == [r["policy_return_mean"] for r in want]
+    assert got[2]["dataset_return"] == want[2]["dataset_return"]  # D_2: the same episodes on this CPU
+    assert not (carry / name).exists()  # a finished loop needs no carry
+    assert tiny_loop(data_root, moved, *args, f"carry_dir={carry}").returncode == 0 and len(
+        IterationTable(moved / "iterations.csv").rows()) == 3
 
 
 def test_previous_init_starts_from_the_last_iteration(tmp_path, data_root):

@@ -18,6 +18,13 @@ Each iteration is a resumable unit under ``run_dir/iter_<k>/``::
 and one row of the loop's table (:class:`IterationTable`, ``iterations.csv``). Every stage is
 skipped when its output exists, so a killed loop continues at the iteration, stage and step it
 reached, and nothing finished is redone.
+
+The datasets make a run directory large (~36 MB per HalfCheetah iteration of 200 episodes);
+what continuing needs is small. With ``carry_dir``, the loop keeps there, after each iteration's
+row, a copy of that iteration's checkpoint, evaluation and discriminator (~4.5 MB at 256 units):
+the loop's *carry*. A machine that has the table and the carry but no run directory continues
+the loop: the carried policy collects the next dataset again (the same episodes on a CPU with the
+same kernels, other samples of the same policy elsewhere) and the loop goes on from there.
 """
 from __future__ import annotations
 
@@ -25,6 +32,7 @@ import csv
 import fcntl
 import io
 import json
+import shutil
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -158,6 +166,9 @@ class SelfImprovementLoop:
         table (path): the table rows go to. Defaults to ``run_dir.parent / "iterations.csv"``.
         stop_after (int, optional): stop once this iteration is finished (the loop resumes from
             there when run again with ``stop_after=None``).
+        carry_dir (path, optional): where the loop's carry goes (``carry_dir/<run_dir name>/``: the
+            last finished iteration's checkpoint, evaluation and discriminator; removed once the
+            loop is finished), so that the loop continues on a machine without its run directory.
         Everything else: see the attributes.
 
     Examples:
@@ -197,6 +208,7 @@ class SelfImprovementLoop:
     seed_data_name: str | None = None
     table: str | Path | None = None
     stop_after: int | None = None
+    carry_dir: str | Path | None = None
 
     def __post_init__(self):
         self.run_dir = Path(self.run_dir)
@@ -204,6 +216,8 @@ class SelfImprovementLoop:
         self.table = IterationTable(self.table if self.table is not None else self.run_dir.parent / "iterations.csv")
         if self.seed_data_name is None:
             self.seed_data_name = self.seed_dataset.name
+        if self.carry_dir is not None:
+            self.carry_dir = Path(self.carry_dir)
 
     # ------------------------------------------------------------------ layout
     def iteration_dir(self, k: int) -> Path:
@@ -219,8 +233,17 @@ class SelfImprovementLoop:
 
     def done(self, k: int) -> bool:
         """Iteration ``k`` is finished: its row is in the table and, unless it is the last, ``D_{k+1}``
-        is complete."""
-        return self.table.has(self.row_of(k)) and (k + 1 >= self.iterations or dataset_exists(self.dataset_path(k + 1)))
+        is complete or iteration ``k + 1`` has its row too (its dataset may have stayed on another
+        machine)."""
+        if not self.table.has(self.row_of(k)):
+            return False
+        return (k + 1 >= self.iterations or dataset_exists(self.dataset_path(k + 1))
+                or self.table.has(self.row_of(k + 1)))
+
+    CARRIED = ("checkpoint.pt", "evaluation.json", "discriminator.pt")
+
+    def carry_path(self, k: int) -> Path:
+        return self.carry_dir / self.run_dir.name / f"iter_{k:03d}"
 
     # ------------------------------------------------------------------ checks
     def check(self) -> None:
@@ -270,6 +293,8 @@ class SelfImprovementLoop:
             # a loop whose every iteration is in the table is finished, run directory or not (the
             # table travels with the results; the datasets and checkpoints may not)
             finished = all(self.table.has(self.row_of(k)) for k in range(self.iterations))
+            if not finished:
+                self._restore_carry()
             for k in range(self.iterations):
                 if finished:
                     break
@@ -278,6 +303,8 @@ class SelfImprovementLoop:
                     self._iteration(k)
                 if self.stop_after is not None and k >= self.stop_after:
                     break
+            if self.carry_dir is not None and all(self.table.has(self.row_of(k)) for k in range(self.iterations)):
+                shutil.rmtree(self.carry_dir / self.run_dir.name, ignore_errors=True)  # finished: the table says all
         mine = {self.table.key(self.row_of(k)) for k in range(self.iterations)}
         rows = [r for r in self.table.rows() if self.table.key(r) in mine]
         return sorted(rows, key=lambda r: r["iteration"])
@@ -293,8 +320,41 @@ class SelfImprovementLoop:
             raise CheckpointError(
                 f"{self.table.path} holds iteration {k} of the {self.algorithm} seed {self.seed} loop, but "
                 f"{it_dir} lacks its checkpoint and evaluation (and the data of iteration {k + 1}), so the loop "
-                "cannot continue from the policy the table reports. Bring its run directory, or remove this "
-                "loop's rows from the table to run it again.")
+                "cannot continue from the policy the table reports. Bring its run directory or its carry "
+                "(carry_dir), or remove this loop's rows from the table to run it again.")
+
+    def _write_carry(self, k: int) -> None:
+        """Iteration ``k``'s checkpoint, evaluation and discriminator copied (atomically) to the
+        carry, then the older iterations' copies removed."""
+        if self.carry_dir is None:
+            return
+        for name in self.CARRIED:
+            src = self.iteration_dir(k) / name
+            if src.exists():
+                atomic_write(self.carry_path(k) / name, lambda tmp, src=src: shutil.copyfile(src, tmp))
+        for old in (self.carry_dir / self.run_dir.name).glob("iter_*"):
+            if old.name != self.carry_path(k).name:
+                shutil.rmtree(old, ignore_errors=True)
+
+    def _restore_carry(self) -> None:
+        """The carried iteration copied into a run directory that lacks it (another machine). A
+        carry whose iteration is not in the table (the table is older than the carry) is left
+        unused, with a warning: the table is what says which policy the loop reports."""
+        if self.carry_dir is None or not (self.carry_dir / self.run_dir.name).is_dir():
+            return
+        for carried in sorted((self.carry_dir / self.run_dir.name).glob("iter_*")):
+            k = int(carried.name.split("_")[1])
+            if not self.table.has(self.row_of(k)):
+                torchrl_logger.warning(f"{carried} is not in {self.table.path}: not used.")
+                continue
+            target = self.iteration_dir(k)
+            if (target / "checkpoint.pt").exists() and (target / "evaluation.json").exists():
+                continue
+            for name in self.CARRIED:
+                if (carried / name).exists():
+                    load_checkpoint(carried / name) if name.endswith(".pt") else load_json(carried / name)
+                    atomic_write(target / name, lambda tmp, src=carried / name: shutil.copyfile(src, tmp))
+            torchrl_logger.info(f"{self.run_dir.name}: iteration {k} restored from {carried}.")
 
     def _data(self, k: int):
         background, card = load_dataset(self.dataset_path(k), required_keys=("action",))
@@ -306,6 +366,10 @@ class SelfImprovementLoop:
         it_dir = self.iteration_dir(k)
         it_dir.mkdir(parents=True, exist_ok=True)
         remove_temporaries(it_dir)
+        if self.table.has(self.row_of(k)) and (it_dir / "evaluation.json").exists():
+            # trained, evaluated and in the table (a kill during collection, or a carried iteration
+            # whose D_k stayed elsewhere): only D_{k+1} is missing
+            return self._collect_only(k)
         expert, expert_card = load_dataset(self.expert["observations"])
         actions = load_dataset(self.expert["actions"])[0] if spec.expert_actions else None
         background, card = self._data(k)
@@ -341,6 +405,30 @@ class SelfImprovementLoop:
             torchrl_logger.info(f"{spec.label} {self.task} seed {self.seed} iteration {k}: policy "
                                 f"{row['policy_return_mean']:.1f} ± {row['policy_return_std']:.1f} "
                                 f"(data {row['dataset_return']:.1f})")
+        self._write_carry(k)
+        self._collect(k, actor, discriminator)
+
+    def _collect_only(self, k: int) -> None:
+        """``D_{k+1}`` collected by iteration ``k``'s policy as its checkpoint holds it."""
+        spec = algorithm_spec(self.algorithm)
+        checkpoint = self.iteration_dir(k) / "checkpoint.pt"
+        if not checkpoint.exists():
+            raise CheckpointError(f"{checkpoint} is missing: iteration {k}'s policy cannot collect D_{k + 1}.")
+        torch.manual_seed(self.seed + 7919 * k)
+        updater, actor = self.build()
+        updater.load_state_dict(load_checkpoint(checkpoint)["updater"])
+        discriminator = None
+        if spec.reward in ("disc", "log_ratio"):
+            path = self.iteration_dir(k) / "discriminator.pt"
+            if not path.exists():
+                raise CheckpointError(f"{path} is missing: the reward of D_{k + 1} needs iteration {k}'s discriminator.")
+            discriminator = self.make_discriminator()
+            pretrained_discriminator(discriminator, path, None, self.discriminator_steps, lr=self.lr)
+        self._write_carry(k)
+        self._collect(k, actor, discriminator)
+
+    def _collect(self, k: int, actor, discriminator) -> None:
+        spec = algorithm_spec(self.algorithm)
         if k + 1 < self.iterations:
             transform = None
             if discriminator is not None:
