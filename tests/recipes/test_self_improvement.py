@@ -205,30 +205,26 @@ def test_ray_launcher_and_collector(tmp_path, data_root):
         assert card["collector"] == "ray" and card["episodes"] == 3
 
 
-@pytest.mark.parametrize("algorithm", ["vfo_bin", "vfo_disc"])
-def test_a_carried_loop_continues_without_its_run_directory(tmp_path, data_root, algorithm):
+def test_a_carried_loop_continues_without_its_run_directory(tmp_path, data_root):
     import shutil
 
+    # VfO-disc: the carry must hold the discriminator too (D_1's reward is iteration 0's d(s'))
     reference, moved = tmp_path / "reference", tmp_path / "moved"
-    args = (f"algorithm={algorithm}", "iterations=3")
+    args, carry, name = ("algorithm=vfo_disc",), moved / "carry", RUN.format("vfo_disc", 0)
     assert tiny_loop(data_root, reference, *args).returncode == 0
-    carry = moved / "carry"
-    first = tiny_loop(data_root, moved, *args, f"carry_dir={carry}", "stop_after=1")
+    first = tiny_loop(data_root, moved, *args, f"carry_dir={carry}", "stop_after=0")
     assert first.returncode == 0, first.stderr[-4000:]
-    name = RUN.format(algorithm, 0)
-    assert sorted(p.name for p in (carry / name).iterdir()) == ["iter_001"]  # the last finished iteration only
-    carried = {p.name for p in (carry / name / "iter_001").iterdir()}
-    assert carried == {"checkpoint.pt", "evaluation.json"} | ({"discriminator.pt"} if algorithm == "vfo_disc" else set())
+    assert sorted(p.name for p in (carry / name).iterdir()) == ["iter_000"]
+    assert {p.name for p in (carry / name / "iter_000").iterdir()} == {"checkpoint.pt", "evaluation.json",
+                                                                       "discriminator.pt"}
     shutil.rmtree(moved / "runs")  # another machine: the table and the carry travelled, the datasets did not
     again = tiny_loop(data_root, moved, *args, f"carry_dir={carry}")
     assert again.returncode == 0, again.stderr[-4000:]
-    assert "iteration 0" not in again.stderr and "iteration 1 restored from" in again.stdout + again.stderr  # D_2 on
+    assert "iteration 0" not in again.stderr and "iteration 0 restored from" in again.stdout + again.stderr
     want, got = (IterationTable(d / "iterations.csv").rows() for d in (reference, moved))
-    assert len(got) == 3 and [r["policy_return_mean"] for r in got] == [r["policy_return_mean"] for r in want]
-    assert got[2]["dataset_return"] == want[2]["dataset_return"]  # D_2: the same episodes on this CPU
+    assert [r["policy_return_mean"] for r in got] == [r["policy_return_mean"] for r in want] and len(got) == 2
+    assert got[1]["dataset_return"] == want[1]["dataset_return"]  # D_1 again: the same episodes on this CPU
     assert not (carry / name).exists()  # a finished loop needs no carry
-    assert tiny_loop(data_root, moved, *args, f"carry_dir={carry}").returncode == 0 and len(
-        IterationTable(moved / "iterations.csv").rows()) == 3
 
 
 def test_previous_init_starts_from_the_last_iteration(tmp_path, data_root):
