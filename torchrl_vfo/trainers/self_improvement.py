@@ -242,8 +242,12 @@ class SelfImprovementLoop:
 
     CARRIED = ("checkpoint.pt", "evaluation.json", "discriminator.pt")
 
+    def loop_carry(self) -> Path:
+        """This loop's carry: ``carry_dir/<run_dir name>/``."""
+        return self.carry_dir / self.run_dir.name
+
     def carry_path(self, k: int) -> Path:
-        return self.carry_dir / self.run_dir.name / f"iter_{k:03d}"
+        return self.loop_carry() / f"iter_{k:03d}"
 
     # ------------------------------------------------------------------ checks
     def check(self) -> None:
@@ -304,7 +308,7 @@ class SelfImprovementLoop:
                 if self.stop_after is not None and k >= self.stop_after:
                     break
             if self.carry_dir is not None and all(self.table.has(self.row_of(k)) for k in range(self.iterations)):
-                shutil.rmtree(self.carry_dir / self.run_dir.name, ignore_errors=True)  # finished: the table says all
+                shutil.rmtree(self.loop_carry(), ignore_errors=True)  # finished: the table says all
         mine = {self.table.key(self.row_of(k)) for k in range(self.iterations)}
         rows = [r for r in self.table.rows() if self.table.key(r) in mine]
         return sorted(rows, key=lambda r: r["iteration"])
@@ -332,7 +336,7 @@ class SelfImprovementLoop:
             src = self.iteration_dir(k) / name
             if src.exists():
                 atomic_write(self.carry_path(k) / name, lambda tmp, src=src: shutil.copyfile(src, tmp))
-        for old in (self.carry_dir / self.run_dir.name).glob("iter_*"):
+        for old in self.loop_carry().glob("iter_*"):
             if old.name != self.carry_path(k).name:
                 shutil.rmtree(old, ignore_errors=True)
 
@@ -340,9 +344,9 @@ class SelfImprovementLoop:
         """The carried iteration copied into a run directory that lacks it (another machine). A
         carry whose iteration is not in the table (the table is older than the carry) is left
         unused, with a warning: the table is what says which policy the loop reports."""
-        if self.carry_dir is None or not (self.carry_dir / self.run_dir.name).is_dir():
+        if self.carry_dir is None or not self.loop_carry().is_dir():
             return
-        for carried in sorted((self.carry_dir / self.run_dir.name).glob("iter_*")):
+        for carried in sorted(self.loop_carry().glob("iter_*")):
             k = int(carried.name.split("_")[1])
             if not self.table.has(self.row_of(k)):
                 torchrl_logger.warning(f"{carried} is not in {self.table.path}: not used.")
