@@ -61,7 +61,7 @@ INITS = ("scratch", "previous")
 ITERATION_COLUMNS = (
     "task", "algorithm", "seed", "iteration", "dataset_return", "dataset_return_std", "policy_return_mean",
     "policy_return_std", "updates", "episodes", "eval_episodes", "expert_return", "seed_data", "init",
-    "wall_time_s",
+    "wall_time_s",  # the process that finished the iteration: a resumed one counts only its last part
 )
 ITERATION_KEY = ("task", "algorithm", "seed", "seed_data", "init", "iteration")
 
