@@ -1,11 +1,19 @@
 from __future__ import annotations
 
+import os
+
 import pytest
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded
 
 OBS, ACT = 3, 2
+
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # one pytest-xdist worker per core: each at one thread, and so is every process it starts
+    # (two 2-thread torch processes on two cores run many times slower than one each)
+    os.environ["OMP_NUM_THREADS"] = "1"
+    torch.set_num_threads(1)
 
 
 @pytest.fixture(autouse=True)
