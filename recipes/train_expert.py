@@ -10,6 +10,10 @@ fixed ``threads``. ``resume=false`` keeps an old checkpoint aside and starts afr
 (a few MB, small enough to commit); the same command on a machine without ``output.dir``
 continues from it, with a refilled buffer (not bit-exact).
 
+``output.policy=best`` (the default) exports the actor of the highest evaluation during
+training (``eval.episodes`` episodes on seeds ``eval.seed + i``), ``last`` the actor at
+``total_frames``; the card evaluates the exported one on the unseen seeds ``eval.final_seed + i``
+and, with ``best``, the last actor beside it.
 The exported checkpoint holds only the actor's weights (``torch.load(..., weights_only=True)``
 loads it) and a JSON card with the settings, the training command, frames, wall time and the
 evaluations.
@@ -74,13 +78,18 @@ def train(cfg: DictConfig, settings: SACSettings) -> None:
 
     trainer.train(logger, progress=progress)
     pbar.close()
-    final = trainer.evaluate(cfg.eval.final_episodes, seed=cfg.eval.final_seed)
+    actor = trainer.policy(cfg.output.policy)
+    final = trainer.evaluate(cfg.eval.final_episodes, seed=cfg.eval.final_seed, actor=actor)
+    # the last actor on the same unseen seeds, beside the chosen one (the card shows what choosing cost)
+    last = (trainer.evaluate(cfg.eval.final_episodes, seed=cfg.eval.final_seed)
+            if actor is not trainer.actor else None)
     card = trainer.card(final, command="python recipes/train_expert.py " + " ".join(sys.argv[1:]),
-                        seed=cfg.eval.final_seed, config=OmegaConf.to_container(cfg, resolve=True))
-    save_expert(out_dir, trainer.actor, card)
+                        seed=cfg.eval.final_seed, config=OmegaConf.to_container(cfg, resolve=True),
+                        policy=cfg.output.policy, last=last)
+    save_expert(out_dir, actor, card)
     if cfg.output.export_to:
-        save_expert(Path(cfg.output.export_to), trainer.actor, card)
-    print(json.dumps({k: card[k] for k in ("task", "frames", "return_mean", "return_std", "train_time_s")},
+        save_expert(Path(cfg.output.export_to), actor, card)
+    print(json.dumps({k: card[k] for k in ("task", "frames", "return_mean", "return_std", "train_time_s", "selected")},
                      allow_nan=False))
 
 

@@ -489,6 +489,7 @@ TRAIN_EXPERT = {
     "resume": boolean(),
     "output.dir": string(),
     "output.export_to": OPTIONAL_PATH,
+    "output.policy": choice("best", "last"),
     "logger.backend": choice(*LOGGERS, optional=True),
     "threads": NON_NEGATIVE,
 }

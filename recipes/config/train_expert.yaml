@@ -38,6 +38,10 @@ resume: true   # re-running the same command continues a killed run; false: keep
 output:
   dir: experts_out/${env.task}
   export_to: null   # e.g. torchrl_vfo/data/experts to install the checkpoint + card
+  # the actor the card evaluates and the export holds: best (the weights of the highest eval.episodes
+  # evaluation during training, on seeds eval.seed + i; the card's own evaluation is on the unseen
+  # eval.final_seed + i, so the selection does not inflate it) | last (the actor at total_frames)
+  policy: best
 logger:
   backend: csv
   project_name: torchrl_vfo

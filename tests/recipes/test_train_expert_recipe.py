@@ -6,6 +6,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import torch
+
+from torchrl_vfo.checkpoint import load_checkpoint
 from torchrl_vfo.data import load_expert
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -25,3 +28,11 @@ def test_train_expert_exports_checkpoint_and_card(tmp_path):
     assert card["eval_episodes"] == 1 and "train_expert.py" in card["command"]
     actor, loaded_card = load_expert("HalfCheetah-v5", tmp_path / "experts")
     assert loaded_card["return_mean"] == card["return_mean"]
+    # the default export is the best evaluation's actor, evaluated beside the last one
+    best = load_checkpoint(tmp_path / "run" / "checkpoint.pt")["best"]
+    assert card["selected"]["policy"] == "best" and card["selected"]["frames"] == best["frames"]
+    assert best["return_mean"] == max(e["return_mean"] for e in card["eval_history"])
+    exported = torch.load(tmp_path / "experts" / "HalfCheetah-v5.pt", weights_only=True)
+    assert exported.keys() == best["actor"].keys()
+    assert all(torch.equal(exported[k], best["actor"][k]) for k in exported)
+    assert set(card["last_actor"]) == {"return_mean", "return_std"}

@@ -78,7 +78,7 @@ def test_killed_run_resumes_bitwise(tmp_path):
     for key in actors[0]:
         assert torch.equal(actors[0][key], actors[1][key]), key
     ckpts = [load_checkpoint(d / "checkpoint.pt") for d in (killed, straight)]
-    for part in ("loss", "optim", "rng", "env_seeds", "eval_history", "frames", "buffer"):
+    for part in ("loss", "optim", "rng", "env_seeds", "eval_history", "frames", "buffer", "best"):
         assert _equal(ckpts[0][part], ckpts[1][part]), part
     buffers = [TensorDict.load_memmap(d / "buffer") for d in (killed, straight)]
     assert ckpts[0]["buffer"]["len"] == BUFFER  # wrapped
@@ -179,6 +179,40 @@ def test_a_run_continues_from_its_portable_checkpoint_with_a_refilled_buffer(tmp
     portable.write_bytes(b"not a checkpoint")
     with pytest.raises(CheckpointError, match="corrupt"):
         ResumableSAC(_tiny(**settings), tmp_path / "d", portable_path=portable).start()
+
+
+def test_the_best_actor_is_kept_with_its_evaluation_and_travels(tmp_path):
+    portable = tmp_path / "carry" / "Hopper-v5.pt"
+    settings = _tiny(total_frames=150, frames_per_batch=25, eval_every_frames=50)
+    trainer = ResumableSAC(settings, tmp_path / "a", portable_path=portable)
+    trainer.start()
+    assert trainer.best is None and trainer.policy("best") is trainer.actor
+    returns, seen = iter([1.0, 5.0, 2.0]), []
+
+    def evaluate(num_episodes, seed, actor=None):  # scripted returns; the weights each one saw
+        seen.append({k: v.clone() for k, v in trainer.actor.state_dict().items()})
+        return {"return_mean": next(returns), "return_std": 0.5, "num_episodes": num_episodes}
+
+    trainer.evaluate = evaluate
+    trainer.train()
+    assert [e["frames"] for e in trainer.eval_history] == [50, 100, 150]
+    assert trainer.best["frames"] == 100 and trainer.best["return_mean"] == 5.0
+    best = trainer.policy("best")
+    assert best is not trainer.actor
+    for key, value in best.state_dict().items():
+        assert torch.equal(value, seen[1][key]), key  # the weights the 5.0 evaluation saw
+    assert any(not torch.equal(v, seen[1][k]) for k, v in trainer.actor.state_dict().items())
+    assert trainer._selected("best") == {"policy": "best", "frames": 100,
+                                         "training_eval": {"return_mean": 5.0, "return_std": 0.5}}
+    with pytest.raises(ValueError, match="'last' or 'best'"):
+        trainer.policy("mode")
+
+    # resumed from its checkpoint, and on a machine with only the portable file: the same best
+    for run_dir in (tmp_path / "a", tmp_path / "b"):
+        again = ResumableSAC(settings, run_dir, portable_path=portable)
+        assert again.start() is True and again.best["frames"] == 100
+        for key, value in again.policy("best").state_dict().items():
+            assert torch.equal(value, seen[1][key]), key
 
 
 def test_settings_refuse_a_buffer_smaller_than_the_random_frames():

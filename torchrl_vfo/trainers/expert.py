@@ -8,8 +8,9 @@ directory, and checkpoints at the end of every chunk of ``checkpoint_every_frame
 * ``checkpoint.pt`` (written atomically, loaded with ``weights_only=True``): the loss's state
   (actor, both critics, target critics, ``log_alpha``), the optimiser (Adam moments of every
   parameter, ``log_alpha``'s included), the RNG states (torch, numpy, python), the seeds of the
-  environments so far, the frame count, the evaluation history, the wall time and the buffer's
-  write cursor, length and sampler state.
+  environments so far, the frame count, the evaluation history, the wall time, the buffer's
+  write cursor, length and sampler state, and the *best* actor so far (:attr:`ResumableSAC.best`:
+  the actor's weights at the evaluation with the highest mean return, and that evaluation).
 * ``buffer/``: the replay buffer itself (:class:`~torchrl.data.LazyMemmapStorage`), written in
   place and never copied. The rows the next chunk will overwrite are saved in the checkpoint
   (an undo log of at most ``checkpoint_every_frames`` rows), so a run killed mid-chunk restores
@@ -38,6 +39,7 @@ files), so a portable file is never overwritten by another run, nor by a run beh
 """
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 import random
@@ -255,6 +257,10 @@ class ResumableSAC:
         self.eval_history: list[dict] = []
         self.starts: list[dict] = []  # each start of the command: the frames it began at, and when
         self.train_time_s = 0.0
+        # the actor at the highest-scoring evaluation so far: {"frames", "return_mean",
+        # "return_std", "actor": state_dict}; SAC's returns swing between evaluations (Hopper's
+        # 5-episode evaluations went 2588 -> 1979 in 25k frames), so the last actor is not the best
+        self.best: dict | None = None
         self.run_id: str | None = None  # made at a fresh start, kept by every checkpoint of the run
         self._clock = time.time()
         self.last_metrics: dict = {}
@@ -312,6 +318,7 @@ class ResumableSAC:
             "optim": self.optim.state_dict(), "rng": rng_state(), "env_seeds": list(self.env_seeds),
             "buffer": None if portable else self._buffer_state(), "eval_history": list(self.eval_history),
             "train_time_s": self.train_time_s, "starts": list(self.starts), "run_id": self.run_id,
+            "best": self.best,
         }
 
     def save(self) -> Path:
@@ -377,6 +384,7 @@ class ResumableSAC:
         self.env_seeds, self.eval_history = list(state["env_seeds"]), list(state["eval_history"])
         self.train_time_s = float(state["train_time_s"])
         self.starts = list(state["starts"] if "starts" in state else state["sessions"])  # older checkpoints
+        self.best = state.get("best")  # None in checkpoints from before best-actor tracking
         set_rng_state(state["rng"])
 
     def start(self, resume: bool = True) -> bool:
@@ -433,10 +441,11 @@ class ResumableSAC:
                 keep_aside(self.buffer_dir, self.run_dir / f"buffer.bak-{stamp}")
 
     # ---------------------------------------------------------------- training
-    def evaluate(self, num_episodes: int, seed: int) -> dict:
-        """Returns of ``num_episodes`` episodes of the actor (``settings.eval_exploration``)."""
-        return evaluate_policy(self.settings.task, self.actor, num_episodes, seed=seed,
-                               exploration=self.settings.eval_exploration)
+    def evaluate(self, num_episodes: int, seed: int, actor=None) -> dict:
+        """Returns of ``num_episodes`` episodes of ``actor`` (default: the live actor) with
+        ``settings.eval_exploration``."""
+        return evaluate_policy(self.settings.task, self.actor if actor is None else actor, num_episodes,
+                               seed=seed, exploration=self.settings.eval_exploration)
 
     def _update(self, num_updates: int) -> dict:
         out = None
@@ -450,6 +459,24 @@ class ResumableSAC:
             poll_threads()
         return {} if out is None else {f"train/{k}": float(out[k].detach())
                                        for k in ("loss_actor", "loss_qvalue", "alpha")}
+
+    def _keep_if_best(self, evaluation: dict) -> None:
+        """Keeps the actor's weights with ``evaluation`` when it beats every earlier one."""
+        if self.best is None or evaluation["return_mean"] > self.best["return_mean"]:
+            actor = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
+            self.best = {**evaluation, "actor": actor}
+
+    def policy(self, which: str = "last"):
+        """The actor to export: ``"last"`` (the live actor) or ``"best"`` (a copy holding the
+        weights of the highest-scoring evaluation, :attr:`best`; the live actor when no
+        evaluation has been made yet)."""
+        if which not in ("last", "best"):
+            raise ValueError(f"which={which!r}: expected 'last' or 'best'.")
+        if which == "last" or self.best is None:
+            return self.actor
+        actor = copy.deepcopy(self.actor)
+        actor.load_state_dict(self.best["actor"])
+        return actor
 
     def run_chunk(self, logger=None) -> None:
         """Collects and trains on one chunk (up to ``checkpoint_every_frames`` frames)."""
@@ -480,6 +507,7 @@ class ResumableSAC:
                     result = self.evaluate(s.eval_episodes, s.eval_seed)
                     self.eval_history.append({"frames": self.frames, "return_mean": result["return_mean"],
                                               "return_std": result["return_std"]})
+                    self._keep_if_best(self.eval_history[-1])
                     metrics["eval/return_mean"] = result["return_mean"]
                 self.last_metrics = metrics
                 if logger is not None:
@@ -503,9 +531,19 @@ class ResumableSAC:
                 progress(self)
         return self
 
-    def card(self, final: dict, *, command: str, seed: int, config: dict | None = None) -> dict:
+    def _selected(self, policy: str) -> dict:
+        if policy == "best" and self.best is not None:
+            return {"policy": "best", "frames": self.best["frames"],
+                    "training_eval": {k: self.best[k] for k in ("return_mean", "return_std")}}
+        return {"policy": "last", "frames": self.frames}
+
+    def card(self, final: dict, *, command: str, seed: int, config: dict | None = None,
+             policy: str = "last", last: dict | None = None) -> dict:
         """The expert's card: settings, training command, frames, wall time, the evaluation
-        history and the final evaluation ``final`` (:meth:`evaluate` over seeds ``seed + i``)."""
+        history and the final evaluation ``final`` (:meth:`evaluate` of the exported actor over
+        seeds ``seed + i``). ``policy``: which actor was exported (:meth:`policy`); the card's
+        ``selected`` names it with the frames and the training evaluation it was chosen at, and
+        ``last``, the last actor's evaluation on the same seeds, goes in ``last_actor`` beside it."""
         import torchrl
 
         s = self.settings
@@ -524,6 +562,8 @@ class ResumableSAC:
             "train_time_s": round(self.train_time_s, 1),
             "starts": list(self.starts),
             "eval_history": list(self.eval_history),
+            "selected": self._selected(policy),
+            **({"last_actor": {k: last[k] for k in ("return_mean", "return_std")}} if last is not None else {}),
             "versions": {"torch": torch.__version__, "torchrl": torchrl.__version__},
             "command": command,
         }
