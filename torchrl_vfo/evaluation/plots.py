@@ -1,6 +1,7 @@
 """Figures people look at: learning curves and dataset return distributions (PNG)."""
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 from torchrl_vfo.checkpoint import atomic_write
@@ -150,6 +151,27 @@ def plot_runs(
     return _finish_returns_figure(plt, fig, ax, path, background_return, expert_return, title)
 
 
+def success_rate(outcomes) -> tuple[float, float]:
+    """The success rate of 0/1 ``outcomes`` and the half-width of its 95% interval (normal
+    approximation to the binomial, ``1.96 * sqrt(p (1 - p) / n)``).
+
+    Examples:
+        >>> from torchrl_vfo.evaluation.plots import success_rate
+        >>> rate, half = success_rate([1.0] * 41 + [0.0] * 9)
+        >>> round(rate, 2), round(half, 3)
+        (0.82, 0.106)
+        >>> success_rate([])
+        Traceback (most recent call last):
+        ...
+        ValueError: success_rate of no episodes
+    """
+    outcomes = [float(x) for x in outcomes]
+    if not outcomes:
+        raise ValueError("success_rate of no episodes")
+    p = sum(outcomes) / len(outcomes)
+    return p, 1.96 * math.sqrt(p * (1 - p) / len(outcomes))
+
+
 def plot_return_distributions(
     panels: dict[str, list[dict]],
     path: str | Path,
@@ -157,17 +179,26 @@ def plot_return_distributions(
     expert_returns: dict[str, float] | None = None,
     level_name: str = "BC demonstrations d",
     title: str = "",
+    success: bool | None = None,
 ) -> Path:
     """The paper's Figure 1: the episode-return distribution of every dataset of a ladder (or
     bimodal sweep), one violin per level, one panel per task, with the expert's return as a
     reference line. ``panels`` maps a panel title (task) to rows with ``level`` and
     ``episode_returns`` (what :func:`~torchrl_vfo.data.sibench.build_ladder` returns).
 
+    A panel whose returns are all 0 or 1 (a sparse success reward that ends the episode, as on
+    the robosuite tasks) is drawn as the success rate per level with its 95% binomial interval
+    (normal approximation) instead: a violin of two values shows little but its kernel's width.
+    ``success=True`` / ``False`` forces either drawing for every panel.
+
     Examples:
         >>> import tempfile
         >>> from torchrl_vfo.evaluation import plot_return_distributions
         >>> rows = [{"level": 1, "episode_returns": [0.0, 1.0]}, {"level": 2, "episode_returns": [2.0, 3.0]}]
         >>> plot_return_distributions({"task": rows}, tempfile.mkdtemp() + "/f.png").suffix
+        '.png'
+        >>> lift = [{"level": d, "episode_returns": [0.0, 1.0, 1.0]} for d in (1, 2)]  # success rates
+        >>> plot_return_distributions({"Lift": lift}, tempfile.mkdtemp() + "/s.png").suffix
         '.png'
     """
     plt = _pyplot()
@@ -176,8 +207,15 @@ def plot_return_distributions(
     fig, axes = plt.subplots(1, len(panels), figsize=(4.5 * len(panels), 3.8), squeeze=False)
     for ax, (name, rows) in zip(axes[0], panels.items()):
         positions = list(range(len(rows)))
-        data = [r["episode_returns"] for r in rows]
-        ax.violinplot(data, positions=positions, showmeans=True, showextrema=True)
+        data = [[float(x) for x in r["episode_returns"]] for r in rows]
+        binary = success if success is not None else all(x in (0.0, 1.0) for d in data for x in d)
+        if binary:
+            rates, half = zip(*(success_rate(d) for d in data))
+            ax.bar(positions, rates, color="tab:blue", alpha=0.35)
+            ax.errorbar(positions, rates, yerr=half, fmt="o", color="tab:blue", capsize=3)
+            ax.set_ylim(-0.02, 1.05)
+        else:
+            ax.violinplot(data, positions=positions, showmeans=True, showextrema=True)
         ax.set_xticks(positions)
         ax.set_xticklabels(
             [f"{r['level']:.2f}" if isinstance(r["level"], float) else str(r["level"]) for r in rows]
@@ -187,7 +225,7 @@ def plot_return_distributions(
             ax.legend(loc="best")
         ax.set_title(name)
         ax.set_xlabel(level_name)
-        ax.set_ylabel("episode return")
+        ax.set_ylabel("success rate (95% interval)" if binary else "episode return")
         ax.grid(alpha=0.3)
     return _finish_panels(plt, fig, path, title)
 
