@@ -1,5 +1,5 @@
 """What the end-to-end tests of recipes/vfo_offline.py share: tiny settings and the recipe run in
-a subprocess (their tiny expert is the ``expert_dir`` fixture of ``conftest.py`` here)."""
+a subprocess (their tiny expert is the ``expert_dir`` fixture of ``tests/conftest.py``)."""
 from __future__ import annotations
 
 import os
