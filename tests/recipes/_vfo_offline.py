@@ -1,5 +1,5 @@
 """What the end-to-end tests of recipes/vfo_offline.py share: tiny settings and the recipe run in
-a subprocess (their tiny expert is the ``expert_dir`` fixture of ``tests/conftest.py``)."""
+a subprocess (their expert directory is ``tests/conftest.py``'s ``tiny_experts``)."""
 from __future__ import annotations
 
 import os

@@ -10,12 +10,12 @@ from _vfo_offline import run
 
 
 @pytest.mark.parametrize("reward", ["bin", "disc", "env"])
-def test_seeds_train_stacked_in_one_process_and_each_resumes_alone(tmp_path, expert_dir, reward):
+def test_seeds_train_stacked_in_one_process_and_each_resumes_alone(tmp_path, tiny_experts, reward):
     """env.seeds: one stacked job, one directory per seed (results, curve, logs, a single-run
     checkpoint + config that a one-seed run resumes), and a summary over the seeds."""
     from torchrl_vfo.checkpoint import load_checkpoint
 
-    proc = run(tmp_path, expert_dir, "env.seeds=[3,5]", "optim.steps=10", "eval.every=5",
+    proc = run(tmp_path, tiny_experts, "env.seeds=[3,5]", "optim.steps=10", "eval.every=5",
                f"loss.reward={reward}")
     out = tmp_path / "out"
     group = json.loads((out / "results.json").read_text())
@@ -32,29 +32,29 @@ def test_seeds_train_stacked_in_one_process_and_each_resumes_alone(tmp_path, exp
     rows = [r["return_mean"] for r in group["runs"]]
     assert rows[0] != rows[1], "two seeds, two policies"
     # the job resumes from its own checkpoint ...
-    run(tmp_path, expert_dir, "env.seeds=[3,5]", "optim.steps=15", "eval.every=5", f"loss.reward={reward}")
+    run(tmp_path, tiny_experts, "env.seeds=[3,5]", "optim.steps=15", "eval.every=5", f"loss.reward={reward}")
     res = json.loads((out / "seed_5" / "results.json").read_text())
     assert [h["step"] for h in res["history"]] == [5, 10, 15]
     # ... and one seed's directory resumes as a one-seed run
     if reward == "bin":
-        run(tmp_path, expert_dir, "env.seed=5", "optim.steps=20", "eval.every=5", out="out/seed_5")
+        run(tmp_path, tiny_experts, "env.seed=5", "optim.steps=20", "eval.every=5", out="out/seed_5")
         res = json.loads((out / "seed_5" / "results.json").read_text())
         assert res["steps"] == 20 and [h["step"] for h in res["history"]] == [5, 10, 15, 20]
         # the stacked job re-run (re-evaluated at its own step 15) keeps that progress aside
-        run(tmp_path, expert_dir, "env.seeds=[3,5]", "optim.steps=15", "eval.every=5")
+        run(tmp_path, tiny_experts, "env.seeds=[3,5]", "optim.steps=15", "eval.every=5")
         kept = list((out / "seed_5").glob("checkpoint.pt.bak-*"))
         assert len(kept) == 1 and load_checkpoint(kept[0])["step"] == 20
         assert load_checkpoint(out / "seed_5" / "checkpoint.pt")["step"] == 15
         assert not list((out / "seed_3").glob("checkpoint.pt.bak-*")), "an unchanged run is rewritten in place"
 
 
-def test_stacked_bf16_and_one_seed_stacked(tmp_path, expert_dir):
-    run(tmp_path, expert_dir, "env.seeds=[0]", "precision=bf16", "optim.steps=6", "eval.every=6")
+def test_stacked_bf16_and_one_seed_stacked(tmp_path, tiny_experts):
+    run(tmp_path, tiny_experts, "env.seeds=[0]", "precision=bf16", "optim.steps=6", "eval.every=6")
     res = json.loads((tmp_path / "out" / "seed_0" / "results.json").read_text())
     assert res["precision"] == "bf16" and res["steps"] == 6 and res["stacked_runs"] == 1
 
 
-def test_a_one_seed_run_is_its_seed_of_a_stacked_job(tmp_path, expert_dir):
+def test_a_one_seed_run_is_its_seed_of_a_stacked_job(tmp_path, tiny_experts):
     """A one-seed run draws the batches its seed draws in a stacked job, from the same initial
     weights: env.seed=5, env.seeds=[5] and env.seeds=[3,5]'s seed 5 train the same run (to the
     rounding of the stacked engine's batched GEMMs), and a stacked run exported at step 6 goes on
@@ -66,11 +66,11 @@ def test_a_one_seed_run_is_its_seed_of_a_stacked_job(tmp_path, expert_dir):
         return {k: v for k, v in state.items() if k.startswith("actor_network_params")}
 
     common = ("optim.steps=12", "eval.every=6")
-    run(tmp_path, expert_dir, "env.seed=5", *common, out="single")
-    run(tmp_path, expert_dir, "env.seeds=[5]", *common, out="k1")
-    run(tmp_path, expert_dir, "env.seeds=[3,5]", *common, out="k2")
-    run(tmp_path, expert_dir, "env.seeds=[5]", "optim.steps=6", "eval.every=6", out="half")
-    run(tmp_path, expert_dir, "env.seed=5", *common, out="half/seed_5")
+    run(tmp_path, tiny_experts, "env.seed=5", *common, out="single")
+    run(tmp_path, tiny_experts, "env.seeds=[5]", *common, out="k1")
+    run(tmp_path, tiny_experts, "env.seeds=[3,5]", *common, out="k2")
+    run(tmp_path, tiny_experts, "env.seeds=[5]", "optim.steps=6", "eval.every=6", out="half")
+    run(tmp_path, tiny_experts, "env.seed=5", *common, out="half/seed_5")
     ref = actor(tmp_path / "single" / "checkpoint.pt")
     for other in ("k1/seed_5", "k2/seed_5", "half/seed_5"):
         torch.testing.assert_close(actor(tmp_path / other / "checkpoint.pt"), ref, atol=1e-6, rtol=1e-5, msg=other)
