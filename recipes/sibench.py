@@ -46,6 +46,7 @@ from torchrl_vfo.data.sibench import (
     build_bimodal,
     build_ladder,
     check_levels,
+    default_bc_steps,
     default_demos_episodes,
     default_levels,
     format_table,
@@ -63,13 +64,14 @@ sys.path.insert(0, str(Path(__file__).parent))
 import validation  # noqa: E402
 
 
-def task_settings(cfg: DictConfig, task: str) -> tuple[int, list[int]]:
-    """``(demos.episodes, ladder.levels)`` of ``task``, a null setting replaced by the task's
-    default (:func:`~torchrl_vfo.data.sibench.default_demos_episodes`,
-    :func:`~torchrl_vfo.data.sibench.default_levels`)."""
+def task_settings(cfg: DictConfig, task: str) -> tuple[int, list[int], int]:
+    """``(demos.episodes, ladder.levels, ladder.bc_steps)`` of ``task``, a null setting replaced
+    by the task's default (:func:`~torchrl_vfo.data.sibench.default_demos_episodes`,
+    :func:`~torchrl_vfo.data.sibench.default_levels`, :func:`~torchrl_vfo.data.sibench.default_bc_steps`)."""
     episodes = default_demos_episodes(task) if cfg.demos.episodes is None else int(cfg.demos.episodes)
     levels = default_levels(task) if cfg.ladder.levels is None else [int(d) for d in cfg.ladder.levels]
-    return episodes, levels
+    bc_steps = default_bc_steps(task) if cfg.ladder.bc_steps is None else int(cfg.ladder.bc_steps)
+    return episodes, levels, bc_steps
 
 
 def check_config(cfg: DictConfig) -> list[str]:
@@ -78,7 +80,7 @@ def check_config(cfg: DictConfig) -> list[str]:
     validation.check_sibench(cfg)
     tasks = resolve_tasks(cfg.task)
     for task in tasks:
-        episodes, levels = task_settings(cfg, task)
+        episodes, levels, _ = task_settings(cfg, task)
         check_levels(levels, episodes)
         if task in ROBOSUITE_TASKS and cfg.demos.source is None and cfg.expert_dir is not None:
             raise ValueError(f"expert_dir={cfg.expert_dir} with task {task}: a robosuite task has no expert "
@@ -121,7 +123,7 @@ def main(cfg: DictConfig) -> None:
     ladders, bimodals, expert_returns = {}, {}, {}
     for task in tasks:
         t0 = time.time()
-        episodes, levels = task_settings(cfg, task)
+        episodes, levels, bc_steps = task_settings(cfg, task)
         demos = expert_demos(cfg, task, episodes, **kw)
         expert_returns[task] = load_dataset(demos["observations"], check_values=False)[1]["return_mean"]
         what = "success rate and return" if is_success_task(task) else "return"
@@ -130,7 +132,7 @@ def main(cfg: DictConfig) -> None:
             rows = build_ladder(
                 cfg.root, task, demos, levels, cfg.ladder.episodes, seed=seed,
                 head=cfg.ladder.head, num_cells=tuple(cfg.ladder.num_cells),
-                bc_steps=cfg.ladder.bc_steps, exploration=cfg.ladder.exploration,
+                bc_steps=bc_steps, exploration=cfg.ladder.exploration,
                 image_keys=image_keys(cfg), **kw,
             )
             ladders[f"{task} (seed {seed})"] = rows

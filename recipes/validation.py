@@ -416,7 +416,7 @@ SIBENCH = {
                          and all(_is_int(s) and s >= 0 for s in v)),
     "ladder.head": choice(*HEADS),
     "ladder.num_cells": int_list(),
-    "ladder.bc_steps": POSITIVE,
+    "ladder.bc_steps": integer(1, optional=True),  # null: the task's default
     "ladder.exploration": choice(*EXPLORATIONS),
     "bimodal.enabled": boolean(),
     "bimodal.points": integer(2),

@@ -14,9 +14,12 @@ from omegaconf import OmegaConf
 
 from torchrl_vfo.data.generation import success_stats
 from torchrl_vfo.data.sibench import (
+    DEFAULT_BC_STEPS,
     ROBOMIMIC_LEVELS,
+    ROBOSUITE_BC_STEPS,
     SUCCESS_NOTE,
     cell_datasets,
+    default_bc_steps,
     default_demos_episodes,
     default_levels,
     format_table,
@@ -43,6 +46,25 @@ def test_task_defaults_and_groups():
     assert resolve_tasks("robomimic") == ["Lift", "PickPlaceCan", "NutAssemblySquare"]
     assert success_stats("PickPlaceCan", [0.0, 1.0, 1.0, 1.0]) == {"success_rate": 0.75}
     assert success_stats("Hopper-v5", [1.0]) == {}
+
+
+def test_bc_steps_default_per_task_and_override():
+    import sibench as recipe
+
+    assert default_bc_steps("Hopper-v5") == default_bc_steps("Lift") == DEFAULT_BC_STEPS == 5_000
+    assert default_bc_steps("PickPlaceCan") == ROBOSUITE_BC_STEPS["PickPlaceCan"] > DEFAULT_BC_STEPS
+    assert default_bc_steps("NutAssemblySquare") == ROBOSUITE_BC_STEPS["NutAssemblySquare"] > DEFAULT_BC_STEPS
+    with pytest.raises(ValueError, match="Unknown task 'Pong'"):
+        default_bc_steps("Pong")
+    cfg = OmegaConf.load(ROOT / "recipes" / "config" / "sibench.yaml")
+    assert cfg.ladder.bc_steps is None  # the recipe's default is the task's
+    assert recipe.task_settings(cfg, "PickPlaceCan") == (200, list(ROBOMIMIC_LEVELS), ROBOSUITE_BC_STEPS["PickPlaceCan"])
+    assert recipe.task_settings(cfg, "Hopper-v5")[2] == DEFAULT_BC_STEPS
+    cfg.ladder.bc_steps = 7
+    assert recipe.task_settings(cfg, "PickPlaceCan")[2] == 7
+    for bad in (0, -3, 2.5, "many"):
+        with pytest.raises(validation.ConfigError, match="ladder.bc_steps"):
+            validation.check_sibench(OmegaConf.merge(cfg, {"ladder": {"bc_steps": bad}, "root": "x", "figure": "x.png"}))
 
 
 def test_success_table_and_locomotion_table_unchanged():

@@ -63,6 +63,10 @@ PAPER_LEVELS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
 DEFAULT_LEVELS = (1, 2, 5, 10, 20, 50, 100)
 # The robomimic ladder: 200 demonstrations per task (robomimic's proficient-human sets).
 ROBOMIMIC_LEVELS = (1, 2, 5, 10, 20, 50, 100, 200)
+# BC steps of a ladder's policies (this project's: the paper gives none). Locomotion and Lift:
+# 5,000; PickPlaceCan and NutAssemblySquare need more for BC to succeed at all (docs/robosuite.md).
+DEFAULT_BC_STEPS = 5_000
+ROBOSUITE_BC_STEPS = {"PickPlaceCan": 50_000, "NutAssemblySquare": 50_000}
 # Every task SIBench can be built on; "all" is the locomotion tasks, "robomimic" the robosuite ones.
 SIBENCH_TASKS = tuple(LOCOMOTION_TASKS) + tuple(ROBOSUITE_TASKS)
 TASK_GROUPS = {"all": tuple(LOCOMOTION_TASKS), "robomimic": tuple(ROBOSUITE_TASKS)}
@@ -99,6 +103,22 @@ def default_levels(task: str) -> list[int]:
     robosuite task, :data:`DEFAULT_LEVELS` for a locomotion one."""
     _check_sibench_task(task)
     return list(ROBOMIMIC_LEVELS if task in ROBOSUITE_TASKS else DEFAULT_LEVELS)
+
+
+def default_bc_steps(task: str) -> int:
+    """The BC training steps of a ladder's policies when ``ladder.bc_steps`` is null:
+    :data:`ROBOSUITE_BC_STEPS` for a robosuite task that has an entry, else
+    :data:`DEFAULT_BC_STEPS`. The paper gives no BC budget for its ladders; these are this
+    project's, measured in docs/robosuite.md (5,000 steps leave PickPlaceCan's BC policies at
+    0–10% success).
+
+    Examples:
+        >>> from torchrl_vfo.data.sibench import default_bc_steps
+        >>> default_bc_steps("HalfCheetah-v5"), default_bc_steps("Lift"), default_bc_steps("PickPlaceCan")
+        (5000, 5000, 50000)
+    """
+    _check_sibench_task(task)
+    return ROBOSUITE_BC_STEPS.get(task, DEFAULT_BC_STEPS)
 
 
 def _check_images(task: str, image_keys) -> None:
