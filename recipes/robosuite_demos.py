@@ -19,11 +19,11 @@ import time
 import hydra
 from omegaconf import DictConfig
 
+from torchrl_vfo.data.generation import build_scripted_demos
 from torchrl_vfo.data.image_rollout import check_image_keys
 from torchrl_vfo.data.interop import write_robomimic
 from torchrl_vfo.data.store import load_dataset
 from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS
-from torchrl_vfo.envs.robosuite_demos import build_scripted_demos
 
 
 def check_config(cfg: DictConfig) -> list[str]:

@@ -13,7 +13,7 @@ one table per task and ladder seed, writes ``<root>/<task>/ladder_s<seed>.json``
 the return distributions (the paper's Figure 1) as a PNG.
 
 A robosuite task has no shipped expert: its expert set is ``demos.episodes`` scripted
-demonstrations (:func:`~torchrl_vfo.envs.robosuite_demos.build_scripted_demos`, the same
+demonstrations (:func:`~torchrl_vfo.data.generation.build_scripted_demos`, the same
 directory ``recipes/robosuite_demos.py`` writes, so demonstrations recorded there are reused),
 and the defaults ``demos.episodes=null`` / ``ladder.levels=null`` mean 200 demonstrations and
 ``d in {1, 2, 5, 10, 20, 50, 100, 200}`` (100 and ``{1, ..., 100}`` for a locomotion task).
@@ -103,7 +103,7 @@ def expert_demos(cfg: DictConfig, task: str, episodes: int, **kw) -> dict:
             minari_root=cfg.demos.minari_root, d4rl_root=cfg.demos.d4rl_root,
         )
     if task in ROBOSUITE_TASKS:
-        from torchrl_vfo.envs.robosuite_demos import build_scripted_demos
+        from torchrl_vfo.data.generation import build_scripted_demos
 
         return build_scripted_demos(cfg.root, task, episodes, seed=cfg.demos.seed, progress=True,
                                     image_keys=image_keys(cfg))

@@ -276,9 +276,8 @@ def test_scripted_demos_into_the_store(robosuite, tmp_path):
     import sys
     from pathlib import Path
 
-    from torchrl_vfo.data.generation import load_demos
+    from torchrl_vfo.data.generation import build_scripted_demos, load_demos, scripted_demos_path
     from torchrl_vfo.data.store import load_dataset
-    from torchrl_vfo.envs.robosuite_demos import build_scripted_demos, scripted_demos_path
 
     paths = build_scripted_demos(tmp_path, "Lift", 2, chunk_episodes=1)
     obs, card = load_dataset(paths["observations"])

@@ -110,8 +110,8 @@ def save_tiny_image_data(root: Path, size: int = 32, steps: int = 6) -> None:
     cameras at ``size`` x ``size``, ``steps`` steps each, where recipes/sibench.py images.enabled=true
     puts them (the pipeline, not the data quality, is under test: 84x84 400-step episodes take minutes)."""
     from torchrl_vfo.data import rollout_image_episodes
+    from torchrl_vfo.data.generation import scripted_demos_path
     from torchrl_vfo.data.store import return_stats, save_dataset
-    from torchrl_vfo.envs.robosuite_demos import scripted_demos_path
 
     def rollout(n, seed):
         return rollout_image_episodes("Lift", None, n, image_keys=KEYS, camera_size=size, num_envs=1, seed=seed,

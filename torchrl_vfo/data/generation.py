@@ -1,4 +1,5 @@
-"""Generating the datasets of an experiment: expert demonstrations and BC-policy background data.
+"""Generating the datasets of an experiment: expert demonstrations (the shipped SAC experts'
+rollouts, or a robosuite task's scripted demonstrations) and BC-policy background data.
 
 This is what makes ``python recipes/vfo_offline.py`` run with no download: the expert is a
 policy checkpoint shipped with the package; demonstrations are its rollouts with the actions
@@ -30,7 +31,15 @@ from torchrl_vfo.data.store import (
     spec_bounds,
 )
 from torchrl_vfo.envs.gym import task_spec
-from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS, image_tag
+from torchrl_vfo.envs.robosuite import (
+    LOW_DIM_KEYS,
+    ROBOSUITE_TASKS,
+    RobosuiteGymEnv,
+    _require_robosuite,
+    image_tag,
+    robosuite_task,
+)
+from torchrl_vfo.envs.robosuite_demos import record_demos
 from torchrl_vfo.modules import make_actor
 
 EXPERT_KEYS = ("observation", "episode", "step", ("next", "observation"), ("next", "terminated"),
@@ -195,6 +204,117 @@ def build_expert_demos(
     build.finalize(card, {
         "observations": (EXPERT_KEYS, {}),
         "actions": (("action", "episode", "step", ("next", "reward")), {"kind": "expert_actions"}),
+    })
+    return paths
+
+
+# the two datasets of a scripted demonstration set: the expert set (no action) and its actions
+_SCRIPTED_OBSERVATION_KEYS = ("observation", "episode", "step", ("next", "observation"), ("next", "terminated"),
+                     ("next", "truncated"), ("next", "done"))
+_SCRIPTED_ACTION_KEYS = ("action", "episode", "step", ("next", "reward"), ("next", "success"))
+
+
+def scripted_demos_path(root, task: str, episodes: int, seed: int = 0, image_keys=()):
+    """Directory of the demonstrations :func:`build_scripted_demos` writes (with images:
+    suffixed by :func:`~torchrl_vfo.envs.robosuite.image_tag`)."""
+    return Path(root) / task / f"scripted_n{episodes}_s{seed}{image_tag(image_keys)}"
+
+
+def build_scripted_demos(
+    root,
+    task: str,
+    num_episodes: int = 200,
+    *,
+    seed: int = 0,
+    noise: float = 1.0,
+    chunk_episodes: int = 50,
+    progress: bool = False,
+    image_keys=(),
+) -> dict:
+    """Records ``num_episodes`` successful scripted demonstrations of a robosuite task into the
+    dataset store: ``observations`` (the expert set: observations, the individual
+    low-dimensional keys, episode/step indices and the termination flags; no action, reward or
+    success label) and ``actions`` (the same rows' actions, sparse rewards and success labels,
+    for privileged baselines only), with cards (demonstrator, attempts, success rate, seeds,
+    env settings, versions). The paper's robomimic sets hold 200 demonstrations per task.
+
+    Built in shards of ``chunk_episodes`` successes (shard ``k`` draws its attempts from seeds
+    ``seed + 100_000 * k + i``), resumable and atomic
+    (:class:`~torchrl_vfo.data.store.ShardedBuild`); a complete pair is reused. Returns the two
+    paths.
+
+    With ``image_keys`` (e.g. :data:`~torchrl_vfo.envs.robosuite.IMAGE_KEYS`) the expert set
+    also holds the cameras' ``uint8`` images under each key and ``("next", key)``, in a
+    directory of its own (``scripted_n{N}_s{seed}_images-<cameras>``); the episodes are those
+    of the same build without images (the demonstrator reads the low-dimensional state).
+
+    Examples:
+        >>> import pytest, tempfile
+        >>> _ = pytest.importorskip("robosuite")
+        >>> from torchrl_vfo.data.store import load_dataset
+        >>> from torchrl_vfo.data.generation import build_scripted_demos
+        >>> paths = build_scripted_demos(tempfile.mkdtemp(), "Lift", 2)
+        >>> data, card = load_dataset(paths["observations"])
+        >>> "action" in data.keys(), card["episodes"], card["kind"]
+        (False, 2, 'expert')
+    """
+    robosuite = _require_robosuite()  # the optional extra: refused with the install command
+
+    if num_episodes <= 0 or chunk_episodes <= 0:
+        raise ValueError(f"num_episodes and chunk_episodes must be positive, got {num_episodes}, {chunk_episodes}.")
+    spec = robosuite_task(task)
+    image_keys = tuple(image_keys)
+    group = scripted_demos_path(root, task, num_episodes, seed, image_keys)
+    paths = {"observations": group / "observations", "actions": group / "actions"}
+    if all(dataset_exists(p) for p in paths.values()):
+        return paths
+    settings = {"task": task, "episodes": num_episodes, "seed": seed, "noise": noise,
+                "chunk_episodes": chunk_episodes}
+    settings.update(image_settings(image_keys))  # {} without images
+    build = ShardedBuild(group, settings)
+    env = RobosuiteGymEnv(task, image_keys=image_keys)
+    try:
+        for index, first in enumerate(range(0, num_episodes, chunk_episodes)):
+            if build.has_shard(index):
+                continue
+            count = min(chunk_episodes, num_episodes - first)
+            data, summary = record_demos(task, count, seed=seed + 100_000 * index, noise=noise, env=env,
+                                         progress=progress)
+            if summary["successes"] < count:
+                raise RuntimeError(
+                    f"The {task} demonstrator gave {summary['successes']} successes in "
+                    f"{summary['attempts']} attempts, {count} were needed."
+                )
+            data["episode"] += first
+            returns = [float(data["next", "reward"][data["episode"] == first + e].sum()) for e in range(count)]
+            build.write_shard(index, data, {**summary, "episode_returns": returns})
+    finally:
+        env.close()
+    metas = [build.shard_meta(i) for i in range(len(range(0, num_episodes, chunk_episodes)))]
+    returns = [r for m in metas for r in m["episode_returns"]]
+    attempts = sum(m["attempts"] for m in metas)
+    lengths = [n for m in metas for n in m["episode_lengths"]]
+    card = {
+        "kind": "expert",
+        "source_policy": "scripted demonstrator (torchrl_vfo.envs.robosuite_demos)",
+        **settings,
+        "attempts": attempts,
+        "success_rate": num_episodes / attempts,
+        "attempt_seeds": [s for m in metas for s in m["attempt_seeds"]],
+        "episode_lengths": lengths,
+        **return_stats(returns),
+        "episode_returns": returns,
+        "env": {"robosuite": robosuite.__version__, "env_name": task, "robots": "Panda",
+                "controller": "OSC_POSE", "control_freq": 20, "horizon": spec.horizon,
+                "terminate_on_success": True, "reward": "sparse", "low_dim_keys": list(LOW_DIM_KEYS),
+                **image_settings(image_keys)},
+        "action_spec": {"low": [-1.0] * spec.action_dim, "high": [1.0] * spec.action_dim},
+    }
+    extra = tuple(LOW_DIM_KEYS) + tuple(("next", k) for k in LOW_DIM_KEYS)
+    extra += image_keys + tuple(("next", k) for k in image_keys)
+    build.finalize(card, {
+        "observations": (_SCRIPTED_OBSERVATION_KEYS + extra, {}),
+        "actions": (_SCRIPTED_ACTION_KEYS, {"kind": "expert_actions"}),
     })
     return paths
 

@@ -28,6 +28,7 @@ agentview-robot0_eye_in_hand``), so that they never mix with the low-dimensional
 """
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -42,6 +43,7 @@ from torchrl_vfo.data.generation import (
     demos_path,
     ladder_path,
     rollout_into,
+    scripted_demos_path,
     success_stats,
 )
 from torchrl_vfo.data.image_rollout import image_rollout, image_settings
@@ -56,6 +58,7 @@ from torchrl_vfo.data.store import (
 )
 from torchrl_vfo.envs.gym import LOCOMOTION_TASKS, task_spec
 from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS, image_tag
+from torchrl_vfo.envs.robosuite_demos import rollout_scripted
 
 # The paper's ladder: BC on d demonstrations.
 PAPER_LEVELS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
@@ -131,12 +134,10 @@ def expert_demos_path(root, task: str, episodes: int, seed: int = 0, exploration
                       image_keys=()) -> Path:
     """The directory of a task's expert demonstrations: the shipped expert's rollouts
     (:func:`~torchrl_vfo.data.generation.demos_path`) or, for a robosuite task, the scripted
-    demonstrations (:func:`~torchrl_vfo.envs.robosuite_demos.scripted_demos_path`, which have
+    demonstrations (:func:`~torchrl_vfo.data.generation.scripted_demos_path`, which have
     no exploration mode; with ``image_keys``, those recorded with the cameras)."""
     _check_images(task, image_keys)
     if task in ROBOSUITE_TASKS:
-        from torchrl_vfo.envs.robosuite_demos import scripted_demos_path
-
         return scripted_demos_path(root, task, episodes, seed, image_keys)
     return demos_path(root, task, episodes, seed, exploration)
 
@@ -200,7 +201,7 @@ def build_ladder(
         root (path): data root.
         task (str): a locomotion or robosuite task (:data:`SIBENCH_TASKS`).
         demos (dict): the expert demonstrations (:func:`~torchrl_vfo.data.generation.build_expert_demos`,
-            or :func:`~torchrl_vfo.envs.robosuite_demos.build_scripted_demos` for a robosuite task).
+            or :func:`~torchrl_vfo.data.generation.build_scripted_demos` for a robosuite task).
         levels (sequence of int): numbers of demonstrations ``d`` the BC policies are trained on.
         num_episodes (int): episodes rolled out per level (paper: 1000).
         image_keys (sequence of str): on a robosuite task, cameras whose ``uint8`` images the
@@ -286,10 +287,6 @@ def build_rollouts(
                 "exploration": exploration if source == "expert" else "uniform", **image_settings(image_keys)}
     policy, rollout = None, {"rollout": image_rollout(image_keys)}
     if scripted:
-        import functools
-
-        from torchrl_vfo.envs.robosuite_demos import rollout_scripted
-
         settings["expert"] = "scripted demonstrator (torchrl_vfo.envs.robosuite_demos)"
         rollout = {"rollout": functools.partial(rollout_scripted, image_keys=tuple(image_keys))}
     elif source == "expert":

@@ -18,8 +18,8 @@ Demonstrations vary the way human ones do: each episode draws its own speed, hei
 offsets, pauses and an intermediate via-point, and the actions carry smooth
 (Ornstein-Uhlenbeck) noise. :func:`record_demos` rolls a demonstrator out and keeps the
 successful episodes; the success rates it measures are in ``benchmarks/robosuite_demos.py``.
-:func:`build_scripted_demos` records them into the dataset store as an expert set (the
-observations alone, the actions kept apart), the way
+:func:`~torchrl_vfo.data.generation.build_scripted_demos` records them into the dataset store
+as an expert set (the observations alone, the actions kept apart), the way
 :func:`~torchrl_vfo.data.generation.build_expert_demos` does for the locomotion experts.
 """
 from __future__ import annotations
@@ -31,14 +31,12 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS, RobosuiteGymEnv, _low_dim, image_tag
+from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS, RobosuiteGymEnv, _low_dim
 
 __all__ = [
     "ScriptedDemonstrator",
-    "build_scripted_demos",
     "make_demonstrator",
     "record_demos",
-    "scripted_demos_path",
 ]
 
 _POS_LIMIT = 0.05  # OSC_POSE output limit, m per step
@@ -609,117 +607,3 @@ def _to_ted(episodes: list[dict]) -> TensorDict:
 
 # ---------------------------------------------------------------------------- dataset store
 # the expert set holds observations only; actions, rewards and success labels are kept apart
-_OBSERVATION_KEYS = ("observation", "episode", "step", ("next", "observation"), ("next", "terminated"),
-                     ("next", "truncated"), ("next", "done"))
-_ACTION_KEYS = ("action", "episode", "step", ("next", "reward"), ("next", "success"))
-
-
-def scripted_demos_path(root, task: str, episodes: int, seed: int = 0, image_keys=()):
-    """Directory of the demonstrations :func:`build_scripted_demos` writes (with images:
-    suffixed by :func:`~torchrl_vfo.envs.robosuite.image_tag`)."""
-    from pathlib import Path
-
-    return Path(root) / task / f"scripted_n{episodes}_s{seed}{image_tag(image_keys)}"
-
-
-def build_scripted_demos(
-    root,
-    task: str,
-    num_episodes: int = 200,
-    *,
-    seed: int = 0,
-    noise: float = 1.0,
-    chunk_episodes: int = 50,
-    progress: bool = False,
-    image_keys=(),
-) -> dict:
-    """Records ``num_episodes`` successful scripted demonstrations of a robosuite task into the
-    dataset store: ``observations`` (the expert set: observations, the individual
-    low-dimensional keys, episode/step indices and the termination flags; no action, reward or
-    success label) and ``actions`` (the same rows' actions, sparse rewards and success labels,
-    for privileged baselines only), with cards (demonstrator, attempts, success rate, seeds,
-    env settings, versions). The paper's robomimic sets hold 200 demonstrations per task.
-
-    Built in shards of ``chunk_episodes`` successes (shard ``k`` draws its attempts from seeds
-    ``seed + 100_000 * k + i``), resumable and atomic
-    (:class:`~torchrl_vfo.data.store.ShardedBuild`); a complete pair is reused. Returns the two
-    paths.
-
-    With ``image_keys`` (e.g. :data:`~torchrl_vfo.envs.robosuite.IMAGE_KEYS`) the expert set
-    also holds the cameras' ``uint8`` images under each key and ``("next", key)``, in a
-    directory of its own (``scripted_n{N}_s{seed}_images-<cameras>``); the episodes are those
-    of the same build without images (the demonstrator reads the low-dimensional state).
-
-    Examples:
-        >>> import pytest, tempfile
-        >>> _ = pytest.importorskip("robosuite")
-        >>> from torchrl_vfo.data.store import load_dataset
-        >>> from torchrl_vfo.envs.robosuite_demos import build_scripted_demos
-        >>> paths = build_scripted_demos(tempfile.mkdtemp(), "Lift", 2)
-        >>> data, card = load_dataset(paths["observations"])
-        >>> "action" in data.keys(), card["episodes"], card["kind"]
-        (False, 2, 'expert')
-    """
-    import robosuite
-
-    from torchrl_vfo.data.image_rollout import image_settings
-    from torchrl_vfo.data.store import ShardedBuild, dataset_exists, return_stats
-    from torchrl_vfo.envs.robosuite import LOW_DIM_KEYS, robosuite_task
-
-    if num_episodes <= 0 or chunk_episodes <= 0:
-        raise ValueError(f"num_episodes and chunk_episodes must be positive, got {num_episodes}, {chunk_episodes}.")
-    spec = robosuite_task(task)
-    image_keys = tuple(image_keys)
-    group = scripted_demos_path(root, task, num_episodes, seed, image_keys)
-    paths = {"observations": group / "observations", "actions": group / "actions"}
-    if all(dataset_exists(p) for p in paths.values()):
-        return paths
-    settings = {"task": task, "episodes": num_episodes, "seed": seed, "noise": noise,
-                "chunk_episodes": chunk_episodes}
-    settings.update(image_settings(image_keys))  # {} without images
-    build = ShardedBuild(group, settings)
-    env = RobosuiteGymEnv(task, image_keys=image_keys)
-    try:
-        for index, first in enumerate(range(0, num_episodes, chunk_episodes)):
-            if build.has_shard(index):
-                continue
-            count = min(chunk_episodes, num_episodes - first)
-            data, summary = record_demos(task, count, seed=seed + 100_000 * index, noise=noise, env=env,
-                                         progress=progress)
-            if summary["successes"] < count:
-                raise RuntimeError(
-                    f"The {task} demonstrator gave {summary['successes']} successes in "
-                    f"{summary['attempts']} attempts, {count} were needed."
-                )
-            data["episode"] += first
-            returns = [float(data["next", "reward"][data["episode"] == first + e].sum()) for e in range(count)]
-            build.write_shard(index, data, {**summary, "episode_returns": returns})
-    finally:
-        env.close()
-    metas = [build.shard_meta(i) for i in range(len(range(0, num_episodes, chunk_episodes)))]
-    returns = [r for m in metas for r in m["episode_returns"]]
-    attempts = sum(m["attempts"] for m in metas)
-    lengths = [n for m in metas for n in m["episode_lengths"]]
-    card = {
-        "kind": "expert",
-        "source_policy": "scripted demonstrator (torchrl_vfo.envs.robosuite_demos)",
-        **settings,
-        "attempts": attempts,
-        "success_rate": num_episodes / attempts,
-        "attempt_seeds": [s for m in metas for s in m["attempt_seeds"]],
-        "episode_lengths": lengths,
-        **return_stats(returns),
-        "episode_returns": returns,
-        "env": {"robosuite": robosuite.__version__, "env_name": task, "robots": "Panda",
-                "controller": "OSC_POSE", "control_freq": 20, "horizon": spec.horizon,
-                "terminate_on_success": True, "reward": "sparse", "low_dim_keys": list(LOW_DIM_KEYS),
-                **image_settings(image_keys)},
-        "action_spec": {"low": [-1.0] * spec.action_dim, "high": [1.0] * spec.action_dim},
-    }
-    extra = tuple(LOW_DIM_KEYS) + tuple(("next", k) for k in LOW_DIM_KEYS)
-    extra += image_keys + tuple(("next", k) for k in image_keys)
-    build.finalize(card, {
-        "observations": (_OBSERVATION_KEYS + extra, {}),
-        "actions": (_ACTION_KEYS, {"kind": "expert_actions"}),
-    })
-    return paths

@@ -1,5 +1,6 @@
 """Evaluation: rollouts, return statistics and figures."""
-from torchrl_vfo.data.rollout import evaluate_policy, summarize_returns
+from torchrl_vfo.data.evaluate import evaluate_policy
+from torchrl_vfo.data.rollout import summarize_returns
 from torchrl_vfo.evaluation.plots import (
     plot_benchmark,
     plot_benchmark_curves,

@@ -66,7 +66,7 @@ from torchrl_vfo.checkpoint import (
     remove_temporaries,
     save_checkpoint,
 )
-from torchrl_vfo.data.rollout import evaluate_policy
+from torchrl_vfo.data.evaluate import evaluate_policy
 from torchrl_vfo.envs import make_env, task_spec
 from torchrl_vfo.modules import make_tanh_normal_actor
 from torchrl_vfo.seeding import derived_seed

@@ -50,7 +50,7 @@ from torchrl_vfo.checkpoint import (
     write_json,
 )
 from torchrl_vfo.data.collect import COLLECTORS, collect_dataset
-from torchrl_vfo.data.rollout import evaluate_policy
+from torchrl_vfo.data.evaluate import evaluate_policy
 from torchrl_vfo.data.store import DatasetError, dataset_exists, load_dataset
 from torchrl_vfo.trainers.algorithms import algorithm_spec, make_sampler
 from torchrl_vfo.trainers.vfo import fit, pretrained_discriminator
