@@ -3,8 +3,8 @@
 Loads each rung's ``policy.pt`` (the 101-bin discrete BC policy, (512, 512), kept beside its
 dataset) and rolls it out on episodes reset with seeds 50,000 + i (none of the rung's own),
 sampled (``exploration=random``, what the rung holds) and as its mode (``deterministic``).
-Prints one JSON line per rung: the return's mean and std, and on a robosuite task the success
-rate too.
+Prints one JSON line per rung: the return's mean and std, sampled and by the mode (on a
+robosuite task the return is the success, 0 or 1, so the mean is the success rate).
 
     python results/sibench/bc_mode.py <root>/<task> [--levels 1 10 100] [--episodes 30]
     # <root>: recipes/sibench.py's root; the task is the directory's name

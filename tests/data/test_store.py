@@ -100,8 +100,10 @@ def test_background_cache_rejects_other_settings(tmp_path):
     kwargs = {"num_cells": (8,), "num_envs": 2}
     path = build_bc_background(tmp_path, "HalfCheetah-v5", demos, 1, 1, bc_steps=2, **kwargs)
     assert build_bc_background(tmp_path, "HalfCheetah-v5", demos, 1, 1, bc_steps=2, **kwargs) == path
-    with pytest.raises(ValueError, match="bc_steps"):
+    with pytest.raises(ValueError, match="bc_steps") as err:
         build_bc_background(tmp_path, "HalfCheetah-v5", demos, 1, 1, bc_steps=3, **kwargs)
+    assert "'bc_steps': (2, 3)" in str(err.value) and "ladder.bc_steps=<its bc_steps>" in str(err.value)
+    assert (path / "card.json").exists()  # the cached rung is left as it was
     with pytest.raises(ValueError, match="5 demonstrations requested but only 2 are available"):
         build_bc_background(tmp_path, "HalfCheetah-v5", demos, 5, 1, bc_steps=2, **kwargs)
 

@@ -67,6 +67,16 @@ def test_bc_steps_default_per_task_and_override():
             validation.check_sibench(OmegaConf.merge(cfg, {"ladder": {"bc_steps": bad}, "root": "x", "figure": "x.png"}))
 
 
+def test_importing_the_library_does_not_import_robosuite():
+    # robosuite is an optional extra: the data builders import the scripted demonstrators'
+    # module at load time, which must not load robosuite itself
+    code = ("import sys, torchrl_vfo, torchrl_vfo.data, torchrl_vfo.data.sibench, torchrl_vfo.evaluation, "
+            "torchrl_vfo.trainers; print('robosuite' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "False"
+
+
 def test_success_table_and_locomotion_table_unchanged():
     row = {"level": 2, "episodes": 4, "num_transitions": 1000, "return_mean": 0.5, "return_std": 0.5,
            "return_min": 0.0, "return_max": 1.0}

@@ -26,12 +26,12 @@ def evaluate_policy(
 ) -> dict:
     """Mean, std, min and max undiscounted return of ``policy`` over ``num_episodes``.
 
-    Episode ``i`` is reset with seed ``seed + i`` (:func:`rollout_episodes`).
+    Episode ``i`` is reset with seed ``seed + i`` (:func:`~torchrl_vfo.data.rollout.rollout_episodes`).
 
     Args:
         task (str): gymnasium or robosuite task name.
         policy: a TorchRL policy module, a callable, or ``None`` (uniform random actions), as
-            :func:`rollout_episodes` (with ``image_keys``:
+            :func:`~torchrl_vfo.data.rollout.rollout_episodes` (with ``image_keys``:
             :func:`~torchrl_vfo.data.image_rollout.rollout_image_episodes`) takes it.
         num_episodes (int): episodes to roll out.
 

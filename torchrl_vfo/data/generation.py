@@ -208,9 +208,10 @@ def build_expert_demos(
     return paths
 
 
-# the two datasets of a scripted demonstration set: the expert set (no action) and its actions
+# the two datasets of a scripted demonstration set: the expert set holds observations only;
+# actions, rewards and success labels are kept apart
 _SCRIPTED_OBSERVATION_KEYS = ("observation", "episode", "step", ("next", "observation"), ("next", "terminated"),
-                     ("next", "truncated"), ("next", "done"))
+                              ("next", "truncated"), ("next", "done"))
 _SCRIPTED_ACTION_KEYS = ("action", "episode", "step", ("next", "reward"), ("next", "success"))
 
 
@@ -362,6 +363,10 @@ def build_bc_background(
     camera images (:func:`~torchrl_vfo.data.image_rollout.rollout_image_episodes`), into a
     directory of their own (:func:`ladder_path`); the BC policy still reads the
     low-dimensional ``"observation"``, so it is the policy of the build without images.
+
+    ``bc_steps`` is taken as given (5,000 by default, whatever the task);
+    :func:`~torchrl_vfo.data.sibench.build_ladder` uses the task's default
+    (:func:`~torchrl_vfo.data.sibench.default_bc_steps`) when it is not given.
     """
     root = Path(root)
     path = ladder_path(root, task, num_demos, num_episodes, seed, head, image_keys)
@@ -371,7 +376,12 @@ def build_bc_background(
         "exploration": exploration,
         **image_settings(image_keys),
     }
-    if cached(path, settings):
+    try:
+        hit = cached(path, settings)
+    except ValueError as err:  # name the recipe's switch of the likeliest mismatch
+        raise ValueError(f"{err} A rung built with other BC steps is reused with ladder.bc_steps=<its "
+                         f"bc_steps> (recipes/sibench.py).") from err
+    if hit:
         return path
     demos_td = load_demos(demos, num_demos, keys=("observation",))  # BC reads no image
     build = ShardedBuild(path, {**settings, "demos": str(demos["observations"]), "episodes": num_episodes,

@@ -67,7 +67,8 @@ DEFAULT_LEVELS = (1, 2, 5, 10, 20, 50, 100)
 # The robomimic ladder: 200 demonstrations per task (robomimic's proficient-human sets).
 ROBOMIMIC_LEVELS = (1, 2, 5, 10, 20, 50, 100, 200)
 # BC steps of a ladder's policies (this project's: the paper gives none). Locomotion and Lift:
-# 5,000; PickPlaceCan and NutAssemblySquare need more for BC to succeed at all (docs/robosuite.md).
+# 5,000. PickPlaceCan's BC succeeds in 10% of episodes after 5,000 steps and 65% after 50,000
+# (d = 200, docs/robosuite.md); NutAssemblySquare, the harder task, is given Can's, unmeasured.
 DEFAULT_BC_STEPS = 5_000
 ROBOSUITE_BC_STEPS = {"PickPlaceCan": 50_000, "NutAssemblySquare": 50_000}
 # Every task SIBench can be built on; "all" is the locomotion tasks, "robomimic" the robosuite ones.
@@ -189,7 +190,7 @@ def build_ladder(
     seed: int = 0,
     head: str = "discrete",
     num_cells=(512, 512),
-    bc_steps: int = 5_000,
+    bc_steps: int | None = None,
     exploration: str = "random",
     num_envs: int = 16,
     chunk_episodes: int = 100,
@@ -204,6 +205,8 @@ def build_ladder(
             or :func:`~torchrl_vfo.data.generation.build_scripted_demos` for a robosuite task).
         levels (sequence of int): numbers of demonstrations ``d`` the BC policies are trained on.
         num_episodes (int): episodes rolled out per level (paper: 1000).
+        bc_steps (int, optional): BC training steps of every level's policy. Defaults to the
+            task's (:func:`default_bc_steps`).
         image_keys (sequence of str): on a robosuite task, cameras whose ``uint8`` images the
             background datasets record (:func:`~torchrl_vfo.data.generation.build_bc_background`);
             the index is then ``ladder_s{seed}_images-<cameras>.json``. Default: none.
@@ -220,6 +223,7 @@ def build_ladder(
         >>> rows = build_ladder(root, "HalfCheetah-v5", demos, [1, 2], 2, bc_steps=10)  # doctest: +SKIP
     """
     _check_images(task, image_keys)
+    bc_steps = default_bc_steps(task) if bc_steps is None else bc_steps
     _, demo_card = load_dataset(demos["observations"], check_values=False)
     levels = check_levels(levels, int(demo_card["episodes"]))
     rows = []

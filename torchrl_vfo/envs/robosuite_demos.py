@@ -603,7 +603,3 @@ def _to_ted(episodes: list[dict]) -> TensorDict:
         data[key] = cat(("image", key))  # uint8, as rendered
         data["next", key] = cat(("next_image", key))
     return TensorDict(data, batch_size=[n])
-
-
-# ---------------------------------------------------------------------------- dataset store
-# the expert set holds observations only; actions, rewards and success labels are kept apart
