@@ -378,7 +378,10 @@ def build_bc_background(
     }
     try:
         hit = cached(path, settings)
-    except ValueError as err:  # name the recipe's switch of the likeliest mismatch
+    except ValueError as err:
+        if "'bc_steps'" not in str(err):
+            raise
+        # the per-task default may differ from the steps an older rung was built with
         raise ValueError(f"{err} A rung built with other BC steps is reused with ladder.bc_steps=<its "
                          f"bc_steps> (recipes/sibench.py).") from err
     if hit:
