@@ -7,9 +7,11 @@ over adjacent pairs of blocks of fused / default time (these machines are noisy 
 pair's two blocks see the same machine state). The SAC update is TorchRL's ``SACLoss`` with the
 trainer's networks (256-unit actor and two critics for the given task), batch 256.
 
-    python benchmarks/sac_update_speed.py [--task Walker2d-v5] [--blocks 6] [--steps 50] [--threads 1]
+    python benchmarks/sac_update_speed.py [--task Walker2d-v5] [--blocks 6] [--steps 50] [--threads 1] [--profile]
 
 The last number of the last line is the ratio fused_time / default_time (< 1: fused is faster).
+``--profile`` prints instead a ``torch.profiler`` table (operators by self CPU time) of
+``--steps`` updates of the fused trainer: where an update's time goes.
 """
 from __future__ import annotations
 
@@ -59,8 +61,20 @@ def main() -> None:
     parser.add_argument("--blocks", type=int, default=6)
     parser.add_argument("--steps", type=int, default=50)
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--profile", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    if args.profile:
+        from torch.profiler import ProfilerActivity, profile
+
+        trainer = make_trainer(args.task, True)
+        trainer.rb = random_buffer(args.task)
+        block(trainer, 10)  # warm-up
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            ms = 1e3 * block(trainer, args.steps)
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
+        print(f"{args.task}, {args.threads} thread(s): {ms:.2f} ms/update under the profiler")
+        return
     trainers = {name: make_trainer(args.task, fused) for name, fused in (("default", False), ("fused", True))}
     for trainer in trainers.values():
         trainer.rb = random_buffer(args.task)
