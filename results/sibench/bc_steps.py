@@ -1,11 +1,15 @@
-"""How a robosuite ladder's BC policy grows with its training steps (docs/robosuite.md).
+"""How a ladder's BC policy grows with its training steps (docs/robosuite.md, docs/sibench.md).
 
 Trains the ladder's BC policy (the 101-bin discrete head, (512, 512), Adam 3e-4, batch 256:
-SIBench's defaults) on the first ``d`` scripted demonstrations and, at each of ``--at`` steps,
-rolls it out on episodes reset with seeds 50,000 + i, sampled (what a rung holds) and by its
-mode. Prints one JSON line per point with the success rates.
+SIBench's defaults) on the first ``d`` expert demonstrations (a robosuite task's scripted ones,
+or a locomotion task's ``expert_n*_s0_deterministic``) and, at each of ``--at`` steps, rolls it
+out on episodes reset with seeds 50,000 + i, sampled (what a rung holds) and by its mode.
+Prints one JSON line per point: the return's mean and std (on a robosuite task the return is
+the success, so the mean is the success rate). Each segment between two points trains with a
+fresh Adam (``train_bc``'s), which one run of as many steps does not.
 
     MUJOCO_GL=egl python results/sibench/bc_steps.py <root>/PickPlaceCan --d 200 --at 5000 20000 50000
+    python results/sibench/bc_steps.py <root>/Hopper-v5 --d 100 --at 5000 20000 50000
 """
 import argparse
 import json
@@ -28,7 +32,8 @@ parser.add_argument("--seed", type=int, default=0)
 args = parser.parse_args()
 task = Path(args.task_dir).name
 torch.set_num_threads(1)
-demos_dir = next(Path(args.task_dir).glob("scripted_n*_s0"))
+demos_dir = next(d for pattern in ("scripted_n*_s0", "expert_n*_s0_deterministic")
+                 for d in sorted(Path(args.task_dir).glob(pattern)))
 demos = {"observations": demos_dir / "observations", "actions": demos_dir / "actions"}
 data = load_demos(demos, args.d, keys=("observation",))
 torch.manual_seed(args.seed)
@@ -41,6 +46,6 @@ for at in sorted(args.at):
     for mode in ("random", "deterministic"):
         torch.manual_seed(0)
         _, returns = rollout_episodes(task, actor, args.episodes, num_envs=10, seed=50_000, exploration=mode)
-        out[mode] = round(float((returns > 0).mean()), 3)
+        out[mode] = (round(float(returns.mean()), 3), round(float(returns.std()), 3))
     print(json.dumps(out), flush=True)
     t0 = time.perf_counter()
