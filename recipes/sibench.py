@@ -39,7 +39,7 @@ import torch
 from omegaconf import DictConfig
 
 from torchrl_vfo.allocator import keep_freed_memory
-from torchrl_vfo.data.generation import build_expert_demos
+from torchrl_vfo.data.generation import build_expert_demos, build_scripted_demos
 from torchrl_vfo.data.interop import expert_demos_from_source
 from torchrl_vfo.data.sibench import (
     bimodal_fractions,
@@ -103,8 +103,6 @@ def expert_demos(cfg: DictConfig, task: str, episodes: int, **kw) -> dict:
             minari_root=cfg.demos.minari_root, d4rl_root=cfg.demos.d4rl_root,
         )
     if task in ROBOSUITE_TASKS:
-        from torchrl_vfo.data.generation import build_scripted_demos
-
         return build_scripted_demos(cfg.root, task, episodes, seed=cfg.demos.seed, progress=True,
                                     image_keys=image_keys(cfg))
     return build_expert_demos(

@@ -208,10 +208,8 @@ def build_expert_demos(
     return paths
 
 
-# the two datasets of a scripted demonstration set: the expert set holds observations only;
-# actions, rewards and success labels are kept apart
-_SCRIPTED_OBSERVATION_KEYS = ("observation", "episode", "step", ("next", "observation"), ("next", "terminated"),
-                              ("next", "truncated"), ("next", "done"))
+# the actions' half of a scripted demonstration set (its expert set holds EXPERT_KEYS): actions,
+# rewards and success labels, kept apart for the privileged baselines
 _SCRIPTED_ACTION_KEYS = ("action", "episode", "step", ("next", "reward"), ("next", "success"))
 
 
@@ -314,7 +312,7 @@ def build_scripted_demos(
     extra = tuple(LOW_DIM_KEYS) + tuple(("next", k) for k in LOW_DIM_KEYS)
     extra += image_keys + tuple(("next", k) for k in image_keys)
     build.finalize(card, {
-        "observations": (_SCRIPTED_OBSERVATION_KEYS + extra, {}),
+        "observations": (EXPERT_KEYS + extra, {}),
         "actions": (_SCRIPTED_ACTION_KEYS, {"kind": "expert_actions"}),
     })
     return paths
@@ -376,15 +374,10 @@ def build_bc_background(
         "exploration": exploration,
         **image_settings(image_keys),
     }
-    try:
-        hit = cached(path, settings)
-    except ValueError as err:
-        if "'bc_steps'" not in str(err):
-            raise
-        # the per-task default may differ from the steps an older rung was built with
-        raise ValueError(f"{err} A rung built with other BC steps is reused with ladder.bc_steps=<its "
-                         f"bc_steps> (recipes/sibench.py).") from err
-    if hit:
+    # the per-task default may differ from the steps an older rung was built with
+    hints = {"bc_steps": "A rung built with other BC steps is reused with ladder.bc_steps=<its bc_steps> "
+                         "(recipes/sibench.py)."}
+    if cached(path, settings, hints=hints):
         return path
     demos_td = load_demos(demos, num_demos, keys=("observation",))  # BC reads no image
     build = ShardedBuild(path, {**settings, "demos": str(demos["observations"]), "episodes": num_episodes,

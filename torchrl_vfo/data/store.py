@@ -638,18 +638,20 @@ def record_checksums(path: str | Path) -> Path:
     return path
 
 
-def cached(path: str | Path, settings: dict) -> bool:
+def cached(path: str | Path, settings: dict, *, hints: dict | None = None) -> bool:
     """Whether ``path`` holds a complete dataset built with ``settings`` (checked against its
     card). A complete dataset built with other settings raises, naming them, rather than being
-    reused or silently replaced."""
+    reused or silently replaced; ``hints`` maps a setting to a sentence added to that message
+    when this setting is among the differing ones (e.g. the switch that reuses the dataset)."""
     if not dataset_exists(path):
         return False
     _, card = load_dataset(path, check_values=False)
     stale = {k: (card.get(k), v) for k, v in settings.items() if card.get(k) != v}
     if stale:
+        extra = "".join(f" {hint}" for key, hint in (hints or {}).items() if key in stale)
         raise ValueError(
             f"The cached dataset {path} was built with other settings (cached, requested): "
-            f"{stale}. Delete it or use another data root."
+            f"{stale}. Delete it or use another data root.{extra}"
         )
     return True
 
