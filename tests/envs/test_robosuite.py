@@ -101,6 +101,117 @@ def test_seeding_reproducible_and_private(robosuite):
     assert torch.equal(r1["next", "observation"], r2["next", "observation"])
 
 
+def test_seed_edge_cases(robosuite):
+    """``set_seed(None)`` keeps the seeded stream (TorchRL's wrappers' contract); seeds outside
+    numpy's [0, 2**32) are taken modulo 2**32, so seeds in range keep their stream."""
+    from torchrl_vfo.envs.robosuite import RobosuiteEnv
+
+    env = RobosuiteEnv("Lift", max_episode_steps=3)
+    env.set_seed(0)
+    a = env.reset()["observation"]
+    env.set_seed(0)
+    env._set_seed(None)
+    assert torch.equal(env.reset()["observation"], a)
+    env.set_seed(2**32)  # numpy alone refuses this seed
+    b = env.reset()["observation"]
+    env._set_seed(0)
+    assert torch.equal(env.reset()["observation"], b)
+    env._set_seed(-1)  # TorchRL's own seed_generator refuses negative seeds; the env does not
+    env.close()
+
+
+def test_private_rng_is_thread_safe():
+    """Two threads swapping numpy's global RNG at once must each keep their own stream and
+    leave the caller's alone (TorchRL's AsyncEnvPool steps envs from threads)."""
+    import threading
+
+    from torchrl_vfo.envs.robosuite import _private_numpy_rng
+
+    def draws(state, out, n=300):
+        for _ in range(n):
+            with _private_numpy_rng(state):
+                x = np.random.rand()
+                for _ in range(20):  # widen the window in which another thread could swap
+                    np.random.rand()
+                out.append(x)
+
+    reference = []
+    draws(np.random.RandomState(0), reference)
+    np.random.seed(99)
+    expected = np.random.rand()
+    np.random.seed(99)
+    outs = [[], []]
+    threads = [threading.Thread(target=draws, args=(np.random.RandomState(0), outs[i]))
+               for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert outs[0] == reference and outs[1] == reference
+    assert np.random.rand() == expected
+
+
+def test_robosuite_own_done_is_a_truncation(robosuite):
+    """A robosuite env built without ``ignore_done`` ends at its own horizon: the wrapper reports
+    it as a truncation instead of stepping a finished episode (robosuite raises then)."""
+    from torchrl_vfo.envs.robosuite import RobosuiteGymEnv, RobosuiteWrapper
+
+    raw = robosuite.make("Lift", robots="Panda", has_renderer=False, has_offscreen_renderer=False,
+                         use_camera_obs=False, ignore_done=False, horizon=3)
+    env = RobosuiteWrapper(raw, max_episode_steps=5)
+    td = env.rollout(10)
+    assert td.shape == (3,)
+    assert td["next", "truncated"].reshape(-1).tolist() == [False, False, True]
+    assert not td["next", "terminated"].any()
+    env.close()
+    gym_env = RobosuiteGymEnv("Lift", ignore_done=False, horizon=2)
+    gym_env.reset(seed=0)
+    truncated = [gym_env.step(gym_env.action_space.sample())[3] for _ in range(2)]
+    assert truncated == [False, True]
+    gym_env.close()
+
+
+def test_bad_arguments_are_named(robosuite):
+    from torchrl_vfo.envs.robosuite import RobosuiteEnv, RobosuiteGymEnv
+
+    with pytest.raises(ValueError, match="Unknown robosuite environment 'Lifts'.*PickPlaceCan"):
+        RobosuiteEnv("Lifts")
+    with pytest.raises(ValueError, match="Unknown robosuite environment"):
+        RobosuiteGymEnv("NutAssembly_")
+    with pytest.raises(ValueError, match=r"env_kwargs holds \['robots'\].*RobosuiteEnv\(\.\.\., robots="):
+        RobosuiteEnv("Lift", env_kwargs={"robots": "Sawyer"})
+    with pytest.raises(TypeError, match=r"\['reward_shaping'\].*env_kwargs"):
+        RobosuiteEnv("Lift", reward_shaping=True)
+
+
+def test_gym_adapter_passes_gymnasium_checks(robosuite):
+    from gymnasium.utils.env_checker import check_env
+
+    from torchrl_vfo.envs.robosuite import RobosuiteGymEnv
+
+    env = RobosuiteGymEnv("Lift", max_episode_steps=5)
+    check_env(env, skip_render_check=True)
+    env.close()
+
+
+def test_failed_construction_closes_the_simulation(robosuite, monkeypatch):
+    from torchrl_vfo.envs import robosuite as wrapper
+
+    closed = []
+    make = wrapper._make_robosuite
+
+    def tracked(*args, **kwargs):
+        env = make(*args, **kwargs)
+        close = env.close
+        env.close = lambda: (closed.append(True), close())
+        return env
+
+    monkeypatch.setattr(wrapper, "_make_robosuite", tracked)
+    with pytest.raises(KeyError, match="not_an_entry"):
+        wrapper.RobosuiteEnv("Lift", low_dim_keys=("not_an_entry",))
+    assert closed == [True]
+
+
 def test_an_episode_does_not_depend_on_which_env_runs_it(robosuite):
     """robosuite draws Lift's cube size from numpy's global RNG when it builds the model: envs
     built at different points of the caller's stream still give the same episodes."""

@@ -72,6 +72,7 @@ from __future__ import annotations
 
 import importlib.util
 import sys
+import threading
 from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -177,6 +178,13 @@ def _make_robosuite(
     robosuite = _require_robosuite()
     from robosuite.controllers import load_composite_controller_config
 
+    if env_name not in robosuite.ALL_ENVIRONMENTS:
+        raise ValueError(
+            f"Unknown robosuite environment {env_name!r}; robosuite {robosuite.__version__} has "
+            f"{', '.join(sorted(robosuite.ALL_ENVIRONMENTS))} (the paper's tasks: "
+            f"{', '.join(ROBOSUITE_TASKS)})."
+        )
+
     # robosuite 1.5's "BASIC" composite controller: OSC_POSE on the arm (robomimic's controller)
     controller = load_composite_controller_config(controller="BASIC", robot=robots)
     kwargs = dict(
@@ -220,17 +228,30 @@ def _make_robosuite(
         ) from err
 
 
+# numpy's global RNG is process-wide: envs stepped from several threads (TorchRL's
+# AsyncEnvPool uses threads by default) must not swap it at the same time
+_GLOBAL_RNG_LOCK = threading.RLock()
+
+
 @contextmanager
 def _private_numpy_rng(state: np.random.RandomState):
     """Runs the block with numpy's global RNG set to ``state``'s, then stores the advanced
-    state back into ``state`` and restores the global one."""
-    outer = np.random.get_state()
-    np.random.set_state(state.get_state())
-    try:
-        yield
-    finally:
-        state.set_state(np.random.get_state())
-        np.random.set_state(outer)
+    state back into ``state`` and restores the global one. Thread-safe: the swap is held
+    under one process-wide lock."""
+    with _GLOBAL_RNG_LOCK:
+        outer = np.random.get_state()
+        np.random.set_state(state.get_state())
+        try:
+            yield
+        finally:
+            state.set_state(np.random.get_state())
+            np.random.set_state(outer)
+
+
+def _seeded_rng(seed: int) -> np.random.RandomState:
+    # numpy takes seeds in [0, 2**32); TorchRL and gymnasium take any int. Seeds already in
+    # range keep their stream.
+    return np.random.RandomState(int(seed) % 2**32)
 
 
 def image_tag(image_keys: Sequence[str]) -> str:
@@ -308,12 +329,15 @@ class RobosuiteWrapper(_EnvWrapper):
 
     Examples:
         >>> import pytest
-        >>> _ = pytest.importorskip("robosuite")
-        >>> from torchrl_vfo.envs.robosuite import RobosuiteWrapper, _make_robosuite
-        >>> env = RobosuiteWrapper(_make_robosuite("Lift"), max_episode_steps=5)
+        >>> robosuite = pytest.importorskip("robosuite")
+        >>> from torchrl_vfo.envs.robosuite import RobosuiteWrapper
+        >>> raw = robosuite.make("Lift", robots="Panda", has_renderer=False,
+        ...                      has_offscreen_renderer=False, use_camera_obs=False, ignore_done=True)
+        >>> env = RobosuiteWrapper(raw, max_episode_steps=5)
         >>> td = env.rollout(10)
         >>> td["next", "observation"].shape, bool(td["next", "truncated"][-1])
         (torch.Size([5, 19]), True)
+        >>> env.close()
     """
 
     git_url = "https://github.com/ARISE-Initiative/robosuite"
@@ -379,6 +403,15 @@ class RobosuiteWrapper(_EnvWrapper):
             return self._env._get_observations(force_update=True)
 
     def _make_specs(self, env) -> None:
+        try:
+            self._make_specs_of(env)
+        except BaseException:
+            # EnvBase only closes an env whose construction finished: free robosuite's
+            # simulation and renderer here
+            env.close()
+            raise
+
+    def _make_specs_of(self, env) -> None:
         obs = self._raw_reset()
         low, high = env.action_spec
         low_dim = _low_dim(obs, self.low_dim_keys)
@@ -419,7 +452,9 @@ class RobosuiteWrapper(_EnvWrapper):
         )
 
     def _set_seed(self, seed: int | None) -> None:
-        self._np_rng = np.random.RandomState(seed)
+        # like TorchRL's other wrappers, no seed leaves the current stream alone
+        if seed is not None:
+            self._np_rng = _seeded_rng(seed)
 
     def _read_obs(self, obs: dict, success: bool) -> TensorDict:
         low_dim = _low_dim(obs, self.low_dim_keys)
@@ -442,11 +477,12 @@ class RobosuiteWrapper(_EnvWrapper):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
         with _private_numpy_rng(self._np_rng):
-            obs, reward, _, _ = self._env.step(action)
+            obs, reward, env_done, _ = self._env.step(action)
         self._elapsed += 1
         success = bool(self._env._check_success())
         terminated = success and self.terminate_on_success
-        truncated = self._elapsed >= self.max_episode_steps and not terminated
+        # robosuite's own done (its horizon, when built without ignore_done) is a time limit
+        truncated = (self._elapsed >= self.max_episode_steps or bool(env_done)) and not terminated
         out = self._read_obs(obs, success)
         out["reward"] = torch.tensor([reward], dtype=torch.float32)
         out["terminated"] = torch.tensor([terminated])
@@ -498,6 +534,7 @@ class RobosuiteEnv(RobosuiteWrapper):
         >>> td = env.rollout(3)
         >>> td["next", "observation"].shape, td["action"].shape, env.action_spec.space.high.tolist()
         (torch.Size([3, 19]), torch.Size([3, 7]), [1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0])
+        >>> env.close()
     """
 
     def __init__(
@@ -514,6 +551,12 @@ class RobosuiteEnv(RobosuiteWrapper):
     ):
         if max_episode_steps is None:
             max_episode_steps = _TASKS[env_name].horizon if env_name in _TASKS else 400
+        clash = sorted(set(env_kwargs or {}) & set(_OWN_KEYWORDS))
+        if clash:
+            raise ValueError(
+                f"env_kwargs holds {clash}, which are RobosuiteEnv's own keyword arguments: pass "
+                f"them as RobosuiteEnv(..., {clash[0]}=...)."
+            )
         kwargs.update(env_name=env_name, robots=robots, control_freq=control_freq,
                       camera_size=camera_size, hard_reset=hard_reset, env_kwargs=dict(env_kwargs or {}))
         super().__init__(max_episode_steps=max_episode_steps, **kwargs)
@@ -522,7 +565,13 @@ class RobosuiteEnv(RobosuiteWrapper):
         if "env_name" not in kwargs:
             raise TypeError("RobosuiteEnv needs an env_name.")
 
-    def _build_env(self, env_name, robots, control_freq, camera_size, hard_reset, env_kwargs):
+    def _build_env(self, env_name, robots, control_freq, camera_size, hard_reset, env_kwargs,
+                   **unknown):
+        if unknown:
+            raise TypeError(
+                f"RobosuiteEnv got unexpected keyword argument(s) {sorted(unknown)}; keywords of "
+                f"robosuite.make go in env_kwargs={{...}}."
+            )
         return _make_robosuite(env_name, robots=robots, control_freq=control_freq,
                                cameras=_cameras(self.image_keys), camera_size=camera_size,
                                hard_reset=hard_reset, **env_kwargs)
@@ -530,6 +579,10 @@ class RobosuiteEnv(RobosuiteWrapper):
     def __repr__(self) -> str:
         return (f"{self.__class__.__name__}(env_name={self._constructor_kwargs['env_name']!r}, "
                 f"batch_size={self.batch_size}, device={self.device})")
+
+
+# the keywords RobosuiteEnv forwards to _make_robosuite itself (env_kwargs must not repeat them)
+_OWN_KEYWORDS = ("robots", "control_freq", "camera_size", "hard_reset", "cameras")
 
 
 class RobosuiteGymEnv(gym.Env):
@@ -566,6 +619,7 @@ class RobosuiteGymEnv(gym.Env):
         >>> obs, info = env.reset(seed=0)
         >>> obs.shape, obs.dtype, env.action_space.shape, info["success"]
         ((19,), dtype('float32'), (7,), False)
+        >>> env.close()
     """
 
     metadata = {"render_modes": []}
@@ -594,7 +648,11 @@ class RobosuiteGymEnv(gym.Env):
         self.terminate_on_success = bool(terminate_on_success)
         self._np_rng = np.random.RandomState()
         self._elapsed = 0
-        dim = self._flat(self._raw_reset()).shape[0]
+        try:
+            dim = self._flat(self._raw_reset()).shape[0]
+        except BaseException:
+            self.env.close()
+            raise
         low, high = self.env.action_spec
         self.action_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32))
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, (dim,), np.float32)
@@ -608,19 +666,20 @@ class RobosuiteGymEnv(gym.Env):
         return np.concatenate(list(_low_dim(obs, self.low_dim_keys).values()))
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
         if seed is not None:
-            self._np_rng = np.random.RandomState(seed)
+            self._np_rng = _seeded_rng(seed)
         obs = self._raw_reset()
         self._elapsed = 0
         return self._flat(obs), self._info(obs, bool(self.env._check_success()))
 
     def step(self, action):
         with _private_numpy_rng(self._np_rng):
-            obs, reward, _, _ = self.env.step(np.asarray(action, dtype=np.float64))
+            obs, reward, env_done, _ = self.env.step(np.asarray(action, dtype=np.float64))
         self._elapsed += 1
         success = bool(self.env._check_success())
         terminated = success and self.terminate_on_success
-        truncated = self._elapsed >= self.max_episode_steps and not terminated
+        truncated = (self._elapsed >= self.max_episode_steps or bool(env_done)) and not terminated
         return self._flat(obs), float(reward), terminated, truncated, self._info(obs, success)
 
     def _info(self, obs: dict, success: bool) -> dict:
