@@ -80,10 +80,22 @@ def make_loop(cfg: DictConfig, algorithm: str, seed: int) -> SelfImprovementLoop
         alpha=cfg.loss.alpha, batch_size=cfg.optim.batch_size, make_discriminator=disc,
         discriminator_steps=cfg.discriminator.steps, lr=cfg.optim.lr, checkpoint_every=cfg.checkpoint.every,
         eval_episodes=cfg.eval.episodes, eval_num_envs=cfg.eval.num_envs, exploration=cfg.eval.exploration,
-        collector=cfg.collector, collect_num_envs=cfg.collect.num_envs, chunk_episodes=cfg.collect.chunk_episodes,
+        collect_exploration=cfg.collect.exploration, collector=cfg.collector, collect_num_envs=cfg.collect.num_envs, chunk_episodes=cfg.collect.chunk_episodes,
         collect_kwargs=collect_kwargs, seed_data_name=seed_data, table=cfg.table, stop_after=cfg.stop_after,
-        carry_dir=cfg.carry_dir,
+        carry_dir=cfg.carry_dir, settings=loop_settings(cfg),
     )
+
+
+def loop_settings(cfg: DictConfig) -> dict:
+    """What defines a loop's rows beyond its table key, recorded beside the table: a later run of
+    the loop with other values is refused (``iterations`` may grow; threads, env counts and shard
+    sizes change no result of the default collector and are left out)."""
+    keep = {"episodes": cfg.episodes, "updates": cfg.updates, "collector": cfg.collector,
+            "datasets": cfg.datasets, "network": cfg.network, "loss": cfg.loss, "optim": cfg.optim,
+            "discriminator": cfg.discriminator, "bco": cfg.bco,
+            "eval": {"episodes": cfg.eval.episodes, "exploration": cfg.eval.exploration},
+            "collect": {"exploration": cfg.collect.exploration}}
+    return {k: OmegaConf.to_container(v, resolve=True) if OmegaConf.is_config(v) else v for k, v in keep.items()}
 
 
 def run_loop(cfg: DictConfig, algorithm: str, seed: int) -> list[dict]:

@@ -5,11 +5,11 @@
 #   python recipes/self_improvement.py 'algorithm=[vfo_bin,smodice,awr]' 'seed=[0,1,2]' launcher=ray
 # The seed rung and the expert demos come from recipes/sibench.py with the same `datasets` settings.
 name: self_improvement
-algorithm: vfo_bin        # a registered algorithm (vfo_bin | vfo_disc | awr | bc | bco | smodice | dilo), or a list: the grid's
+algorithm: vfo_bin        # a registered algorithm (vfo_bin | vfo_disc | awr | bc | bco | smodice | dilo | sqil), or a list: the grid's
 seed: 0                   # or a list of seeds: the grid is algorithms x seeds, one loop each
 task: Hopper-v5
 seed_level: 1             # the SIBench rung d of the seed dataset D_0. Paper: "seed with data with bad but
-                          # non-zero performance" -> d = 1, the worst rung (Hopper 139 ± 125, random policy 19)
+                          # non-zero performance" -> d = 1, BC on one demonstration (docs/sibench.md has each rung's return)
 iterations: 20            # paper: "We perform 20 iterations in total"
 episodes: 1000            # collected per iteration; paper: "we collect 1,000 episodes to form a new dataset"
 updates: 20_000           # per iteration; paper: 1e6 (Appendix A), this project's CPU budget (benchmark's)

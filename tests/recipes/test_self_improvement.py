@@ -132,6 +132,8 @@ def test_killed_loop_continues_at_its_step(tmp_path, data_root):
 
     step = torch.load(checkpoint, weights_only=True)["step"]
     assert 0 < step < 100000
+    # the re-run shortens the iteration to end soon: other settings, so the record goes first
+    (results / "loops" / f"{RUN.format('bc', 0)}.json").unlink()
     out = tiny_loop(data_root, results, "algorithm=bc", f"updates={step + 4}", "checkpoint.every=50")
     assert out.returncode == 0, out.stderr[-4000:]
     assert [r["updates"] for r in IterationTable(results / "iterations.csv").rows()] == [step + 4] * 2
@@ -236,8 +238,44 @@ def test_previous_init_starts_from_the_last_iteration(tmp_path, data_root):
     run = results / "runs" / "Hopper-v5_bc_sibench_bc1_previous_s0"
     counts = [torch.load(run / f"iter_{k:03d}" / "checkpoint.pt", weights_only=True)["updater"]["step_count"]
               for k in (0, 1)]
-    assert counts == [4, 8]  # iteration 1 continued iteration 0's updater (weights, optimiser, counter)
+    # iteration 1 continued iteration 0's weights and optimiser; its schedule started again (BCO
+    # refits its inverse model on D_1 before training the policy)
+    assert counts == [4, 4]
+    first, second = (torch.load(run / f"iter_{k:03d}" / "checkpoint.pt", weights_only=True)["updater"]
+                     for k in (0, 1))
+    adam = [next(iter(next(iter(u["optimizers"].values()))["state"].values()))["step"] for u in (first, second)]
+    assert [float(a) for a in adam] == [4.0, 8.0]
     assert {r["init"] for r in IterationTable(results / "iterations.csv").rows()} == {"previous"}
+
+
+def test_settings_are_recorded_and_a_loop_with_others_is_refused(tmp_path, data_root):
+    """A loop's settings are recorded beside its table: running it again with other updates is
+    refused before any work, more iterations extend it, fewer keep its later carry; collection
+    follows collect.exploration, evaluation eval.exploration; a deleted evaluation is redone."""
+    import json
+
+    results, carry = tmp_path / "results", tmp_path / "results" / "carry"
+    name = RUN.format("bc", 0)
+    args = ("algorithm=bc", f"carry_dir={carry}", "collect.exploration=deterministic")
+    out = tiny_loop(data_root, results, *args, "stop_after=0")
+    assert out.returncode == 0, out.stderr[-4000:]
+    record = json.loads((results / "loops" / f"{name}.json").read_text())
+    assert record["updates"] == 4 and record["network"]["num_cells"] == [8]
+    assert record["collect"] == {"exploration": "deterministic"} and record["eval"]["exploration"] == "random"
+    card = load_dataset(results / "runs" / name / "iter_001" / "data")[1]
+    assert card["exploration"] == "deterministic"
+    table = IterationTable(results / "iterations.csv")
+    other = tiny_loop(data_root, results, *args, "updates=6")
+    assert other.returncode != 0 and "updates: 4 there, 6 here" in other.stderr, other.stderr[-3000:]
+    assert len(table.rows()) == 1 and not (results / "runs" / name / "iter_001" / "checkpoint.pt").exists()
+    (results / "runs" / name / "iter_000" / "evaluation.json").unlink()  # redone from the checkpoint
+    longer = tiny_loop(data_root, results, *args, "iterations=3", "stop_after=1")
+    assert longer.returncode == 0, longer.stderr[-4000:]
+    assert [r["iteration"] for r in table.rows()] == [0.0, 1.0]
+    assert (results / "runs" / name / "iter_000" / "evaluation.json").exists()
+    shorter = tiny_loop(data_root, results, *args, "iterations=1")
+    assert shorter.returncode == 0, shorter.stderr[-4000:]
+    assert sorted(p.name for p in (carry / name).iterdir()) == ["iter_001"]  # iteration 1 can still go on
 
 
 def test_summary_counts_only_iterations_every_seed_finished():

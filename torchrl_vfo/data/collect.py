@@ -91,7 +91,8 @@ def make_collection_env(
         reward_transform (ObservationRewardTransform, optional): the imitation reward.
         num_envs (int): environments (one batched policy call per step). Defaults to ``1``.
         parallel (bool): ``ParallelEnv`` instead of ``SerialEnv``. Defaults to ``False``.
-        seed (int, optional): seed of the env (sub-env ``i`` gets ``seed + i``).
+        seed (int, optional): seed of the env (the sub-envs get TorchRL's chain of seeds from it:
+            distinct, not ``seed + i``).
         **gym_kwargs: forwarded to ``gymnasium.make`` (e.g. ``max_episode_steps``).
 
     Examples:
@@ -274,11 +275,13 @@ def collect_episodes(
     :func:`~torchrl_vfo.data.generation.rollout_into` builds sharded datasets with any collector.
 
     Episodes: the rollout path's episode ``i`` is reset with seed ``seed + i`` (independent of
-    ``num_envs``); the TorchRL paths seed their envs with ``seed`` (sub-env ``j``: ``seed + j``,
-    Ray worker ``w``: ``seed + 10007 w``) and keep the first ``num_episodes`` episodes to
-    *finish*, in that order, so with ``num_envs`` envs the ``num_envs - 1`` episodes still
-    running at the end are dropped: a bias towards short episodes of order
-    ``num_envs / num_episodes`` (none with ``num_envs=1``).
+    ``num_envs``); the TorchRL paths seed their envs with ``seed`` (the sub-envs: TorchRL's chain
+    of seeds from it; Ray worker ``w``: ``seed + 10007 w``) and keep the first ``num_episodes``
+    episodes to *finish*, in that order, so with ``num_envs`` envs the ``num_envs - 1`` episodes
+    still running at the end are dropped: a bias towards short episodes of order
+    ``num_envs / num_episodes`` per call (per shard in :func:`collect_dataset`, per worker on
+    Ray; none with ``num_envs=1``). Ray's workers sample actions from unseeded generators, so
+    its episodes are not reproducible.
 
     Args:
         task (str): a locomotion task.

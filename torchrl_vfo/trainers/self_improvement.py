@@ -51,6 +51,7 @@ from torchrl_vfo.checkpoint import (
 )
 from torchrl_vfo.data.collect import COLLECTORS, collect_dataset
 from torchrl_vfo.data.evaluate import evaluate_policy
+from torchrl_vfo.data.rollout import _EXPLORATION
 from torchrl_vfo.data.store import DatasetError, dataset_exists, load_dataset
 from torchrl_vfo.trainers.algorithms import algorithm_spec, make_sampler
 from torchrl_vfo.trainers.vfo import fit, pretrained_discriminator
@@ -168,7 +169,16 @@ class SelfImprovementLoop:
             there when run again with ``stop_after=None``).
         carry_dir (path, optional): where the loop's carry goes (``carry_dir/<run_dir name>/``: the
             last finished iteration's checkpoint, evaluation and discriminator; removed once the
-            loop is finished), so that the loop continues on a machine without its run directory.
+            loop has finished its last iteration), so that the loop continues on a machine without
+            its run directory.
+        settings (dict, optional): the settings that define the loop's results beyond its table
+            key (networks, losses, episodes, updates, data, exploration...), JSON-serialisable.
+            The first run records them beside the table (``<table dir>/loops/<run_dir name>.json``,
+            which travels with the table); a later run of the same loop with other settings is
+            refused, naming them, instead of mixing its iterations with the recorded ones.
+            ``iterations`` is not one of them: a loop can be extended.
+        exploration (str): how each iteration's policy is evaluated; ``collect_exploration``:
+            how it collects the next dataset (both ``"random"``, the paper's stochastic policy).
         Everything else: see the attributes.
 
     Examples:
@@ -201,6 +211,7 @@ class SelfImprovementLoop:
     eval_num_envs: int = 16
     eval_seed: int = 2_000_000
     exploration: str = "random"
+    collect_exploration: str = "random"
     collector: str = "rollout"
     collect_num_envs: int = 16
     chunk_episodes: int = 100
@@ -209,6 +220,7 @@ class SelfImprovementLoop:
     table: str | Path | None = None
     stop_after: int | None = None
     carry_dir: str | Path | None = None
+    settings: dict | None = None
 
     def __post_init__(self):
         self.run_dir = Path(self.run_dir)
@@ -249,6 +261,29 @@ class SelfImprovementLoop:
     def carry_path(self, k: int) -> Path:
         return self.loop_carry() / f"iter_{k:03d}"
 
+    def settings_path(self) -> Path:
+        """The record of the loop's settings, beside its table."""
+        return self.table.path.parent / "loops" / f"{self.run_dir.name}.json"
+
+    def _check_settings(self) -> None:
+        if self.settings is None or not self.settings_path().exists():
+            return
+        recorded = load_json(self.settings_path())
+        mine = json.loads(json.dumps(self.settings))
+        differ = sorted(k for k in set(recorded) | set(mine) if recorded.get(k) != mine.get(k))
+        if differ:
+            detail = "; ".join(f"{k}: {recorded.get(k)!r} there, {mine.get(k)!r} here" for k in differ)
+            raise ValueError(
+                f"The {self.algorithm} seed {self.seed} loop in {self.table.path} was run with other settings "
+                f"({detail}; recorded in {self.settings_path()}). Run these settings into another results "
+                "directory, remove that loop's rows, record and run directory to run it again, or delete the "
+                "record alone to go on with these settings (the finished iterations keep theirs).")
+
+    def _record_settings(self) -> None:
+        if self.settings is not None and not self.settings_path().exists():
+            text = json.dumps(self.settings, indent=1, sort_keys=True)
+            atomic_write(self.settings_path(), lambda tmp: tmp.write_text(text))
+
     # ------------------------------------------------------------------ checks
     def check(self) -> None:
         """Every setting and every file the loop would read, checked before any work: raises
@@ -263,6 +298,9 @@ class SelfImprovementLoop:
                 raise ValueError(f"{name}={value!r}: expected an integer >= 1.")
         if self.init not in INITS:
             raise ValueError(f"init={self.init!r}: expected one of {', '.join(INITS)}.")
+        for name in ("exploration", "collect_exploration"):
+            if getattr(self, name) not in _EXPLORATION:
+                raise ValueError(f"{name}={getattr(self, name)!r}: expected one of {', '.join(_EXPLORATION)}.")
         if self.collector not in COLLECTORS:
             raise ValueError(f"collector={self.collector!r}: expected one of {', '.join(COLLECTORS)}.")
         if self.stop_after is not None and not 0 <= self.stop_after:
@@ -287,6 +325,7 @@ class SelfImprovementLoop:
                 load_json(self.iteration_dir(k) / "evaluation.json")
             if k > 0 and dataset_exists(self.dataset_path(k)):
                 load_dataset(self.dataset_path(k), check_values=False)
+        self._check_settings()
 
     # ------------------------------------------------------------------ the loop
     def run(self) -> list[dict]:
@@ -294,6 +333,7 @@ class SelfImprovementLoop:
         self.check()
         with exclusive_lock(self.run_dir, what="self-improvement run directory"):
             remove_temporaries(self.run_dir)
+            self._record_settings()
             # a loop whose every iteration is in the table is finished, run directory or not (the
             # table travels with the results; the datasets and checkpoints may not)
             finished = all(self.table.has(self.row_of(k)) for k in range(self.iterations))
@@ -307,8 +347,11 @@ class SelfImprovementLoop:
                     self._iteration(k)
                 if self.stop_after is not None and k >= self.stop_after:
                     break
-            if self.carry_dir is not None and all(self.table.has(self.row_of(k)) for k in range(self.iterations)):
-                shutil.rmtree(self.loop_carry(), ignore_errors=True)  # finished: the table says all
+            if self.carry_dir is not None and self.carry_path(self.iterations - 1).is_dir() and all(
+                    self.table.has(self.row_of(k)) for k in range(self.iterations)):
+                # finished at its last iteration: the table says all. A carry of a later iteration
+                # (a longer loop run here with fewer iterations) is kept
+                shutil.rmtree(self.loop_carry(), ignore_errors=True)
         mine = {self.table.key(self.row_of(k)) for k in range(self.iterations)}
         rows = [r for r in self.table.rows() if self.table.key(r) in mine]
         return sorted(rows, key=lambda r: r["iteration"])
@@ -319,23 +362,32 @@ class SelfImprovementLoop:
         again would give another policy than the one the table reports, and the loop would go on
         from that one: refused, naming what to do."""
         it_dir = self.iteration_dir(k)
-        kept = (it_dir / "checkpoint.pt").exists() and (it_dir / "evaluation.json").exists()
-        if self.table.has(self.row_of(k)) and not kept:
+        # the evaluation can be redone from the checkpoint; the policy and its reward cannot
+        needed = ["checkpoint.pt"] + (["discriminator.pt"] if algorithm_spec(self.algorithm).reward in (
+            "disc", "log_ratio") else [])
+        missing = [name for name in needed if not (it_dir / name).exists()]
+        if self.table.has(self.row_of(k)) and missing:
             raise CheckpointError(
                 f"{self.table.path} holds iteration {k} of the {self.algorithm} seed {self.seed} loop, but "
-                f"{it_dir} lacks its checkpoint and evaluation (and the data of iteration {k + 1}), so the loop "
+                f"{it_dir} lacks its {' and '.join(missing)} (and the data of iteration {k + 1}), so the loop "
                 "cannot continue from the policy the table reports. Bring its run directory or its carry "
                 "(carry_dir), or remove this loop's rows from the table to run it again.")
 
     def _write_carry(self, k: int) -> None:
         """Iteration ``k``'s checkpoint, evaluation and discriminator copied (atomically) to the
-        carry, then the older iterations' copies removed."""
+        carry. Called before the iteration's row is appended, so that no kill leaves a table
+        ahead of its carry (:meth:`_restore_carry` skips a carry ahead of the table)."""
         if self.carry_dir is None:
             return
         for name in self.CARRIED:
             src = self.iteration_dir(k) / name
             if src.exists():
                 atomic_write(self.carry_path(k) / name, lambda tmp, src=src: shutil.copyfile(src, tmp))
+
+    def _prune_carry(self, k: int) -> None:
+        """The carries of iterations other than ``k`` removed (once ``k`` is in the table)."""
+        if self.carry_dir is None:
+            return
         for old in self.loop_carry().glob("iter_*"):
             if old.name != self.carry_path(k).name:
                 shutil.rmtree(old, ignore_errors=True)
@@ -382,12 +434,19 @@ class SelfImprovementLoop:
         checkpoint = it_dir / "checkpoint.pt"
         if self.init == "previous" and k > 0 and not checkpoint.exists():
             updater.load_state_dict(load_checkpoint(self.iteration_dir(k - 1) / "checkpoint.pt")["updater"])
+            # the weights and optimiser continue; the schedule starts again (BCO refits its
+            # inverse model on D_k before training the policy)
+            if hasattr(updater, "step_count"):
+                updater.step_count = 0
         discriminator = None
         if spec.reward in ("disc", "log_ratio"):
             discriminator = self.make_discriminator()
             plain = make_sampler(algorithm_spec("vfo_disc"), expert, background, alpha=0.5, batch_size=self.batch_size)
             pretrained_discriminator(discriminator, it_dir / "discriminator.pt", plain.sample,
                                      self.discriminator_steps, lr=self.lr)
+            # training the discriminator draws from the generator and loading a trained one does
+            # not: reseed, so that a loop resumed after it trains on the same batches
+            torch.manual_seed(self.seed + 7919 * k + 1)
         rb = make_sampler(spec, expert, background, alpha=self.alpha, batch_size=self.batch_size,
                           expert_actions=actions, discriminator=discriminator)
         result = fit(updater, rb.sample, self.updates, checkpoint_path=checkpoint,
@@ -405,11 +464,12 @@ class SelfImprovementLoop:
                "policy_return_mean": evaluation["return_mean"], "policy_return_std": evaluation["return_std"],
                "updates": result["step"], "episodes": card["episodes"], "eval_episodes": evaluation["num_episodes"],
                "expert_return": expert_card.get("return_mean"), "wall_time_s": round(time.time() - t0, 1)}
+        self._write_carry(k)
         if self.table.append(row):
             torchrl_logger.info(f"{spec.label} {self.task} seed {self.seed} iteration {k}: policy "
                                 f"{row['policy_return_mean']:.1f} ± {row['policy_return_std']:.1f} "
                                 f"(data {row['dataset_return']:.1f})")
-        self._write_carry(k)
+        self._prune_carry(k)
         self._collect(k, actor, discriminator)
 
     def _collect_only(self, k: int) -> None:
@@ -429,6 +489,7 @@ class SelfImprovementLoop:
             discriminator = self.make_discriminator()
             pretrained_discriminator(discriminator, path, None, self.discriminator_steps, lr=self.lr)
         self._write_carry(k)
+        self._prune_carry(k)
         self._collect(k, actor, discriminator)
 
     def _collect(self, k: int, actor, discriminator) -> None:
@@ -446,7 +507,7 @@ class SelfImprovementLoop:
                       "iteration": k + 1, "algorithm": self.algorithm, "run_seed": self.seed,
                       "seed_data": self.seed_data_name},
                 seed=self.seed * 1_000_003 + 104_729 * (k + 1), collector=self.collector,
-                exploration=self.exploration, num_envs=self.collect_num_envs, chunk_episodes=self.chunk_episodes,
+                exploration=self.collect_exploration, num_envs=self.collect_num_envs, chunk_episodes=self.chunk_episodes,
                 reward_transform=transform, desc=f"collect D_{k + 1}", **self.collect_kwargs,
             )
 
