@@ -4,7 +4,7 @@ Both collect complete episodes of the same policy (a discrete-head 512x512 MLP, 
 default actor, untrained) on HalfCheetah-v5 (every episode 1000 steps, so both do the same
 work) through :func:`torchrl_vfo.data.collect.collect_episodes`, in the dataset layout:
 
-* ``torchrl``: ``Collector`` (``trajs_per_batch``, complete episodes) over a ``SerialEnv`` of
+* ``torchrl``: ``Collector`` (the first episodes to start, complete) over a ``SerialEnv`` of
   ``--num-envs`` ``TransformedEnv(GymEnv, DoubleToFloat, RenameTransform, ObservationRewardTransform)``;
 * ``rollout``: :func:`~torchrl_vfo.data.rollout.rollout_episodes` over ``--num-envs`` plain
   gymnasium envs, then the same reward transform on the stored rows.

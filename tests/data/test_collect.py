@@ -131,3 +131,24 @@ def test_speed_benchmark_prints_its_ratio_last():
                           "--blocks", "1", "--num-cells", "8"], capture_output=True, text=True, check=True,
                          timeout=300).stdout.strip().splitlines()
     assert out[-1].startswith("speed ratio rollout / torchrl") and float(out[-1].split()[-1]) > 0
+
+
+def test_torchrl_path_keeps_the_first_episodes_to_start():
+    """Env 0 runs one long episode (id 0) while env 1 finishes three short ones (ids 1, 2, 3):
+    the first two to *start* are 0 and 1, where the first two to finish (1 and 2) would drop the
+    long one."""
+    from tensordict import TensorDict
+
+    from torchrl_vfo.data.collect import _first_started
+
+    def part(ids, dones):
+        ids, dones = torch.tensor(ids), torch.tensor(dones)
+        return TensorDict({"observation": ids.float().unsqueeze(-1), "collector": {"traj_ids": ids},
+                           "next": {"done": dones.unsqueeze(-1)}}, batch_size=ids.shape)
+
+    parts = [part([[0, 0, 0], [1, 2, 3]], [[False, False, False], [True, True, True]]),
+             part([[0, 0, 4], [4, 5, 5]], [[False, True, False], [False, False, True]])]
+    out = _first_started(parts, 2)
+    assert out["observation"].squeeze(-1).tolist() == [0, 0, 0, 0, 0, 1]
+    assert out["next", "done"].squeeze(-1).tolist() == [False] * 4 + [True, True]
+    assert "collector" not in out.keys()

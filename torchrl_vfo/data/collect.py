@@ -196,13 +196,33 @@ def _collect_torchrl(task, policy, num_episodes, *, num_envs, seed, exploration_
     env = make_collection_env(task, reward_transform=reward_transform, num_envs=num_envs,
                               parallel=parallel, seed=seed, **gym_kwargs)
     collector = Collector(env, policy, frames_per_batch=64 * num_envs, total_frames=-1,
-                          trajs_per_batch=num_episodes, traj_format="cat", exploration_type=exploration_type,
-                          auto_register_policy_transforms=False)
+                          exploration_type=exploration_type, auto_register_policy_transforms=False)
+    keys = (*_KEYS, ("next", "reward"), ("next", ENV_REWARD_KEY), _TRAJ_IDS)
+    parts, finished = [], set()
     try:
-        batch = next(iter(collector))
+        for batch in collector:
+            batch = batch.select(*keys)
+            parts.append(batch)
+            finished.update(batch.get(_TRAJ_IDS)[batch.get(("next", "done")).squeeze(-1)].tolist())
+            if finished.issuperset(range(num_episodes)):
+                break
     finally:
         collector.shutdown()
-    return to_dataset_layout(batch.select(*_KEYS, ("next", "reward"), ("next", ENV_REWARD_KEY)), action_spec)
+    return to_dataset_layout(_first_started(parts, num_episodes), action_spec)
+
+
+_TRAJ_IDS = ("collector", "traj_ids")
+
+
+def _first_started(parts: list[TensorDict], num_episodes: int) -> TensorDict:
+    """The episodes ``0 … num_episodes - 1`` by the collector's trajectory ids, which it gives in
+    the order the episodes *start*, one after another: every length is kept alike, where keeping
+    the first episodes to finish (``trajs_per_batch``) would drop the long ones still running."""
+    frames = torch.cat(parts, dim=parts[0].ndim - 1).reshape(-1)  # env-major: each env in time order
+    ids = frames.get(_TRAJ_IDS)
+    frames = frames[ids < num_episodes]
+    order = torch.sort(frames.get(_TRAJ_IDS), stable=True).indices  # an episode lives in one env
+    return frames[order].exclude("collector")
 
 
 def _collect_ray(task, policy, num_episodes, *, num_envs, seed, exploration_type, reward_transform,
@@ -275,13 +295,14 @@ def collect_episodes(
     :func:`~torchrl_vfo.data.generation.rollout_into` builds sharded datasets with any collector.
 
     Episodes: the rollout path's episode ``i`` is reset with seed ``seed + i`` (independent of
-    ``num_envs``); the TorchRL paths seed their envs with ``seed`` (the sub-envs: TorchRL's chain
-    of seeds from it; Ray worker ``w``: ``seed + 10007 w``) and keep the first ``num_episodes``
-    episodes to *finish*, in that order, so with ``num_envs`` envs the ``num_envs - 1`` episodes
-    still running at the end are dropped: a bias towards short episodes of order
-    ``num_envs / num_episodes`` per call (per shard in :func:`collect_dataset`, per worker on
-    Ray; none with ``num_envs=1``). Ray's workers sample actions from unseeded generators, so
-    its episodes are not reproducible.
+    ``num_envs``); the TorchRL path seeds its envs with ``seed`` (the sub-envs: TorchRL's chain
+    of seeds from it) and keeps the first ``num_episodes`` episodes to *start* (the collector's
+    trajectory ids), whatever their lengths. The Ray path (worker ``w`` seeded ``seed + 10007
+    w``) keeps the first batches of ``num_episodes / ray_workers`` episodes its workers
+    return, each the first episodes to *finish* on that worker (``trajs_per_batch``): the
+    ``num_envs - 1`` episodes still running there are dropped, a bias towards short episodes of
+    order ``num_envs / (num_episodes / ray_workers)`` (none with ``num_envs=1``); its workers
+    sample actions from unseeded generators, so its episodes are not reproducible.
 
     Args:
         task (str): a locomotion task.
