@@ -121,15 +121,20 @@ def test_killed_process_leaves_nothing_loadable_and_rerun_recovers(tmp_path, tin
     assert not work.parent.exists()
 
 
-def test_stale_work_directory_is_discarded(tmp_path):
-    from torchrl_vfo.data.store import ShardedBuild
+def test_stale_work_directory_is_discarded(tmp_path, caplog, monkeypatch):
+    import logging
 
-    build = ShardedBuild(tmp_path / "x", {"a": 1})
     from tensordict import TensorDict
 
+    from torchrl_vfo.data.store import ShardedBuild
+
+    monkeypatch.setattr(logging.getLogger("torchrl"), "propagate", True)  # let caplog see it
+    build = ShardedBuild(tmp_path / "x", {"a": 1, "b": 0})
     build.write_shard(0, TensorDict(x=torch.ones(2), batch_size=[2]), {})
-    assert ShardedBuild(tmp_path / "x", {"a": 1}).has_shard(0)
-    assert not ShardedBuild(tmp_path / "x", {"a": 2}).has_shard(0)
+    assert ShardedBuild(tmp_path / "x", {"a": 1, "b": 0}).has_shard(0)
+    assert not caplog.text
+    assert not ShardedBuild(tmp_path / "x", {"a": 2, "b": 0}).has_shard(0)
+    assert "had other settings (a); its 1 shard(s) are discarded" in caplog.text  # said, not silent
 
 
 def test_bimodal_mixtures(tmp_path, tiny_experts):

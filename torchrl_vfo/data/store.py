@@ -701,6 +701,13 @@ class ShardedBuild:
             except (OSError, json.JSONDecodeError):
                 previous = None
             if previous != self.settings:
+                done = len(list((self.work / SHARDS).glob("*")))
+                if isinstance(previous, dict) and done:
+                    differ = sorted(k for k in set(previous) | set(self.settings)
+                                    if previous.get(k) != self.settings.get(k))
+                    torchrl_logger.warning(
+                        f"{self.path}: the interrupted build in {self.work} had other settings ({', '.join(differ)}); "
+                        f"its {done} shard(s) are discarded and the build starts again.")
                 shutil.rmtree(self.work)
         if not self.work.exists():
             (self.work / SHARDS).mkdir(parents=True)
