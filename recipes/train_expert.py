@@ -21,6 +21,7 @@ evaluations.
 from __future__ import annotations
 
 import json
+import shlex
 import sys
 from pathlib import Path
 
@@ -83,7 +84,7 @@ def train(cfg: DictConfig, settings: SACSettings) -> None:
     # the last actor on the same unseen seeds, beside the chosen one (the card shows what choosing cost)
     last = (trainer.evaluate(cfg.eval.final_episodes, seed=cfg.eval.final_seed)
             if actor is not trainer.actor else None)
-    card = trainer.card(final, command="python recipes/train_expert.py " + " ".join(sys.argv[1:]),
+    card = trainer.card(final, command=shlex.join(["python", "recipes/train_expert.py", *sys.argv[1:]]),
                         seed=cfg.eval.final_seed, config=OmegaConf.to_container(cfg, resolve=True),
                         policy=cfg.output.policy, last=last)
     save_expert(out_dir, actor, card)

@@ -502,6 +502,19 @@ def check_train_expert(cfg: DictConfig) -> None:
             and cfg.collector.init_random_frames >= cfg.collector.total_frames:
         extra.append(f"collector.init_random_frames={cfg.collector.init_random_frames}: expected fewer than "
                      f"collector.total_frames={cfg.collector.total_frames} (no SAC update would run)")
+    if _valid(cfg, TRAIN_EXPERT, "collector.total_frames", "checkpoint.every_frames") \
+            and cfg.collector.total_frames % cfg.checkpoint.every_frames:
+        extra.append(f"collector.total_frames={cfg.collector.total_frames}: expected a multiple of "
+                     f"checkpoint.every_frames={cfg.checkpoint.every_frames} (equal chunks: a run extended "
+                     "to more frames is then the run one command with the larger total gives)")
+    if _valid(cfg, TRAIN_EXPERT, "eval.seed", "eval.episodes", "eval.final_seed", "eval.final_episodes"):
+        # the card's evaluation must be on episodes the best-actor selection never saw
+        train = range(cfg.eval.seed, cfg.eval.seed + cfg.eval.episodes)
+        final = range(cfg.eval.final_seed, cfg.eval.final_seed + cfg.eval.final_episodes)
+        if max(train.start, final.start) < min(train.stop, final.stop):
+            extra.append(f"eval.final_seed={cfg.eval.final_seed}: its {cfg.eval.final_episodes} episodes overlap the "
+                         f"training evaluations' seeds {train.start}..{train.stop - 1} (eval.seed), on which "
+                         "output.policy=best chooses the actor")
     validate(cfg, TRAIN_EXPERT, extra)
 
 

@@ -1,5 +1,5 @@
-# SAC expert for one locomotion task (TorchRL SACLoss). The committed HalfCheetah expert
-# under torchrl_vfo/data/experts/ was produced with these defaults.
+# SAC expert for one locomotion task (TorchRL SACLoss). The shipped experts' cards
+# (torchrl_vfo/data/experts/<task>.json) record the settings each was trained with.
 env:
   task: HalfCheetah-v5
   seed: 0

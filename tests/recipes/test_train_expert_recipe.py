@@ -18,7 +18,7 @@ def test_train_expert_exports_checkpoint_and_card(tmp_path):
     cmd = [
         sys.executable, str(ROOT / "recipes" / "train_expert.py"),
         "collector.total_frames=600", "collector.init_random_frames=300",
-        "collector.frames_per_batch=100", "eval.every_frames=300", "eval.episodes=1",
+        "collector.frames_per_batch=100", "checkpoint.every_frames=300", "eval.every_frames=300", "eval.episodes=1",
         "eval.final_episodes=1", "network.num_cells=[16,16]", f"output.dir={tmp_path / 'run'}",
         f"output.export_to={tmp_path / 'experts'}", f"hydra.run.dir={tmp_path / 'hydra'}",
     ]

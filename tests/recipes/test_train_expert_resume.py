@@ -152,6 +152,12 @@ def test_a_run_continues_from_its_portable_checkpoint_with_a_refilled_buffer(tmp
     with pytest.raises(CheckpointError, match=r"carry.*lr.*set checkpoint.portable to another file"):
         ResumableSAC(_tiny(lr=1e-3, **settings), tmp_path / "c", portable_path=portable).start()
 
+    # a portable file that is further along but has other settings is refused before anything
+    # moves: the run directory's own checkpoint stays in place
+    with pytest.raises(CheckpointError, match=r"carry.*lr"):
+        ResumableSAC(_tiny(total_frames=200, lr=1e-3, **settings), tmp_path / "a", portable_path=portable).start()
+    assert (tmp_path / "a" / "checkpoint.pt").exists() and not list((tmp_path / "a").glob("checkpoint.bak-*.pt"))
+
     # the run went on elsewhere (b, 150 frames): a's own checkpoint (100) is behind, kept aside
     again = ResumableSAC(_tiny(total_frames=200, **settings), tmp_path / "a", portable_path=portable)
     assert again.start() is True and again.frames == 150 and "from_portable" in again.starts[-1]

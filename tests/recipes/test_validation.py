@@ -97,6 +97,9 @@ BAD = [
     ("train_expert", "resume=maybe", "resume='maybe'", "true or false"),
     ("train_expert", "collector.init_random_frames=200000", "collector.init_random_frames=200000",
      "fewer than collector.total_frames=120000"),
+    ("train_expert", "collector.total_frames=125000", "collector.total_frames=125000",
+     "a multiple of checkpoint.every_frames=10000"),
+    ("train_expert", "eval.final_seed=10002", "eval.final_seed=10002", "overlap the training evaluations' seeds"),
 ]
 
 

@@ -24,6 +24,8 @@ def save_expert(directory: str | Path, actor, card: dict) -> Path:
     directory.mkdir(parents=True, exist_ok=True)
     task = card["task"]
     ckpt = directory / f"{task}.pt"
+    # a card that cannot be written (NaN, not JSON) is refused before the weights are replaced
+    json.dumps(card, allow_nan=False)
     save_checkpoint(ckpt, actor.state_dict())
     write_json(directory / f"{task}.json", card)
     return ckpt

@@ -32,8 +32,8 @@ repository): with ``portable_path``, every checkpoint also writes a *portable* c
 replay buffer (~3 MB for a 256-unit SAC, against ~0.25 GB with the buffer at 10^6 frames), and a
 run whose directory holds no checkpoint starts from it. Such a continuation is not bit-exact: its
 buffer starts empty and updates wait until the policy has collected ``init_random_frames`` rows
-again (the current policy's actions, where the run was past its random frames; evaluations
-that fall due meanwhile are skipped); :attr:`ResumableSAC.starts` records it, and so does the
+again (the current policy's actions, where the run was past its random frames; an evaluation
+that falls due meanwhile is made at the first batch after the refill); :attr:`ResumableSAC.starts` records it, and so does the
 expert's card. Each run has an identity (``run_id``, made at a fresh start and kept in both
 files), so a portable file is never overwritten by another run, nor by a run behind it.
 """
@@ -116,6 +116,11 @@ class SACSettings:
         if not (isinstance(every, int) and every > 0 and every % fpb == 0):
             raise ValueError(f"checkpoint_every_frames={every}: expected a positive multiple of "
                              f"frames_per_batch={fpb}")
+        if not (isinstance(self.total_frames, int) and self.total_frames > 0 and self.total_frames % every == 0):
+            # chunks of equal size: a run extended to more frames is then the run a single
+            # command with the larger total gives (a short last chunk would shift every later one)
+            raise ValueError(f"total_frames={self.total_frames}: expected a positive multiple of "
+                             f"checkpoint_every_frames={every}")
         if self.buffer_size < self.init_random_frames:
             raise ValueError(f"buffer_size={self.buffer_size}: expected at least init_random_frames="
                              f"{self.init_random_frames} (updates start once the buffer holds that many rows)")
@@ -406,6 +411,11 @@ class ResumableSAC:
         if local is not None and portable is not None:
             self._check_portable_owner(portable, local.get("run_id"), portable["frames"])
             if portable["frames"] > local["frames"]:
+                # refused before anything moves: the run directory's checkpoint stays in place
+                if portable.get("format") != FORMAT:
+                    raise CheckpointError(f"{self.portable_path}: unknown checkpoint format "
+                                          f"{portable.get('format')!r}.")
+                self._check_settings(portable["settings"], self.portable_path)
                 torchrl_logger.info(f"{self.portable_path} ({portable['frames']} frames) is further along than "
                                     f"{self.checkpoint_path} ({local['frames']}): continuing from it; the run "
                                     f"directory's checkpoint and buffer are kept aside (*.bak-{stamp}).")
@@ -430,6 +440,10 @@ class ResumableSAC:
             self.rb = self._make_buffer()
             self.run_id = secrets.token_hex(8)
         resumed = local is not None or portable is not None
+        if self.frames > self.settings.total_frames:
+            torchrl_logger.warning(f"{self.run_dir} is at {self.frames} frames, past total_frames="
+                                   f"{self.settings.total_frames}: nothing is trained; what follows uses "
+                                   f"the run as it is at {self.frames} frames.")
         self.starts.append({"start_frames": self.frames, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), **start})
         self._clock = time.time()
         return resumed
