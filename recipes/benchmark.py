@@ -35,7 +35,7 @@ combination with ``seeds=[0,1,2] levels=[1,5]``, whose networks are stacked
 level's datasets. ``stack=seeds`` groups the seeds only (one job per level, for a cluster's
 parallel launcher), ``stack=false`` nothing. Such a job still writes one row per cell and one
 directory per cell (``result.json`` and a single-run ``checkpoint.pt``), checkpoints the whole
-job under ``runs/<cell with level=1-5, seed=0-1-2>/`` and resumes from it; cells whose rows
+job under ``runs/job_<cell with level=1-5, seed=0-1-2>/`` and resumes from it; cells whose rows
 exist are not trained again. A job of image cells trains its cells one after the other (the
 stacked engines read one flat observation entry), each as its one-cell run.
 For clusters, the same grid runs with ``hydra/launcher=submitit_slurm`` (or ``submitit_local``).
@@ -90,17 +90,69 @@ def image_keys(cfg: DictConfig) -> tuple[str, ...]:
     return _recipe_module("utils").image_keys(cfg)
 
 
-def cell_row(cfg: DictConfig, spec) -> dict:
+def cell_row(cfg: DictConfig, spec, settings: tuple[str, str] = ("", "")) -> dict:
     """A cell's identity in ``runs.csv``; an image cell's ``data`` ends with its datasets' tag
-    (``sibench_images-agentview-robot0_eye_in_hand``), so it is never taken for the low-dimensional cell."""
+    (``sibench_images-agentview-robot0_eye_in_hand``), so it is never taken for the low-dimensional cell.
+    ``temperature`` is blank for the algorithms that ignore it (their cells do not differ by it),
+    as ``alpha`` is 1 for those that train on the background alone; ``settings``:
+    :func:`cell_settings`' digests (training, final evaluation)."""
     alpha = 1.0 if spec.background_only else (spec.default_alpha if cfg.loss.alpha is None else cfg.loss.alpha)
     return {"task": cfg.task, "data": cfg.data + image_tag(image_keys(cfg)), "level": cfg.level,
             "algorithm": cfg.algorithm,
-            "seed": cfg.seed, "temperature": cfg.loss.temperature, "alpha": alpha,
-            "steps": cfg.optim.steps}
+            "seed": cfg.seed, "temperature": cfg.loss.temperature if spec.uses_temperature else "",
+            "alpha": alpha, "steps": cfg.optim.steps, "settings": settings[0], "eval_settings": settings[1]}
 
 
-RUN_NAME_KEYS = ("task", "data", "level", "algorithm", "seed", "temperature", "alpha", "steps")
+# the settings that leave a cell's result alone (where it runs, how often it checkpoints or
+# evaluates during training, how many envs step together), or that its row's other columns hold
+NOT_SETTINGS = ("name", "results_dir", "runs_csv", "curves_csv", "hydra", "threads", "checkpoint", "root", "seed",
+                "seeds", "level", "levels", "stack", "task", "data", "algorithm")
+
+
+def cell_settings(cfg: DictConfig, spec, paths: dict) -> tuple[str, str]:
+    """Two digests (12 hex digits of a SHA-256 each) of what else shapes a cell's result:
+
+    * training: the networks, losses, optimiser, precision, the discriminator's and BCO's steps
+      where the algorithm has them, and the data, named by their cards (the background's and
+      the demonstrations' return, episodes and transitions, so that a ladder rebuilt from
+      another expert or with other BC steps is other data). It names the cell's run directory:
+      a run with other settings never resumes this one's checkpoint;
+    * final evaluation: its episodes (stochastic and mode), exploration and horizon. Another
+      table with other evaluation settings re-evaluates the same run directory's policy.
+
+    ``paths``: the cell's datasets. Two rows with the same other key columns and another digest
+    are other cells: neither is skipped for the other."""
+    import hashlib
+    import json
+
+    from torchrl_vfo.data.store import _read_card
+
+    c = OmegaConf.to_container(cfg, resolve=True)
+    for key in NOT_SETTINGS:
+        c.pop(key, None)
+    c["loss"] = {k: v for k, v in c["loss"].items() if k not in ("temperature", "alpha")}
+    c["optim"] = {k: v for k, v in c["optim"].items() if k != "steps"}
+    final = c.pop("eval")
+    evaluation = {k: final.get(k) for k in ("final_episodes", "exploration", "max_episode_steps")}
+    evaluation["mode_episodes"] = mode_episodes(cfg)
+    if spec.reward not in ("disc", "log_ratio"):
+        c.pop("discriminator", None)
+    if spec.name != "bco":
+        c.pop("bco", None)
+    if not image_keys(cfg):
+        c.pop("images", None)
+        c.get("network", {}).pop("conv", None)
+    cards = {name: _read_card(Path(paths[name])) for name in ("background", "observations")}
+    c["data"] = {name: {k: card.get(k) for k in ("return_mean", "episodes", "num_transitions")}
+                 for name, card in cards.items()}
+    def digest(obj) -> str:
+        return hashlib.sha256(json.dumps(obj, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+    return digest(c), digest(evaluation)
+
+
+# the run directory's name: the training's identity (not the final evaluation's)
+RUN_NAME_KEYS = ("task", "data", "level", "algorithm", "seed", "temperature", "alpha", "steps", "settings")
 
 
 def run_name(row: dict) -> str:
@@ -116,7 +168,8 @@ def main(cfg: DictConfig) -> dict | list | None:
     seeds = [cfg.seed] if cfg.seeds is None else [int(s) for s in cfg.seeds]
     levels = [cfg.level] if cfg.get("levels") is None else list(cfg.levels)
     paths = _recipe_module("utils").benchmark_paths(cfg)
-    rows = [cell_row(cfg, spec) | {"level": level, "seed": seed} for level in levels for seed in seeds]
+    digests = {level: cell_settings(cfg, spec, paths[level]) for level in levels}
+    rows = [cell_row(cfg, spec, digests[level]) | {"level": level, "seed": seed} for level in levels for seed in seeds]
     todo = [row for row in rows if not has_run(runs_csv, row)]
     for row in rows:
         if row not in todo:
@@ -131,7 +184,9 @@ def main(cfg: DictConfig) -> dict | list | None:
     job = {"seed": "-".join(map(str, seeds))}
     if cfg.get("levels") is not None:
         job["level"] = "-".join(map(str, levels))
-    job_dir = Path(cfg.results_dir) / "runs" / run_name(rows[0] | job)
+        job["settings"] = "-".join(dict.fromkeys(d[0] for d in digests.values()))
+    # a folder of its own (job_...), even for a job of one cell, whose cell folder holds a one-cell checkpoint
+    job_dir = Path(cfg.results_dir) / "runs" / ("job_" + run_name(rows[0] | job))
     with exclusive_lock(job_dir):
         return run_stacked_cells(cfg, spec, paths, rows, job_dir, t0)
 
@@ -207,21 +262,36 @@ def start_job(cfg: DictConfig, run_dir: Path) -> None:
     atomic_write(run_dir / "config.yaml", lambda tmp: tmp.write_text(text))
 
 
+def mode_episodes(cfg: DictConfig) -> int:
+    """Episodes of the final evaluation of the policy's mode (``eval.mode_episodes``; null: as many
+    as the stochastic one's, ``eval.final_episodes``; 0: none)."""
+    return cfg.eval.final_episodes if cfg.eval.get("mode_episodes") is None else int(cfg.eval.mode_episodes)
+
+
 def record(cfg: DictConfig, spec, data: dict, row: dict, final: dict, run_dir: Path, history: list,
-           updates_per_s, t0: float, **extra) -> dict:
-    """Writes a finished cell's ``result.json`` and appends its row to ``runs.csv``."""
+           updates_per_s, t0: float, *, mode: dict | None = None, failed: str | None = None, **extra) -> dict:
+    """Writes a finished cell's ``result.json`` and appends its row to ``runs.csv`` (``mode``: the
+    evaluation of the policy's mode on the same episodes; ``failed``: why a stacked member
+    stopped early)."""
     row = dict(row)
+    background = data["background_card"]["return_mean"]
     row.update({
         "return_mean": final["return_mean"], "return_std": final["return_std"],
-        "background_return": data["background_card"]["return_mean"],
+        "background_return": background,
         "expert_return": data["expert_card"]["return_mean"],
-        "improvement": final["return_mean"] - data["background_card"]["return_mean"],
+        "improvement": final["return_mean"] - background,
         "eval_episodes": final["num_episodes"], "wall_time_s": round(time.time() - t0, 1),
+        "failed": failed or "",
     })
+    if mode is not None:
+        row.update({"mode_return_mean": mode["return_mean"], "mode_return_std": mode["return_std"],
+                    "mode_improvement": mode["return_mean"] - background})
     if is_success_task(cfg.task):  # the return is the success (0/1): its mean is the success rate
         row["success_rate"] = final["return_mean"]
         extra = {"return_is_success": True, **extra}
     write_json(run_dir / "result.json", {**row, "history": history, "updates_per_s": updates_per_s, **extra})
+    if failed:
+        print(f"{spec.label} seed {row['seed']} stopped early ({failed}): its row says so and tables leave it out")
     if cfg.curves_csv:  # the run's evaluations during training, one line each; before its row,
         append_curve(Path(cfg.curves_csv), row, history)  # which makes a re-run skip the cell
     append_run(Path(cfg.runs_csv), row)
@@ -260,7 +330,11 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
                  desc=f"{spec.label} {cfg.task} {cfg.data}={row['level']} s{row['seed']}")
     poll_threads()
     final = evaluate_policy(cfg.task, actor, cfg.eval.final_episodes, seed=FINAL_SEED, **settings)
-    return record(cfg, spec, data, row, final, run_dir, result["history"], result["updates_per_s"], t0)
+    mode = None
+    if mode_episodes(cfg):
+        mode = evaluate_policy(cfg.task, actor, mode_episodes(cfg), seed=FINAL_SEED,
+                               **{**settings, "exploration": "deterministic"})
+    return record(cfg, spec, data, row, final, run_dir, result["history"], result["updates_per_s"], t0, mode=mode)
 
 
 FINAL_SEED = 2_000_000  # the final evaluation's episode seeds, the same for every cell
@@ -317,10 +391,10 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
              for row in rows]
     job = StackedRuns(engine, StackedBaselineSampler(buffers, seeds=seeds), names=names)
 
-    def evaluate_all(episodes: int, seed: int) -> list[dict]:
+    def evaluate_all(episodes: int, seed: int, exploration: str | None = None) -> list[dict]:
         poll_threads()
         return job.evaluate(cfg.task, episodes, seed=seed, num_envs=cfg.eval.num_envs,
-                            exploration=cfg.eval.exploration, max_episode_steps=cfg.eval.max_episode_steps)
+                            exploration=exploration or cfg.eval.exploration, max_episode_steps=cfg.eval.max_episode_steps)
 
     def evaluate(step: int) -> dict:
         return gather_runs(evaluate_all(cfg.eval.episodes, 10_000 + step))
@@ -329,6 +403,7 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
                  checkpoint_every=cfg.checkpoint.every, eval_every=cfg.eval.every, evaluate=evaluate,
                  desc=f"{spec.label} x{k} {cfg.task} {cfg.data}={'/'.join(map(str, levels))}")
     finals = evaluate_all(cfg.eval.final_episodes, FINAL_SEED)
+    modes = evaluate_all(mode_episodes(cfg), FINAL_SEED, "deterministic") if mode_episodes(cfg) else [None] * k
     histories = run_histories(result["history"], k)
     out = []
     for run, (row, run_dir) in enumerate(zip(rows, run_dirs)):
@@ -338,7 +413,7 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
         run_dir.mkdir(parents=True, exist_ok=True)
         job.export_run(run, run_dir / "checkpoint.pt", step=result["step"], history=history)
         out.append(record(cfg, spec, datas[row["level"]], row, finals[run], run_dir, history, result["updates_per_s"], t0,
-                          stacked_runs=k, precision=cfg.precision, failed=engine.failures.get(run)))
+                          mode=modes[run], failed=engine.failures.get(run), stacked_runs=k, precision=cfg.precision))
     return out
 
 

@@ -22,6 +22,10 @@ from torchrl_vfo.trainers import ALGORITHMS
 LABELS = {name: spec.label for name, spec in ALGORITHMS.items()}
 
 
+def _g(value) -> str:
+    return "—" if value in ("", None) else f"{float(value):g}"
+
+
 def markdown(curves: list[dict]) -> str:
     lines = ["| task | data | level | algorithm | λ | α | seeds | evaluations (first–last step) | "
              "last: mean ± s.e. | best: mean (step) | plateau step |",
@@ -34,7 +38,7 @@ def markdown(curves: list[dict]) -> str:
         plateau = "not reached" if c["plateau_step"] is None else f"{c['plateau_step']:,}"
         lines.append(
             f"| {c['task']} | {c['data']} | {float(c['level']):g} | {LABELS.get(c['algorithm'], c['algorithm'])} | "
-            f"{float(c['temperature']):g} | {float(c['alpha']):g} | {c['seeds']} | {len(steps)} ({steps[0]:,}–{steps[-1]:,}) | "
+            f"{_g(c['temperature'])} | {float(c['alpha']):g} | {c['seeds']} | {len(steps)} ({steps[0]:,}–{steps[-1]:,}) | "
             f"{mean[-1]:.0f}{'' if c['seeds'] < 2 else f' ± {se[-1]:.0f}'} | {mean[best]:.0f} ({steps[best]:,}) | {plateau} |")
     return "\n".join(lines)
 

@@ -20,18 +20,27 @@ from torchrl_vfo.trainers import ALGORITHMS
 LABELS = {name: spec.label for name, spec in ALGORITHMS.items()}
 
 
+def _g(value) -> str:
+    return "—" if value in ("", None) else f"{value:g}"
+
+
 def markdown(rows: list[dict]) -> str:
-    """One line per (task, data, level, algorithm, temperature, alpha, steps), mean ± std over
-    seeds, so that ablation runs and other budgets never merge with the main runs."""
-    lines = ["| task | data | level | algorithm | λ | α | steps | seeds | background | return | improvement |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
-    by = ("task", "data", "algorithm", "level", "temperature", "alpha", "steps")
-    for s in aggregate(rows, by=by):
+    """One line per (task, data, level, algorithm, temperature, alpha, steps, settings), mean ±
+    std over seeds (numpy's, ``ddof=0``), so that ablation runs, other budgets and other settings
+    never merge with the main runs; the mode's improvement beside it where the rows have it
+    (λ "—": an algorithm that has no temperature)."""
+    lines = ["| task | data | level | algorithm | λ | α | steps | seeds | background | return | improvement | "
+             "mode improvement |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    by = ("task", "data", "algorithm", "level", "temperature", "alpha", "steps", "settings")
+    for s in aggregate([{"settings": "", **r} for r in rows], by=by):
+        mode = (f"{s['mode_improvement_mean']:+.0f} ± {s['mode_improvement_std']:.0f}"
+                if "mode_improvement_mean" in s else "—")
         lines.append(
             f"| {s['task']} | {s['data']} | {s['level']:g} | {LABELS.get(s['algorithm'], s['algorithm'])} | "
-            f"{s['temperature']:g} | {s['alpha']:g} | {s['steps']:g} | {s['seeds']} | "
+            f"{_g(s['temperature'])} | {s['alpha']:g} | {s['steps']:g} | {s['seeds']} | "
             f"{s['background_return_mean']:.0f} | {s['return_mean_mean']:.0f} ± {s['return_mean_std']:.0f} | "
-            f"{s['improvement_mean']:+.0f} ± {s['improvement_std']:.0f} |"
+            f"{s['improvement_mean']:+.0f} ± {s['improvement_std']:.0f} | {mode} |"
         )
     return "\n".join(lines)
 
@@ -49,10 +58,15 @@ def main() -> None:
     for data in sorted({r["data"] for r in rows}):
         subset = [r for r in rows if r["data"] == data]
         # the main figures compare algorithms at their default temperature / mixing ratio
-        main_rows = [r for r in subset if _is_default(r)]
-        for relative, name in ((True, "improvement"), (False, "absolute")):
-            written.append(plot_benchmark(main_rows or subset, out / f"{data}_{name}.png", relative=relative,
-                                          labels=LABELS, title=f"{data}: {name}"))
+        main_rows = [r for r in subset if _is_default(r)] or subset
+        # one figure per training budget: two budgets' seeds never merge into one point
+        budgets = sorted({float(r["steps"]) for r in main_rows})
+        for steps in budgets:
+            runs = [r for r in main_rows if float(r["steps"]) == steps]
+            suffix = "" if len(budgets) == 1 else f"_steps{steps:g}"
+            for relative, name in ((True, "improvement"), (False, "absolute")):
+                written.append(plot_benchmark(runs, out / f"{data}_{name}{suffix}.png", relative=relative,
+                                              labels=LABELS, title=f"{data}: {name}, {steps:g} updates"))
         for param in ("temperature", "alpha"):
             for algo in sorted({r["algorithm"] for r in subset}):
                 runs = ablation_runs(subset, algo, param)
@@ -81,7 +95,9 @@ def _is_default(row: dict, ignore: str | None = None) -> bool:
         return True
     alpha = 1.0 if spec.background_only else spec.default_alpha
     ok_alpha = ignore == "alpha" or abs(float(row["alpha"]) - alpha) < 1e-9
-    ok_temperature = ignore == "temperature" or abs(float(row["temperature"]) - 1.0) < 1e-9
+    # a blank temperature: an algorithm that has none (runs.csv since the settings column)
+    ok_temperature = (ignore == "temperature" or row["temperature"] in ("", None)
+                      or abs(float(row["temperature"]) - 1.0) < 1e-9)
     return ok_alpha and ok_temperature
 
 

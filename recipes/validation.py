@@ -330,6 +330,7 @@ BENCHMARK = {
     **PRETRAINING,
     **EVAL,
     "eval.max_episode_steps": integer(1, optional=True),
+    "eval.mode_episodes": integer(0, optional=True),
     "checkpoint.every": POSITIVE,
     "results_dir": string(),
     "runs_csv": string(),

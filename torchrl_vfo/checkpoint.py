@@ -39,18 +39,32 @@ def atomic_write(path: str | Path, write) -> Path:
     """Calls ``write(tmp)`` on a sibling temporary path, then renames it onto ``path``.
 
     The temporary name holds the process id and a random suffix, so two writers never share
-    one; a failed ``write`` removes it and leaves ``path`` as it was.
+    one; a failed ``write`` removes it and leaves ``path`` as it was. The file's bytes reach the
+    disk before the rename and the rename before the call returns (``fsync`` of the file and of
+    its directory), so a machine that crashes leaves the old file or the new one, never an
+    empty one.
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
     try:
         write(tmp)
+        if tmp.is_file():
+            _fsync(tmp)
         os.replace(tmp, path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
+    _fsync(path.parent)
     return path
+
+
+def _fsync(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def keep_aside(path: str | Path, backup: str | Path) -> Path:

@@ -64,7 +64,8 @@ bco:
 eval:
   every: 10_000
   episodes: 5
-  final_episodes: 20
+  final_episodes: 20      # the final evaluation of the stochastic policy (the paper's protocol: 1000), runs.csv's return_mean
+  mode_episodes: null     # the same episodes with the policy's mode, runs.csv's mode_return_mean; null: final_episodes; 0: none
   exploration: random
   num_envs: 10
   max_episode_steps: null # the evaluation horizon; null: the task's (robomimic's 400 on robosuite, gymnasium's on locomotion)

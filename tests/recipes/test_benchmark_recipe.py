@@ -81,6 +81,26 @@ def test_other_algorithms_and_bimodal(tmp_path, data_root):
     assert {p: p.stat().st_mtime_ns for p in checkpoints} == checkpoints
 
 
+def test_rows_carry_the_mode_and_other_settings_are_other_cells(tmp_path, data_root):
+    """A row holds the mode's evaluation beside the stochastic one; a cell trained with another
+    learning rate is another cell (its own row and run directory), not skipped as the first; BC,
+    which has no temperature, records none."""
+    results = tmp_path / "results"
+    first = tiny_run(data_root, results, "algorithm=bc", "level=1", multirun=False)
+    assert first.returncode == 0, first.stderr[-4000:]
+    (row,) = read_runs(results / "runs.csv")
+    assert row["temperature"] == "" and len(row["settings"]) == 12 and row["failed"] == ""
+    assert isinstance(row["mode_return_mean"], float)
+    assert row["mode_improvement"] == pytest.approx(row["mode_return_mean"] - row["background_return"])
+    other = tiny_run(data_root, results, "algorithm=bc", "level=1", "optim.lr=1e-3", multirun=False)
+    assert other.returncode == 0, other.stderr[-4000:]
+    rows = read_runs(results / "runs.csv")
+    assert len(rows) == 2 and rows[0]["settings"] != rows[1]["settings"]
+    assert len(list((results / "runs").glob("*/checkpoint.pt"))) == 2
+    again = tiny_run(data_root, results, "algorithm=bc", "level=1", multirun=False)
+    assert again.returncode == 0 and "skipped" in again.stdout and len(read_runs(results / "runs.csv")) == 2
+
+
 @pytest.mark.parametrize("override,message", [
     ("algorithm=vfo_bin,gail", "algorithm='gail': expected one of the benchmark's algorithms"),
     ("level=1,7", "missing datasets"),

@@ -266,7 +266,9 @@ def plot_benchmark(
             x = [s["background_return_mean"] for s in line]
             y = [s[f"{metric}_mean"] for s in line]
             e = [s[f"{metric}_std"] for s in line]
-            name = (labels or {}).get(value, str(value))
+            seeds = sorted({s["seeds"] for s in line})
+            n = f"{seeds[0]}" if len(seeds) == 1 else f"{seeds[0]}–{seeds[-1]}"
+            name = f"{(labels or {}).get(value, str(value))} (n={n})"
             ax.errorbar(x, y, yerr=e, marker="o", capsize=3, label=name)
         if relative:
             ax.axhline(0.0, color="k", lw=0.8)

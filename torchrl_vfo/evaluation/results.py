@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import csv
 import fcntl
+import io
 import os
 import warnings
 from collections import defaultdict
@@ -10,25 +11,61 @@ from pathlib import Path
 
 import numpy as np
 
-# the columns every row has (issue contract), then the run's settings and diagnostics
+from torchrl_vfo.checkpoint import atomic_write
+
+# the columns every row has (issue contract), then the run's settings and diagnostics; columns
+# are only ever added at the end (a table with an older header is rewritten with the new one)
 COLUMNS = (
     "task", "data", "level", "algorithm", "seed", "return_mean", "return_std",
     "background_return", "expert_return", "improvement", "success_rate",
     "temperature", "alpha", "steps", "eval_episodes", "wall_time_s",
+    # the policy's mode on the same episodes (the paper's protocol is the stochastic policy above)
+    "mode_return_mean", "mode_return_std", "mode_improvement",
+    # why a stacked member stopped early (a non-finite loss), blank for a run that trained to the end
+    "failed",
+    # digests of every other setting that shapes the trained policy, and of its data; and of
+    # how it is finally evaluated (recipes/benchmark.py's cell_settings)
+    "settings", "eval_settings",
 )
 # what identifies a run: a second run with the same values is skipped
-KEY_COLUMNS = ("task", "data", "level", "algorithm", "seed", "temperature", "alpha", "steps")
+KEY_COLUMNS = ("task", "data", "level", "algorithm", "seed", "temperature", "alpha", "steps", "settings",
+               "eval_settings")
 
 
 def run_key(row: dict) -> tuple:
-    """The identity of a run, normalised so that ``2`` and ``"2.0"`` match."""
+    """The identity of a run, normalised so that ``2`` and ``"2.0"`` match (and ``1000000`` and
+    ``1000001`` do not)."""
     def norm(v):
         try:
-            return f"{float(v):.6g}"
+            return f"{float(v):.12g}"
         except (TypeError, ValueError):
-            return str(v)
+            return "" if v is None else str(v)
 
     return tuple(norm(row.get(k)) for k in KEY_COLUMNS)
+
+
+def _header(path: Path, columns: tuple) -> None:
+    """Brings the table at ``path`` to ``columns``: a table written with an older header (the
+    same columns, fewer at the end) is rewritten with the new one, its rows blank in the new
+    columns; any other header is refused. Called under the table's lock."""
+    if not path.exists() or path.stat().st_size == 0:
+        return
+    with path.open(newline="") as f:
+        header = next(csv.reader(f), [])
+    if tuple(header) == columns:
+        return
+    if tuple(header) != columns[:len(header)]:
+        raise ValueError(f"{path} has the columns {header}, which are not this version's {list(columns)} "
+                         "(nor a start of them): write to another table.")
+    with path.open(newline="") as f:
+        rows = list(csv.DictReader(f))  # the text as written, not read_runs' floats
+    out = io.StringIO()
+    writer = csv.DictWriter(out, fieldnames=columns, extrasaction="ignore")
+    writer.writeheader()
+    for row in rows:
+        writer.writerow({k: row.get(k) or "" for k in columns})
+    text = out.getvalue()
+    atomic_write(path, lambda tmp: tmp.write_text(text, newline=""))
 
 
 def read_runs(path: str | Path) -> list[dict]:
@@ -61,6 +98,7 @@ def append_run(path: str | Path, row: dict) -> bool:
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.with_suffix(".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
+        _header(path, COLUMNS)
         if has_run(path, row):
             return False
         new = not path.exists() or path.stat().st_size == 0
@@ -75,7 +113,9 @@ def append_run(path: str | Path, row: dict) -> bool:
 
 
 # a learning curve: one row per evaluation during training of a run (the run's identity first)
-CURVE_COLUMNS = (*KEY_COLUMNS, "step", "return_mean", "return_std", "eval_episodes", "background_return")
+CURVE_COLUMNS = ("task", "data", "level", "algorithm", "seed", "temperature", "alpha", "steps", "step", "return_mean",
+                 "return_std", "eval_episodes", "background_return", "settings", "eval_settings")
+assert set(KEY_COLUMNS) <= set(CURVE_COLUMNS)
 
 
 def append_curve(path: str | Path, row: dict, history: list[dict]) -> bool:
@@ -103,6 +143,7 @@ def append_curve(path: str | Path, row: dict, history: list[dict]) -> bool:
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.with_suffix(".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
+        _header(path, CURVE_COLUMNS)
         if has_run(path, row):
             return False
         new = not path.exists() or path.stat().st_size == 0
@@ -120,27 +161,50 @@ def append_curve(path: str | Path, row: dict, history: list[dict]) -> bool:
 
 
 def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> list[dict]:
-    """Mean and std over seeds of ``return_mean``, ``improvement`` and ``background_return``,
-    one entry per ``by`` group, sorted by it."""
+    """Mean over seeds of ``return_mean``, ``improvement`` and ``background_return`` (and of the
+    mode's ``mode_return_mean`` and ``mode_improvement`` where every member has them), with their
+    std over seeds (``_std``: numpy's population std, ``ddof=0``, what the tables print) and
+    standard error (``_se``: the sample std over ``sqrt(seeds)``; NaN for one seed), one entry
+    per ``by`` group, sorted by it. Rows of runs that ``failed`` (a stacked member stopped by a
+    non-finite loss) are left out, with a warning, and counted in ``failed``.
+
+    Examples:
+        >>> from torchrl_vfo.evaluation.results import aggregate
+        >>> rows = [{"task": "T", "data": "sibench", "algorithm": "bc", "level": 1.0, "return_mean": r,
+        ...          "improvement": r - 1.0, "background_return": 1.0} for r in (2.0, 4.0)]
+        >>> (s,) = aggregate(rows)
+        >>> s["seeds"], s["return_mean_mean"], s["return_mean_std"], round(s["return_mean_se"], 3)
+        (2, 3.0, 1.0, 1.0)
+    """
     groups = defaultdict(list)
     for row in rows:
         groups[tuple(row[k] for k in by)].append(row)
     out = []
     for key in sorted(groups, key=lambda k: tuple(str(x) for x in k)):
-        members = groups[key]
+        failed = [m for m in groups[key] if m.get("failed") not in (None, "")]
+        members = [m for m in groups[key] if m.get("failed") in (None, "")]
+        if failed:
+            warnings.warn(f"{dict(zip(by, key))}: {len(failed)} failed run(s) left out ("
+                          f"{'; '.join(str(m['failed']) for m in failed)}).", stacklevel=2)
+        if not members:
+            continue
         entry = dict(zip(by, key))
-        entry["seeds"] = len(members)
-        for col in ("return_mean", "improvement", "background_return"):
-            values = np.array([float(m[col]) for m in members])
+        entry["seeds"], entry["failed"] = len(members), len(failed)
+        for col in ("return_mean", "improvement", "background_return", "mode_return_mean", "mode_improvement"):
+            raw = [m.get(col) for m in members]
+            if col.startswith("mode_") and any(v in (None, "") for v in raw):
+                continue
+            values = np.array([float(v) for v in raw])
             entry[f"{col}_mean"] = float(values.mean())
             entry[f"{col}_std"] = float(values.std())
+            entry[f"{col}_se"] = float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
         out.append(entry)
     return out
 
 
 def curve_summary(rows: list[dict]) -> list[dict]:
     """Learning curves of a curves table (:func:`append_curve`), one entry per (task, data,
-    level, algorithm, temperature, alpha, steps, eval_episodes), sorted by them (numbers as
+    level, algorithm, temperature, alpha, steps, eval_episodes, settings), sorted by them (numbers as
     numbers): the evaluation steps every seed reached (others are left out, with a warning, and
     counted in ``dropped_points``), the mean over seeds at each, its standard error (std over
     seeds / sqrt(seeds); NaN for one seed) and the :func:`plateau_step`.
@@ -155,10 +219,10 @@ def curve_summary(rows: list[dict]) -> list[dict]:
         >>> c["steps_evaluated"], c["mean"], c["seeds"], c["plateau_step"]
         ([10, 20, 30], [1.5, 5.5, 6.0], 2, 20)
     """
-    by = ("task", "data", "level", "algorithm", "temperature", "alpha", "steps", "eval_episodes")
+    by = ("task", "data", "level", "algorithm", "temperature", "alpha", "steps", "eval_episodes", "settings")
     groups = defaultdict(list)
     for row in rows:
-        groups[tuple(row.get(k) for k in by)].append(row)
+        groups[tuple(row.get(k) or "" if k == "settings" else row.get(k) for k in by)].append(row)
     out = []
     for key in sorted(groups, key=lambda k: tuple((0, x, "") if isinstance(x, float) else (1, 0.0, str(x)) for x in k)):
         members = groups[key]

@@ -49,6 +49,8 @@ class AlgorithmSpec:
             is not worth running forward forever): its terminal states have value ``0``.
         no_images: why the algorithm cannot train on camera images (``encoder="conv"``), or
             ``None`` when its networks take them.
+        uses_temperature: its loss weights actions by ``exp(A / temperature)`` (VfO, AWR, SQIL);
+            the others ignore the temperature (DILO fixes its own).
     """
 
     name: str
@@ -61,14 +63,16 @@ class AlgorithmSpec:
     default_alpha: float = 0.5
     terminal_bootstrap: bool = False
     no_images: str | None = None
+    uses_temperature: bool = False
 
 
 ALGORITHMS = {
     spec.name: spec
     for spec in (
-        AlgorithmSpec("vfo_bin", "VfO-bin", "bin", terminal_bootstrap=True),
-        AlgorithmSpec("vfo_disc", "VfO-disc", "disc", terminal_bootstrap=True),
-        AlgorithmSpec("awr", "AWR (true reward)", "env", background_only=True, default_alpha=1.0),
+        AlgorithmSpec("vfo_bin", "VfO-bin", "bin", terminal_bootstrap=True, uses_temperature=True),
+        AlgorithmSpec("vfo_disc", "VfO-disc", "disc", terminal_bootstrap=True, uses_temperature=True),
+        AlgorithmSpec("awr", "AWR (true reward)", "env", background_only=True, default_alpha=1.0,
+                      uses_temperature=True),
         AlgorithmSpec("bc", "BC", None, background_only=True, default_alpha=1.0),
         AlgorithmSpec("bco", "BCO", None),
         AlgorithmSpec("smodice", "SMODICE", "log_ratio", initial_observation=True,
@@ -79,7 +83,7 @@ ALGORITHMS = {
                       no_images="DILO's pair value V(s, s') reads two observation entries and its s'' "
                                 "(with_next_next_observation) is built from the flat observation only"),
         AlgorithmSpec("sqil", "SQIL (expert actions)", "bin", expert_actions=True, default_alpha=0.9,
-                      terminal_bootstrap=True,
+                      terminal_bootstrap=True, uses_temperature=True,
                       no_images="OfflineSQILLoss reads Q(s, a) from exactly (observation, action) and samples "
                                 "the policy on the flat observation of s' alone"),
     )

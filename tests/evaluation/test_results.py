@@ -1,0 +1,68 @@
+"""torchrl_vfo.evaluation.results: the table's header migration, run keys and aggregation."""
+from __future__ import annotations
+
+import csv
+import math
+
+import pytest
+
+from torchrl_vfo.evaluation.results import (
+    COLUMNS,
+    aggregate,
+    append_run,
+    has_run,
+    read_runs,
+    run_key,
+)
+
+OLD_COLUMNS = COLUMNS[:COLUMNS.index("mode_return_mean")]  # the table before the mode and settings columns
+
+
+def _row(seed, value, **kw):
+    return {"task": "Hopper-v5", "data": "sibench", "level": 1, "algorithm": "vfo_bin", "seed": seed,
+            "return_mean": value, "return_std": 1.0, "background_return": 10.0, "expert_return": 100.0,
+            "improvement": value - 10.0, "temperature": 1.0, "alpha": 0.5, "steps": 1000, **kw}
+
+
+def test_a_table_with_the_older_header_is_rewritten_with_the_new_one(tmp_path):
+    path = tmp_path / "runs.csv"
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=OLD_COLUMNS, extrasaction="ignore")
+        writer.writeheader()
+        writer.writerow(_row(0, 12.5))
+    assert append_run(path, _row(1, 20.0, settings="abc", mode_return_mean=30.0))
+    with path.open(newline="") as f:
+        assert tuple(next(csv.reader(f))) == COLUMNS
+    rows = read_runs(path)
+    assert [r["return_mean"] for r in rows] == [12.5, 20.0]
+    assert rows[0]["settings"] == "" and rows[1]["settings"] == "abc" and rows[1]["mode_return_mean"] == 30.0
+    # an old row is another cell than a new one with settings
+    assert has_run(path, _row(0, 0.0)) and not has_run(path, _row(0, 0.0, settings="abc"))
+
+
+def test_a_table_of_other_columns_is_refused(tmp_path):
+    path = tmp_path / "runs.csv"
+    path.write_text("a,b\n1,2\n")
+    with pytest.raises(ValueError, match="not this version's"):
+        append_run(path, _row(0, 1.0))
+    assert path.read_text() == "a,b\n1,2\n"  # left as it was
+
+
+def test_run_keys_tell_large_budgets_apart():
+    assert run_key(_row(0, 0.0, steps=1_000_000)) != run_key(_row(0, 0.0, steps=1_000_001))
+    assert run_key(_row(0, 0.0, steps=2)) == run_key(_row(0, 0.0, steps="2.0"))
+
+
+def test_aggregate_leaves_failed_runs_out_and_gives_standard_errors():
+    rows = [_row(0, 20.0, mode_improvement=5.0), _row(1, 40.0, mode_improvement=7.0),
+            _row(2, 1e6, failed="update 500: the loss is not finite")]
+    with pytest.warns(UserWarning, match="1 failed run"):
+        (s,) = aggregate(rows)
+    assert s["seeds"] == 2 and s["failed"] == 1
+    assert s["return_mean_mean"] == 30.0 and s["return_mean_std"] == 10.0  # numpy's ddof=0
+    assert s["return_mean_se"] == pytest.approx(10.0)  # sample std (14.14) / sqrt(2)
+    assert s["mode_improvement_mean"] == 6.0
+    (one,) = aggregate(rows[:1])
+    assert math.isnan(one["return_mean_se"])
+    # the mode columns only where every member has them
+    assert "mode_improvement_mean" not in aggregate([_row(0, 1.0), _row(1, 2.0, mode_improvement=1.0)])[0]
