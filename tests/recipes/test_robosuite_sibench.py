@@ -183,7 +183,9 @@ def test_benchmark_cells_on_the_lift_ladder(lift_root):
     rows = read_runs(results / "runs.csv")
     assert sorted(r["algorithm"] for r in rows) == ["bc", "vfo_bin"]
     for r in rows:
-        assert r["task"] == "Lift" and r["temperature"] == 0.1 and r["expert_return"] == 1.0
+        # the preset's λ = 0.1 (BC has no temperature: blank)
+        assert r["task"] == "Lift" and r["temperature"] == (0.1 if r["algorithm"] == "vfo_bin" else "")
+        assert r["expert_return"] == 1.0
         assert r["success_rate"] == r["return_mean"] and 0.0 <= r["success_rate"] <= 1.0
     config = OmegaConf.load(next((results / "runs").glob("*algorithm=vfo_bin*")) / "config.yaml")
     assert config.optim.weight_decay == 0.1 and list(config.network.num_cells) == [8]
