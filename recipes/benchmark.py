@@ -43,6 +43,7 @@ For clusters, the same grid runs with ``hydra/launcher=submitit_slurm`` (or ``su
 from __future__ import annotations
 
 import importlib
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -174,6 +175,7 @@ def main(cfg: DictConfig) -> dict | list | None:
     for row in rows:
         if row not in todo:
             print(f"skipped (already in {runs_csv}): {row}")
+            drop_carry(cfg, Path(cfg.results_dir) / "runs" / run_name(row))  # left by a kill after its row
     if not todo:
         return None
     if cfg.seeds is None and cfg.get("levels") is None:
@@ -253,8 +255,51 @@ def cell_discriminator(cfg: DictConfig, spec, data: dict, run_dir: Path):
     return discriminator
 
 
+# what a cell (or stacked job) needs to continue on another machine: its checkpoint and its
+# frozen discriminator (a retrained one could differ there, under the resumed policy)
+CARRIED = ("checkpoint.pt", "discriminator.pt")
+
+
+def carry_path(cfg: DictConfig, run_dir: Path) -> Path | None:
+    """``carry_dir/<run directory name>/``, or ``None`` without ``carry_dir``."""
+    return None if not cfg.get("carry_dir") else Path(cfg.carry_dir) / run_dir.name
+
+
+def write_carry(cfg: DictConfig, run_dir: Path) -> None:
+    """Copies the run directory's checkpoint and discriminator to its carry (atomically)."""
+    carry = carry_path(cfg, run_dir)
+    if carry is None:
+        return
+    for name in CARRIED:
+        if (run_dir / name).exists():
+            atomic_write(carry / name, lambda tmp, src=run_dir / name: shutil.copyfile(src, tmp))
+
+
+def restore_carry(cfg: DictConfig, run_dir: Path) -> None:
+    """A run directory without a checkpoint gets its carry's files (another machine continues
+    the cell where the carried checkpoint stopped); a corrupt carried file is refused, naming it."""
+    from torchrl_vfo.checkpoint import load_checkpoint
+
+    carry = carry_path(cfg, run_dir)
+    if carry is None or not carry.is_dir() or (run_dir / "checkpoint.pt").exists():
+        return
+    for name in CARRIED:
+        if (carry / name).exists() and not (run_dir / name).exists():
+            load_checkpoint(carry / name)  # a CheckpointError names a corrupt one
+            atomic_write(run_dir / name, lambda tmp, src=carry / name: shutil.copyfile(src, tmp))
+    print(f"{run_dir.name}: continued from its carry {carry}")
+
+
+def drop_carry(cfg: DictConfig, run_dir: Path) -> None:
+    """The carry of a recorded cell (its row says all) or of a finished job removed."""
+    carry = carry_path(cfg, run_dir)
+    if carry is not None:
+        shutil.rmtree(carry, ignore_errors=True)
+
+
 def start_job(cfg: DictConfig, run_dir: Path) -> None:
     remove_temporaries(run_dir)  # left by a writer killed mid-write (we hold the lock)
+    restore_carry(cfg, run_dir)
     configure_threads(int(cfg.threads))
     torch.set_flush_denormal(True)
     keep_freed_memory()  # freed blocks reused: no page faults per update
@@ -309,6 +354,7 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
     updater, actor = build_cell(cfg, row["seed"], data)
     kwargs = {"alpha": row["alpha"], "batch_size": cfg.optim.batch_size, "expert_actions": actions}
     discriminator = cell_discriminator(cfg, spec, data, run_dir)
+    write_carry(cfg, run_dir)  # the discriminator, before the first checkpoint
     rb = make_sampler(spec, expert, background, discriminator=discriminator, **kwargs)
     settings = eval_settings(cfg, data)
     sampler = None
@@ -326,7 +372,7 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
 
     result = fit(updater, rb.sample if sampler is None else sampler.sample, cfg.optim.steps, sampler=sampler,
                  checkpoint_path=run_dir / "checkpoint.pt", checkpoint_every=cfg.checkpoint.every,
-                 eval_every=cfg.eval.every, evaluate=evaluate,
+                 eval_every=cfg.eval.every, evaluate=evaluate, on_checkpoint=lambda _: write_carry(cfg, run_dir),
                  desc=f"{spec.label} {cfg.task} {cfg.data}={row['level']} s{row['seed']}")
     poll_threads()
     final = evaluate_policy(cfg.task, actor, cfg.eval.final_episodes, seed=FINAL_SEED, **settings)
@@ -334,7 +380,9 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
     if mode_episodes(cfg):
         mode = evaluate_policy(cfg.task, actor, mode_episodes(cfg), seed=FINAL_SEED,
                                **{**settings, "exploration": "deterministic"})
-    return record(cfg, spec, data, row, final, run_dir, result["history"], result["updates_per_s"], t0, mode=mode)
+    out = record(cfg, spec, data, row, final, run_dir, result["history"], result["updates_per_s"], t0, mode=mode)
+    drop_carry(cfg, run_dir)
+    return out
 
 
 FINAL_SEED = 2_000_000  # the final evaluation's episode seeds, the same for every cell
@@ -367,7 +415,9 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
     updaters, discs = [], []
     for row, run_dir in zip(rows, run_dirs):  # in the order of a one-cell run: weights, discriminator
         updaters.append(build_cell(cfg, row["seed"])[0])
+        restore_carry(cfg, run_dir)
         discs.append(cell_discriminator(cfg, spec, datas[row["level"]], run_dir))
+        write_carry(cfg, run_dir)
     try:
         # SQIL's policy samples come from a generator per run, seeded apart from its batches'
         extra = {"seeds": [policy_sample_seed(s) for s in seeds]} if spec.name == "sqil" else {}
@@ -401,6 +451,7 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
 
     result = fit(job, job.sample, cfg.optim.steps, checkpoint_path=job_dir / "checkpoint.pt",
                  checkpoint_every=cfg.checkpoint.every, eval_every=cfg.eval.every, evaluate=evaluate,
+                 on_checkpoint=lambda _: write_carry(cfg, job_dir),
                  desc=f"{spec.label} x{k} {cfg.task} {cfg.data}={'/'.join(map(str, levels))}")
     finals = evaluate_all(cfg.eval.final_episodes, FINAL_SEED)
     modes = evaluate_all(mode_episodes(cfg), FINAL_SEED, "deterministic") if mode_episodes(cfg) else [None] * k
@@ -414,6 +465,8 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
         job.export_run(run, run_dir / "checkpoint.pt", step=result["step"], history=history)
         out.append(record(cfg, spec, datas[row["level"]], row, finals[run], run_dir, history, result["updates_per_s"], t0,
                           mode=modes[run], failed=engine.failures.get(run), stacked_runs=k, precision=cfg.precision))
+    for run_dir in (job_dir, *run_dirs):  # every row is in: the job is done
+        drop_carry(cfg, run_dir)
     return out
 
 

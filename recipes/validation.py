@@ -335,6 +335,7 @@ BENCHMARK = {
     "results_dir": string(),
     "runs_csv": string(),
     "curves_csv": OPTIONAL_PATH,
+    "carry_dir": OPTIONAL_PATH,
     "threads": NON_NEGATIVE,
 }
 

@@ -72,6 +72,10 @@ eval:
 checkpoint:
   every: 5_000
 results_dir: results/${name}
+# e.g. ${results_dir}/carry: each unfinished cell's (or stacked job's) last checkpoint and discriminator,
+# copied at every checkpoint and removed once its rows are in, so that a machine with the committed
+# repository but no runs/ directory continues the cell where it stopped; null: none
+carry_dir: null
 # the table the final evaluations go to; another table over the same results_dir re-evaluates
 # finished cells from their checkpoints without training (e.g. with eval.exploration=deterministic)
 runs_csv: ${results_dir}/runs.csv

@@ -101,6 +101,45 @@ def test_rows_carry_the_mode_and_other_settings_are_other_cells(tmp_path, data_r
     assert again.returncode == 0 and "skipped" in again.stdout and len(read_runs(results / "runs.csv")) == 2
 
 
+def test_a_killed_cell_continues_on_another_machine_from_its_carry(tmp_path, data_root):
+    """SIGKILL during training; the run directory is lost (runs/ is not committed), the carry
+    travelled: the same command continues at the carried step with the carried discriminator,
+    records the row and removes the carry."""
+    import shutil
+    import signal
+    import time
+
+    import torch
+
+    results = tmp_path / "results"
+    carry = results / "carry"
+    args = ["algorithm=vfo_disc", "level=1", "optim.steps=3000", "checkpoint.every=50", "eval.every=3000",
+            f"carry_dir={carry}"]
+    cmd = [sys.executable, str(ROOT / "recipes" / "benchmark.py"), f"root={data_root}", f"results_dir={results}",
+           "task=Hopper-v5", "datasets.demos_episodes=3", "datasets.ladder_episodes=3", "datasets.bimodal_episodes=2",
+           "network.num_cells=[8]", "optim.batch_size=8", "eval.episodes=2", "eval.final_episodes=2",
+           "eval.num_envs=2", "discriminator.steps=2", *args]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+    deadline = time.time() + 300
+    while not list(carry.glob("*/checkpoint.pt")) and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    (carried,) = carry.glob("*/checkpoint.pt")
+    assert (carried.parent / "discriminator.pt").exists()
+    step = torch.load(carried, weights_only=True)["step"]
+    assert 0 < step < 3000
+    disc = torch.load(carried.parent / "discriminator.pt", weights_only=True)
+    shutil.rmtree(results / "runs")  # another machine: the committed carry, no run directory
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-4000:]
+    assert "continued from its carry" in out.stdout and f"{step}/3000" in out.stderr
+    assert len(read_runs(results / "runs.csv")) == 1 and not list(carry.glob("*"))
+    (run_dir,) = (results / "runs").iterdir()
+    kept = torch.load(run_dir / "discriminator.pt", weights_only=True)
+    assert all(torch.equal(kept[k], v) for k, v in disc.items() if isinstance(v, torch.Tensor))
+
+
 @pytest.mark.parametrize("override,message", [
     ("algorithm=vfo_bin,gail", "algorithm='gail': expected one of the benchmark's algorithms"),
     ("level=1,7", "missing datasets"),

@@ -230,6 +230,7 @@ def fit(
     log_every: int = 500,
     extra_state: dict | None = None,
     sampler=None,
+    on_checkpoint: Callable[[int], None] | None = None,
     desc: str = "VfO",
 ) -> dict:
     """Runs ``num_steps`` updates with periodic evaluation, logging and resumable checkpoints.
@@ -239,8 +240,9 @@ def fit(
     the torch RNG state, ``extra_state`` (e.g. a discriminator's weights) and, when ``sampler``
     is given (an object with ``state_dict``/``load_state_dict`` whose generators ``sample``
     draws from, e.g. :class:`~torchrl_vfo.trainers.stacked.OneRunSampler`), the batch stream's
-    state; with ``resume=True`` an existing checkpoint is continued. Returns ``{"history": [...], "step":
-    ..., "updates_per_s": ...}``.
+    state; with ``resume=True`` an existing checkpoint is continued. ``on_checkpoint(step)`` is
+    called after each checkpoint is written (e.g. to copy it where another machine finds it).
+    Returns ``{"history": [...], "step": ..., "updates_per_s": ...}``.
 
     A non-finite loss or gradient (raised by the updater's check) or evaluation result stops
     the run with a :class:`~torchrl_vfo.trainers.finite.NonFiniteError` naming the step and the
@@ -303,6 +305,8 @@ def fit(
                 },
             )
             last_checkpoint = step
+            if on_checkpoint is not None:
+                on_checkpoint(step)
 
     def stop(err: Exception, what: str):
         kept = ("no checkpoint was written" if checkpoint_path is None or last_checkpoint is None
