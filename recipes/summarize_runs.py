@@ -20,7 +20,9 @@ from pathlib import Path
 import yaml
 
 KEYS = ("loss.reward", "loss.temperature", "loss.max_weight", "loss.weight_normalization",
-        "network.head", "network.encoder", "optim.steps", "optim.actor_ema", "data.bc_demos")
+        "network.head", "network.encoder", "optim.steps", "optim.actor_ema", "data.bc_demos", "env.task")
+# what may differ between the seeds of one group (the rest of the config must match)
+NOT_GROUPED = ("env.seed", "env.seeds", "output", "logger", "hydra", "threads")
 
 
 def _get(cfg: dict, dotted: str):
@@ -37,8 +39,23 @@ def load_runs(paths) -> list[dict]:
             continue
         r = json.loads(res.read_text())
         c = yaml.safe_load(cfg.read_text())
-        runs.append({"name": path.name, "seed": r["seed"], **{k: _get(c, k) for k in KEYS}, **r})
+        runs.append({"name": path.name, "seed": r["seed"], **{k: _get(c, k) for k in KEYS}, **r,
+                     "_config": _grouping(c)})
     return runs
+
+
+def _grouping(cfg: dict) -> str:
+    """The config apart from :data:`NOT_GROUPED`, as canonical JSON: runs that share it are seeds
+    of one group."""
+    cfg = json.loads(json.dumps(cfg, default=str))
+    for dotted in NOT_GROUPED:
+        *parents, last = dotted.split(".")
+        node = cfg
+        for part in parents:
+            node = node.get(part, {}) if isinstance(node, dict) else {}
+        if isinstance(node, dict):
+            node.pop(last, None)
+    return json.dumps(cfg, sort_keys=True)
 
 
 def main() -> None:
@@ -63,15 +80,18 @@ def main() -> None:
     print("|" + "---|" * (len(cols) + 4 + len(extra)))
     groups: dict[tuple, list[dict]] = {}
     for run in runs:
-        key = tuple(run[k] for k in KEYS) if args.group else (run["name"],)
+        key = (*(run[k] for k in KEYS), run["_config"]) if args.group else (run["name"],)
         groups.setdefault(key, []).append(run)
     for members in groups.values():
         rets = [m["return_mean"] for m in members]
         imps = [m["improvement"] for m in members]
-        spread = statistics.pstdev(rets) if len(rets) > 1 else members[0]["return_std"]
         cells = [str(members[0][k]) for k in KEYS]
         seeds = ",".join(str(m["seed"]) for m in members)
-        cells += [seeds, f"{statistics.mean(rets):.0f} ± {spread:.0f}"]
+        if len(rets) > 1:  # the spread over seeds
+            spread = f"{statistics.mean(rets):.0f} ± {statistics.pstdev(rets):.0f}"
+        else:  # one run: its episodes' spread, said so in a group
+            spread = f"{rets[0]:.0f} ± {members[0]['return_std']:.0f}" + (" (episodes)" if args.group else "")
+        cells += [seeds, spread]
         if args.last:
             lasts = [statistics.mean(h["return_mean"] for h in m["history"][-args.last:])
                      for m in members if m.get("history")]

@@ -66,3 +66,14 @@ def test_aggregate_leaves_failed_runs_out_and_gives_standard_errors():
     assert math.isnan(one["return_mean_se"])
     # the mode columns only where every member has them
     assert "mode_improvement_mean" not in aggregate([_row(0, 1.0), _row(1, 2.0, mode_improvement=1.0)])[0]
+
+
+def test_a_partial_last_line_is_cut_before_the_next_row(tmp_path):
+    path = tmp_path / "runs.csv"
+    append_run(path, _row(0, 1.0))
+    with path.open("a") as f:
+        f.write("Hopper-v5,sibench,1,vfo_bin,1,99")  # a writer that died mid-line
+    with pytest.warns(UserWarning, match="partial last line"):
+        assert append_run(path, _row(1, 2.0))
+    rows = read_runs(path)
+    assert [(r["seed"], r["return_mean"]) for r in rows] == [(0.0, 1.0), (1.0, 2.0)]

@@ -37,6 +37,24 @@ def test_group_over_seeds(tmp_path):
     assert "120 ± 10" in rows[0] and "+20" in rows[0]
 
 
+def test_runs_of_other_tasks_or_settings_are_other_groups(tmp_path):
+    fake_run(tmp_path / "a", 0, 110.0)
+    fake_run(tmp_path / "b", 1, 130.0)
+    cfg = yaml.safe_load((tmp_path / "b" / "config.yaml").read_text())
+    cfg["env"]["task"] = "HalfCheetah-v5"
+    (tmp_path / "b" / "config.yaml").write_text(yaml.safe_dump(cfg))
+    fake_run(tmp_path / "c", 2, 170.0)
+    cfg = yaml.safe_load((tmp_path / "c" / "config.yaml").read_text())
+    cfg["optim"]["lr"] = 1e-3  # a setting the table does not show still splits the group
+    (tmp_path / "c" / "config.yaml").write_text(yaml.safe_dump(cfg))
+    out = subprocess.run(
+        [sys.executable, str(ROOT / "recipes" / "summarize_runs.py"), "--group", *map(str, tmp_path.iterdir())],
+        capture_output=True, text=True, check=True,
+    ).stdout
+    rows = [line for line in out.splitlines() if line.startswith("| bin")]
+    assert len(rows) == 3 and all("(episodes)" in r for r in rows)
+
+
 def test_weight_averaged_runs_are_their_own_group(tmp_path):
     fake_run(tmp_path / "a", 0, 110.0)
     fake_run(tmp_path / "b", 0, 150.0, actor_ema=0.9999)

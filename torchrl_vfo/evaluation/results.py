@@ -44,12 +44,38 @@ def run_key(row: dict) -> tuple:
     return tuple(norm(row.get(k)) for k in KEY_COLUMNS)
 
 
+def _append_block(path: Path, text: str) -> None:
+    """Appends ``text`` (whole lines) in one ``write`` and syncs it to the disk."""
+    data = text.encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        written = os.write(fd, data)
+        while written < len(data):  # a short write (rare on local files): the rest
+            written += os.write(fd, data[written:])
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _mend_tail(path: Path) -> None:
+    """Cuts a last line without its newline (a writer that died mid-line, on a machine that
+    crashed before the block reached the disk), so that no half row counts and the next row
+    does not join it."""
+    with path.open("rb+") as f:
+        data = f.read()
+        if data and not data.endswith(b"\n"):
+            keep = data.rfind(b"\n") + 1
+            f.truncate(keep)
+            warnings.warn(f"{path}: cut a partial last line ({len(data) - keep} bytes).", stacklevel=3)
+
+
 def _header(path: Path, columns: tuple) -> None:
     """Brings the table at ``path`` to ``columns``: a table written with an older header (the
     same columns, fewer at the end) is rewritten with the new one, its rows blank in the new
     columns; any other header is refused. Called under the table's lock."""
     if not path.exists() or path.stat().st_size == 0:
         return
+    _mend_tail(path)
     with path.open(newline="") as f:
         header = next(csv.reader(f), [])
     if tuple(header) == columns:
@@ -102,13 +128,12 @@ def append_run(path: str | Path, row: dict) -> bool:
         if has_run(path, row):
             return False
         new = not path.exists() or path.stat().st_size == 0
-        with path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=COLUMNS, extrasaction="ignore")
-            if new:
-                writer.writeheader()
-            writer.writerow({k: row.get(k, "") for k in COLUMNS})
-            f.flush()
-            os.fsync(f.fileno())
+        block = io.StringIO()
+        writer = csv.DictWriter(block, fieldnames=COLUMNS, extrasaction="ignore")
+        if new:
+            writer.writeheader()
+        writer.writerow({k: row.get(k, "") for k in COLUMNS})
+        _append_block(path, block.getvalue())
     return True
 
 
@@ -147,16 +172,15 @@ def append_curve(path: str | Path, row: dict, history: list[dict]) -> bool:
         if has_run(path, row):
             return False
         new = not path.exists() or path.stat().st_size == 0
-        with path.open("a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=CURVE_COLUMNS, extrasaction="ignore")
-            if new:
-                writer.writeheader()
-            for entry in history:
-                writer.writerow({**{k: row.get(k, "") for k in CURVE_COLUMNS}, "step": entry["step"],
-                                 "return_mean": entry["return_mean"], "return_std": entry.get("return_std", ""),
-                                 "eval_episodes": entry.get("num_episodes", "")})
-            f.flush()
-            os.fsync(f.fileno())
+        block = io.StringIO()
+        writer = csv.DictWriter(block, fieldnames=CURVE_COLUMNS, extrasaction="ignore")
+        if new:
+            writer.writeheader()
+        for entry in history:
+            writer.writerow({**{k: row.get(k, "") for k in CURVE_COLUMNS}, "step": entry["step"],
+                             "return_mean": entry["return_mean"], "return_std": entry.get("return_std", ""),
+                             "eval_episodes": entry.get("num_episodes", "")})
+        _append_block(path, block.getvalue())
     return True
 
 
