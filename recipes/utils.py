@@ -321,12 +321,17 @@ def group_seed_sweep(argv: list[str]) -> list[str]:
         ['-m', 'level=1,5', 'seeds=[0,1]', 'stack=seeds']
         >>> group_seed_sweep(["-m", "seed=range(3)", "stack=false"])
         ['-m', 'seed=range(3)', 'stack=false']
+        >>> group_seed_sweep(["-m", "seed=0,1", "stack=False"])
+        ['-m', 'seed=0,1', 'stack=False']
     """
     from hydra.core.override_parser.overrides_parser import OverridesParser
 
-    if not ({"-m", "--multirun"} & set(argv)) or "stack=false" in argv:
+    # the last stack= on the line wins, spelled as Hydra reads it (false, False, 'false', seeds)
+    stack = next((a.split("=", 1)[1].strip("'\"").lower() for a in reversed(argv)
+                  if a.split("=", 1)[0].lstrip("+") == "stack" and "=" in a), "true")
+    if not ({"-m", "--multirun"} & set(argv)) or stack in ("false", "0", "no", "off"):
         return list(argv)
-    grouped = {"seed"} if "stack=seeds" in argv else set(STACKED_SWEEPS)
+    grouped = {"seed"} if stack == "seeds" else set(STACKED_SWEEPS)
     parser = OverridesParser.create()
     out = []
     for arg in argv:

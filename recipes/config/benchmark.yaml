@@ -18,7 +18,8 @@ level: 2
 seed: 0
 seeds: null               # e.g. [0,1,2]: these seeds' cells in one stacked job (a -m sweep seed=0,1,2 becomes this when stack=true)
 levels: null              # e.g. [1,5,20]: these levels' cells (x seeds) in one stacked job, one dataset per run (a -m sweep level=1,5,20 becomes this when stack=true)
-stack: true               # group -m sweeps over seed and level into stacked jobs (seeds: over seed only; false: one job per cell)
+stack: true               # group -m sweeps over seed and level into stacked jobs (seeds: over seed only; false: one job per cell);
+                          # read from the command line, where it decides the launch before Hydra composes the config
 precision: fp32           # fp32 | bf16: the stacked jobs' forward passes (bf16 autocast, fp32 master weights)
 root: ${oc.env:TORCHRL_VFO_DATA,data_cache}
 datasets:                 # how recipes/sibench.py built them (defaults = its defaults)
