@@ -444,7 +444,13 @@ class ResumableSAC:
             torchrl_logger.warning(f"{self.run_dir} is at {self.frames} frames, past total_frames="
                                    f"{self.settings.total_frames}: nothing is trained; what follows uses "
                                    f"the run as it is at {self.frames} frames.")
-        self.starts.append({"start_frames": self.frames, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), **start})
+        from torchrl_vfo.data.store import versions
+
+        # what bit-exact continuation depends on, per start: a resume on another CPU kind, thread
+        # count or library version is accepted, and its card shows where it happened
+        self.starts.append({"start_frames": self.frames, "started": time.strftime("%Y-%m-%dT%H:%M:%S"), **start,
+                            "threads": torch.get_num_threads(), "cpu": torch.backends.cpu.get_cpu_capability(),
+                            "versions": {k: str(v) for k, v in versions().items()}})
         self._clock = time.time()
         return resumed
 
