@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -238,3 +239,42 @@ def test_sibench_recipe_bimodal_follows_the_demos():
 
     cfg = OmegaConf.load(Path(__file__).resolve().parents[2] / "recipes" / "config" / "sibench.yaml")
     assert cfg.bimodal.exploration == cfg.demos.exploration == "deterministic"
+
+
+def test_a_rung_or_point_of_other_source_data_is_refused(tmp_path, tiny_experts):
+    """A rung's cache names the demonstrations its BC saw, a bimodal point the rollouts it
+    mixes: rebuilt from other ones, the cached data are refused (and left in place), not reused."""
+    from torchrl_vfo.data.generation import build_bc_background
+
+    root = tmp_path / "root"
+    first = build_expert_demos(root, TASK, 2, expert_dir=tiny_experts, **KW)
+    other = build_expert_demos(tmp_path / "other", TASK, 2, seed=5, expert_dir=tiny_experts,
+                               exploration="random", **KW)
+    rung = build_bc_background(root, TASK, first, 1, 2, **BC, **KW)
+    assert load_dataset(rung)[1]["demonstrations"]["seed"] == 0
+    with pytest.raises(ValueError, match="demonstrations.*trained on other demonstrations"):
+        build_bc_background(root, TASK, other, 1, 2, **BC, **KW)
+    assert dataset_exists(rung)
+    # a rung built before its card named its demonstrations is reused, with a warning
+    card = json.loads((rung / "card.json").read_text())
+    del card["demonstrations"]
+    (rung / "card.json").write_text(json.dumps(card))
+    assert build_bc_background(root, TASK, other, 1, 2, **BC, **KW) == rung
+
+    (point,) = build_bimodal(root, TASK, [0.5], 2, expert_dir=tiny_experts, **KW)
+    card_path = Path(point["path"]) / "card.json"
+    card = json.loads(card_path.read_text())
+    card["source_rollouts"]["expert"]["episode_returns"] = [-1.0]  # as if mixed from other rollouts
+    card_path.write_text(json.dumps(card))
+    with pytest.raises(ValueError, match="source_rollouts"):
+        build_bimodal(root, TASK, [0.5], 2, expert_dir=tiny_experts, **KW)
+
+
+def test_data_without_its_card_is_refused_not_rebuilt(tmp_path, demos):
+    from torchrl_vfo.data.generation import build_bc_background
+
+    rung = build_bc_background(tmp_path, TASK, demos, 1, 2, **BC, **KW)
+    (rung / "card.json").unlink()
+    with pytest.raises(DatasetError, match="holds data but no card.json"):
+        build_bc_background(tmp_path, TASK, demos, 1, 2, **BC, **KW)
+    assert (rung / "data").exists()

@@ -92,7 +92,8 @@ def rollout_into(
 ) -> list[float]:
     """Rolls ``policy`` out into the shards of ``build``, ``chunk_episodes`` episodes per shard,
     skipping the shards already complete (resume). Episode ``i`` is seeded with ``seed + i``
-    and the torch RNG is reseeded per shard, so a resumed build equals an uninterrupted one.
+    and the torch RNG is reseeded per shard, so a resumed build equals an uninterrupted one run
+    with the same ``num_envs``.
     Returns every episode's return, in order.
 
     ``rollout`` collects one shard: a callable with :func:`~torchrl_vfo.data.rollout.rollout_episodes`'
@@ -265,11 +266,12 @@ def build_scripted_demos(
     image_keys = tuple(image_keys)
     group = scripted_demos_path(root, task, num_episodes, seed, image_keys)
     paths = {"observations": group / "observations", "actions": group / "actions"}
-    if all(dataset_exists(p) for p in paths.values()):
-        return paths
     settings = {"task": task, "episodes": num_episodes, "seed": seed, "noise": noise,
                 "chunk_episodes": chunk_episodes}
     settings.update(image_settings(image_keys))  # {} without images
+    # another noise or shard size (its attempts' seeds) is another set: refused, naming it
+    if all(cached(p, settings) for p in paths.values()):
+        return paths
     build = ShardedBuild(group, settings)
     env = RobosuiteGymEnv(task, image_keys=image_keys)
     try:
@@ -336,6 +338,30 @@ def load_demos(demos: dict, num_demos: int | None = None, *, keys=None) -> Tenso
     return merged if num_demos is None else select_episodes(merged, num_demos)
 
 
+def demos_fingerprint(demos: dict, num_demos: int) -> dict:
+    """What identifies the first ``num_demos`` demonstrations of ``demos`` (the paths of
+    :func:`build_expert_demos` or :func:`build_scripted_demos`): their source and seed, the
+    expert's card return or the demonstrator's noise, and the episodes' returns.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_vfo.data.generation import demos_fingerprint
+        >>> from torchrl_vfo.data.store import save_dataset
+        >>> path = save_dataset(TensorDict(observation=torch.zeros(4, 2), batch_size=[4]), tempfile.mkdtemp() + "/obs",
+        ...                     {"source_policy": "expert", "seed": 0, "episode_returns": [1.0, 2.0]})
+        >>> demos_fingerprint({"observations": path}, 1)
+        {'source_policy': 'expert', 'seed': 0, 'episode_returns': [1.0]}
+    """
+    from torchrl_vfo.data.store import _read_card
+
+    card = _read_card(Path(demos["observations"]))
+    out = {k: card[k] for k in ("source_policy", "seed", "exploration", "noise", "expert_card_return_mean")
+           if k in card}
+    out["episode_returns"] = list(card.get("episode_returns", []))[:num_demos]
+    return out
+
+
 def build_bc_background(
     root: str | Path,
     task: str,
@@ -374,13 +400,20 @@ def build_bc_background(
         "exploration": exploration,
         **image_settings(image_keys),
     }
+    # which demonstrations the BC saw (another expert, seed or demonstrator is other data)
+    settings["demonstrations"] = demos_fingerprint(demos, num_demos)
     # the per-task default may differ from the steps an older rung was built with
     hints = {"bc_steps": "A rung built with other BC steps is reused with ladder.bc_steps=<its bc_steps> "
-                         "(recipes/sibench.py)."}
-    if cached(path, settings, hints=hints):
+                         "(recipes/sibench.py).",
+             "demonstrations": "The rung's BC was trained on other demonstrations (another expert, seed or "
+                               "demonstrator): delete the rung to rebuild it from these."}
+    if cached(path, settings, hints=hints, since=("demonstrations",)):
         return path
     demos_td = load_demos(demos, num_demos, keys=("observation",))  # BC reads no image
-    build = ShardedBuild(path, {**settings, "demos": str(demos["observations"]), "episodes": num_episodes,
+    # (the fingerprint stays out of the build's settings: an interrupted build of the same demos,
+    # from before it was recorded, keeps its trained policy)
+    build = ShardedBuild(path, {**{k: v for k, v in settings.items() if k != "demonstrations"},
+                                "demos": str(demos["observations"]), "episodes": num_episodes,
                                 "seed": seed, "chunk_episodes": chunk_episodes})
     spec = task_spec(task)
     torch.manual_seed(seed)

@@ -55,8 +55,10 @@ def rollout_episodes(
 ) -> tuple[TensorDict | None, np.ndarray]:
     """Rolls out ``num_episodes`` episodes of ``policy`` on ``task``.
 
-    Episode ``i`` is reset with seed ``seed + i`` whichever env runs it, so the result depends on
-    ``seed`` and not on ``num_envs``.
+    Episode ``i`` is reset with seed ``seed + i`` whichever env runs it, so its start state does
+    not depend on ``num_envs``; its actions may (a sampled policy's or the uniform-random
+    policy's draws are shared by the envs stepped together, and a batch of another size rounds
+    differently), so the episodes are reproducible for a given ``num_envs``.
 
     Args:
         task (str): gymnasium task name.

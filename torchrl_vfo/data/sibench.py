@@ -355,12 +355,21 @@ def build_bimodal(
         "random": build_rollouts(root, task, "random", num_episodes, **kw),
     }
     rows = []
+    # which rollouts a point mixes (rebuilt expert rollouts, from another expert, are other data)
+    from torchrl_vfo.data.store import _read_card
+
+    source_cards = {name: _read_card(Path(p)) for name, p in sources.items()}
     for f in fractions:
         n_expert = round(f * num_episodes)
         path = bimodal_path(root, task, f, num_episodes, seed, image_keys)
         point = {"kind": "bimodal", "expert_fraction": f, "episodes": num_episodes, "seed": seed,
-                 "expert_exploration": exploration, **image_settings(image_keys)}
-        if not cached(path, point):
+                 "expert_exploration": exploration, **image_settings(image_keys),
+                 "source_rollouts": {name: {"source_policy": card.get("source_policy"),
+                                    "expert_card_return_mean": card.get("expert_card_return_mean"),
+                                    "episode_returns": list(card.get("episode_returns", []))[:count]}
+                             for (name, card), count in zip(source_cards.items(),
+                                                            (n_expert, num_episodes - n_expert))}}
+        if not cached(path, point, since=("source_rollouts",)):
             parts, returns, is_expert = [], [], []
             for name, count in (("expert", n_expert), ("random", num_episodes - n_expert)):
                 if count == 0:

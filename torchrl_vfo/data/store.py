@@ -638,15 +638,25 @@ def record_checksums(path: str | Path) -> Path:
     return path
 
 
-def cached(path: str | Path, settings: dict, *, hints: dict | None = None) -> bool:
+def cached(path: str | Path, settings: dict, *, hints: dict | None = None, since: tuple = ()) -> bool:
     """Whether ``path`` holds a complete dataset built with ``settings`` (checked against its
     card). A complete dataset built with other settings raises, naming them, rather than being
     reused or silently replaced; ``hints`` maps a setting to a sentence added to that message
-    when this setting is among the differing ones (e.g. the switch that reuses the dataset)."""
+    when this setting is among the differing ones (e.g. the switch that reuses the dataset).
+    ``since``: settings that cards began recording later; a card without one of them is reused
+    with a warning that it could not be checked (one that has it must match).
+
+    A directory that holds data but lost its card is refused rather than taken for a missing
+    dataset (a builder would delete it)."""
     if not dataset_exists(path):
+        if (Path(path) / DATA).exists() and not (Path(path) / CARD).exists():
+            raise DatasetError(f"{path} holds data but no {CARD}: restore the card, or delete {path} to rebuild it.")
         return False
     _, card = load_dataset(path, check_values=False)
-    stale = {k: (card.get(k), v) for k, v in settings.items() if card.get(k) != v}
+    unrecorded = [k for k in since if k in settings and k not in card]
+    if unrecorded:
+        torchrl_logger.warning(f"{path} was built before its card recorded {unrecorded}: reused unchecked on them.")
+    stale = {k: (card.get(k), v) for k, v in settings.items() if card.get(k) != v and k not in unrecorded}
     if stale:
         extra = "".join(f" {hint}" for key, hint in (hints or {}).items() if key in stale)
         raise ValueError(
