@@ -23,7 +23,7 @@ from torchrl_vfo.data.generation import build_scripted_demos
 from torchrl_vfo.data.image_rollout import check_image_keys
 from torchrl_vfo.data.interop import write_robomimic
 from torchrl_vfo.data.store import load_dataset
-from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS
+from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS, robosuite_make_kwargs
 
 
 def check_config(cfg: DictConfig) -> list[str]:
@@ -70,7 +70,10 @@ def main(cfg: DictConfig) -> None:
             if not target.exists():
                 data = load_dataset(paths["observations"])[0].to_tensordict()
                 data.update(load_dataset(paths["actions"])[0].select("action", ("next", "reward")).to_tensordict())
-                write_robomimic(data, target, env_name=task, env_kwargs=card["env"])
+                # robosuite.make's own keywords, so that robomimic rebuilds this env from the file
+                cameras = [k.removesuffix("_image") for k in image_keys(cfg)]
+                write_robomimic(data, target, env_name=task, card=card,
+                                env_kwargs=robosuite_make_kwargs(cameras=cameras))
             line += f" (+ {target.name})"
         print(line, flush=True)
 

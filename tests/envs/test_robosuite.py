@@ -3,6 +3,7 @@ gymnasium adapter and the task registry, the scripted demonstrators, the robomim
 from __future__ import annotations
 
 import functools
+import json
 
 import numpy as np
 import pytest
@@ -312,6 +313,24 @@ def test_scripted_lift_succeeds(robosuite):
     assert torch.equal(data["next", "observation"][:-1][same], data["observation"][1:][same])
 
 
+def test_a_replay_of_the_recorded_actions_is_the_recorded_episode(robosuite):
+    """The demonstrator steps the float32 actions it stores: replaying them from the episode's
+    seed gives the recorded observations exactly (privileged baselines learn the actions that
+    were applied)."""
+    from torchrl_vfo.envs.robosuite import RobosuiteGymEnv
+    from torchrl_vfo.envs.robosuite_demos import record_demos
+
+    data, summary = record_demos("PickPlaceCan", 1, seed=0, max_attempts=3)
+    env = RobosuiteGymEnv("PickPlaceCan")
+    obs, _ = env.reset(seed=summary["attempt_seeds"][0])
+    replayed = []
+    for action in data["action"].double().numpy():
+        obs, *_ = env.step(action)
+        replayed.append(obs)
+    env.close()
+    np.testing.assert_array_equal(np.stack(replayed), data["next", "observation"].numpy())
+
+
 # ------------------------------------------------------------------------------ robomimic writer
 def _synthetic(n_episodes=3, length=5):
     from torchrl_vfo.envs.robosuite import LOW_DIM_KEYS
@@ -341,7 +360,6 @@ def _synthetic(n_episodes=3, length=5):
 
 def test_robomimic_round_trip(tmp_path):
     h5py = pytest.importorskip("h5py")
-    import json
 
     from torchrl_vfo.data.interop import read_robomimic, write_robomimic
     from torchrl_vfo.envs.robosuite import LOW_DIM_KEYS
@@ -407,4 +425,15 @@ def test_scripted_demos_into_the_store(robosuite, tmp_path):
         capture_output=True, text=True, check=True, timeout=300,
     ).stdout.strip().splitlines()
     assert out[-1].startswith("Lift: 2 demonstrations from 2 attempts")
-    assert (scripted_demos_path(tmp_path, "Lift", 2) / "demo.hdf5").exists()
+    hdf5 = scripted_demos_path(tmp_path, "Lift", 2) / "demo.hdf5"
+    # robomimic builds the env from the file: create_env(env_name=..., **env_kwargs) -> robosuite.make
+    import h5py
+
+    with h5py.File(hdf5, "r") as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+        assert json.loads(f["data"].attrs["torchrl_vfo_card"])["episodes"] == 2
+    env = robosuite.make(env_args["env_name"], **env_args["env_kwargs"])
+    env.reset()
+    obs, *_ = env.step(np.zeros(7))
+    assert obs["robot0_eef_pos"].shape == (3,)
+    env.close()

@@ -376,6 +376,7 @@ def write_robomimic(
     obs_keys=None,
     env_name: str | None = None,
     env_kwargs: dict | None = None,
+    card: dict | None = None,
     overwrite: bool = False,
 ) -> Path:
     """Writes a TED dataset as a robomimic HDF5 file, the layout of robomimic's released
@@ -405,7 +406,11 @@ def write_robomimic(
     Keyword Args:
         obs_keys (sequence of str, optional): the observation entries to write.
         env_name (str, optional): the robosuite env name recorded in ``env_args``.
-        env_kwargs (dict, optional): the env's keyword arguments recorded in ``env_args``.
+        env_kwargs (dict, optional): the env's keyword arguments recorded in ``env_args``: the
+            keywords of ``robosuite.make`` that robomimic rebuilds the env with (for this
+            project's envs, :func:`~torchrl_vfo.envs.robosuite.robosuite_make_kwargs`).
+        card (dict, optional): a dataset card, kept as JSON in the ``data`` group's
+            ``torchrl_vfo_card`` attribute (robomimic does not read it).
         overwrite (bool): replace an existing file. Defaults to ``False``.
 
     Examples:
@@ -432,13 +437,18 @@ def write_robomimic(
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path} exists (pass overwrite=True to replace it).")
+    if env_kwargs and "env_name" in env_kwargs:
+        raise ValueError("env_kwargs holds 'env_name': robomimic passes env_args['env_name'] itself "
+                         "(create_env(env_name=..., **env_kwargs)); give it as env_name.")
     for key in ("action", "episode", ("next", "reward"), ("next", "terminated")):
         if key not in data.keys(include_nested=True):
             raise KeyError(f"write_robomimic needs the entry {key!r} (robomimic stores actions, rewards and dones).")
     roots = [k for k in data.keys() if k not in _TED_ENTRIES]
     if obs_keys is None:
         low_dim = list(LOW_DIM_KEYS) if all(k in roots for k in LOW_DIM_KEYS) else ["observation"]
-        obs_keys = low_dim + [k for k in IMAGE_KEYS if k in roots]
+        # every camera's image (robomimic's "<camera>_image"), the default cameras first
+        obs_keys = low_dim + [k for k in IMAGE_KEYS if k in roots] + sorted(
+            k for k in roots if k.endswith("_image") and k not in IMAGE_KEYS)
     obs_keys = list(obs_keys)
     missing = [k for k in obs_keys if k not in roots]
     if missing:
@@ -471,6 +481,8 @@ def write_robomimic(
                         demo.create_dataset(f"next_obs/{key}", data=nxt)
             group.attrs["total"] = int(len(data))
             group.attrs["env_args"] = json.dumps(env_args)
+            if card is not None:
+                group.attrs["torchrl_vfo_card"] = json.dumps(card)
         os.replace(tmp, path)
     finally:
         if tmp.exists():

@@ -168,7 +168,8 @@ def _run_episodes(task, act_fn, num_policies, num_episodes, *, num_envs, seed, e
                 actions = act_fn(batched).reshape(total, -1).numpy().astype(np.float64)[active]
             if action_noise > 0:
                 actions = actions + rng.normal(0.0, action_noise, size=actions.shape)
-            actions = np.clip(actions, low, high)
+            # the actions stepped are the float32 actions stored (a replay of the data is the episode)
+            actions = np.clip(actions, low, high).astype(np.float32).astype(np.float64)
             for a, k in zip(actions, active):
                 o2, r, term, trunc, info = envs[k].step(a)
                 group, ep = k // num_envs, ep_of_env[k]

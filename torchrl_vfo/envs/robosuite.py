@@ -95,6 +95,7 @@ __all__ = [
     "RobosuiteGymEnv",
     "RobosuiteWrapper",
     "image_tag",
+    "robosuite_make_kwargs",
     "robosuite_task",
 ]
 
@@ -164,8 +165,7 @@ def _require_robosuite():
     return robosuite
 
 
-def _make_robosuite(
-    env_name: str,
+def robosuite_make_kwargs(
     *,
     robots: str = "Panda",
     control_freq: int = 20,
@@ -173,17 +173,25 @@ def _make_robosuite(
     camera_size: int = 84,
     reward_shaping: bool = False,
     hard_reset: bool = False,
-    **env_kwargs,
-):
-    robosuite = _require_robosuite()
-    from robosuite.controllers import load_composite_controller_config
+) -> dict:
+    """The keyword arguments of ``robosuite.make`` (all but the env name) that this project's
+    robosuite envs are built with: robomimic's settings (the Panda arm with robosuite 1.5's
+    ``"BASIC"`` composite controller, OSC_POSE on the arm; 20 Hz; object observations; the
+    sparse reward), ``ignore_done`` (the wrappers handle the horizon) and, with ``cameras``,
+    offscreen rendering at ``camera_size``. JSON-serialisable: it is what a robomimic file's
+    ``env_args["env_kwargs"]`` holds (:func:`~torchrl_vfo.data.interop.write_robomimic`), so that
+    robomimic rebuilds the same env from the file.
 
-    if env_name not in robosuite.ALL_ENVIRONMENTS:
-        raise ValueError(
-            f"Unknown robosuite environment {env_name!r}; robosuite {robosuite.__version__} has "
-            f"{', '.join(sorted(robosuite.ALL_ENVIRONMENTS))} (the paper's tasks: "
-            f"{', '.join(ROBOSUITE_TASKS)})."
-        )
+    Examples:
+        >>> import pytest
+        >>> _ = pytest.importorskip("robosuite")
+        >>> from torchrl_vfo.envs.robosuite import robosuite_make_kwargs
+        >>> kw = robosuite_make_kwargs(cameras=["agentview"])
+        >>> kw["robots"], kw["control_freq"], kw["camera_names"], kw["ignore_done"]
+        ('Panda', 20, ['agentview'], True)
+    """
+    _require_robosuite()
+    from robosuite.controllers import load_composite_controller_config
 
     # robosuite 1.5's "BASIC" composite controller: OSC_POSE on the arm (robomimic's controller)
     controller = load_composite_controller_config(controller="BASIC", robot=robots)
@@ -202,6 +210,29 @@ def _make_robosuite(
     if cameras:
         kwargs.update(camera_names=list(cameras), camera_heights=camera_size,
                       camera_widths=camera_size, camera_depths=False)
+    return kwargs
+
+
+def _make_robosuite(
+    env_name: str,
+    *,
+    robots: str = "Panda",
+    control_freq: int = 20,
+    cameras: Sequence[str] = (),
+    camera_size: int = 84,
+    reward_shaping: bool = False,
+    hard_reset: bool = False,
+    **env_kwargs,
+):
+    robosuite = _require_robosuite()
+    if env_name not in robosuite.ALL_ENVIRONMENTS:
+        raise ValueError(
+            f"Unknown robosuite environment {env_name!r}; robosuite {robosuite.__version__} has "
+            f"{', '.join(sorted(robosuite.ALL_ENVIRONMENTS))} (the paper's tasks: "
+            f"{', '.join(ROBOSUITE_TASKS)})."
+        )
+    kwargs = robosuite_make_kwargs(robots=robots, control_freq=control_freq, cameras=cameras,
+                                   camera_size=camera_size, reward_shaping=reward_shaping, hard_reset=hard_reset)
     kwargs.update(env_kwargs)
     try:
         # robosuite draws parts of the model from numpy's global RNG when it builds it (Lift's

@@ -547,7 +547,8 @@ def _run_episode(env: RobosuiteGymEnv, demo: ScriptedDemonstrator, seed: int) ->
     low = _low_dim(raw, keys)
     success = False
     while True:
-        action = demo(raw)
+        # stepped as stored (float32): a replay of the recorded actions is the recorded episode
+        action = np.asarray(demo(raw), dtype=np.float32).astype(np.float64)
         next_obs, reward, term, trunc, info = env.step(action)
         next_low = _low_dim(info["obs"], keys)
         rows["obs"].append(obs)
