@@ -14,6 +14,7 @@ Each error names the key, its value and what is allowed; all bad keys are report
 """
 from __future__ import annotations
 
+import importlib.util
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -211,7 +212,7 @@ VFO_OFFLINE = {
     "network.head": choice(*HEADS),
     "network.num_cells": int_list(),
     "network.num_bins": integer(2),
-    "network.kernel_width": number(0, low_open=True),
+    "network.kernel_width": number(0),  # 0: no kernel (the plain 101-bin head)
     "network.encoder": choice(*ENCODERS),
     "loss.reward": choice(*REWARDS),
     "loss.alpha": number(0, 1),
@@ -260,6 +261,22 @@ def check_vfo_offline(cfg: DictConfig) -> None:
     elif _get(cfg, "optim.actor_ema") is not None:
         extra.append(f"optim.actor_ema={cfg.optim.actor_ema} with env.seeds: the stacked engine does "
                      "not average the actor's weights; train those seeds one per process")
+    if _valid(cfg, VFO_OFFLINE, "loss.alpha", "loss.reward", "optim.batch_size") and cfg.loss.reward in ("bin", "disc"):
+        # VfO's batches need both sides: no background row trains no policy (the value is fit on the
+        # mixture, the policy on its background rows), no expert row leaves the value at zero
+        alpha, batch = float(cfg.loss.alpha), int(cfg.optim.batch_size)
+        n_expert = round((1.0 - alpha) * batch)
+        if not 0.0 < alpha < 1.0:
+            extra.append(f"loss.alpha={alpha}: expected 0 < alpha < 1 with loss.reward={cfg.loss.reward} (VfO needs "
+                         "expert and background rows in every batch)")
+        elif n_expert == 0 or n_expert == batch:
+            extra.append(f"loss.alpha={alpha} with optim.batch_size={batch} gives {n_expert} expert and "
+                         f"{batch - n_expert} background rows per batch: expected at least one of each")
+    backend = _get(cfg, "logger.backend")
+    needs = {"wandb": "wandb", "tensorboard": "tensorboard"}
+    if backend in needs and importlib.util.find_spec(needs[backend]) is None:
+        extra.append(f"logger.backend={backend}: the {needs[backend]} package is not installed "
+                     f"(pip install {needs[backend]})")
     validate(cfg, VFO_OFFLINE, extra)
 
 

@@ -68,13 +68,21 @@ import utils  # noqa: E402
 
 @hydra.main(version_base="1.3", config_path="config", config_name="vfo_offline")
 def main(cfg: DictConfig) -> dict:
+    from torchrl_vfo.checkpoint import CheckpointError, DirectoryLockedError
+    from torchrl_vfo.data.store import DatasetError
+
     t_start = time.time()
-    utils.check_config(cfg)  # every setting, before any work
-    out_dir = Path(cfg.output_dir)
-    with exclusive_lock(out_dir):  # one writer per run directory
-        if cfg.env.seeds is not None:
-            return run_stacked(cfg, out_dir, t_start)
-        return run(cfg, out_dir, t_start)
+    try:
+        utils.check_config(cfg)  # every setting, before any work
+        out_dir = Path(cfg.output_dir)
+        with exclusive_lock(out_dir):  # one writer per run directory
+            if cfg.env.seeds is not None:
+                return run_stacked(cfg, out_dir, t_start)
+            return run(cfg, out_dir, t_start)
+    except (utils.validation.ConfigError, CheckpointError, DatasetError, DirectoryLockedError,
+            FileNotFoundError) as err:
+        # the messages name the setting or file and what to do: no traceback around them
+        sys.exit(f"vfo_offline.py: {type(err).__name__}: {err}")
 
 
 def run(cfg: DictConfig, out_dir: Path, t_start: float) -> dict:

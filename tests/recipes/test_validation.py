@@ -100,7 +100,14 @@ BAD = [
     ("train_expert", "collector.total_frames=125000", "collector.total_frames=125000",
      "a multiple of checkpoint.every_frames=10000"),
     ("train_expert", "eval.final_seed=10002", "eval.final_seed=10002", "overlap the training evaluations' seeds"),
+    ("vfo_offline", "loss.alpha=0", "loss.alpha=0.0", "expected 0 < alpha < 1"),
+    ("vfo_offline", "loss.alpha=1", "loss.alpha=1.0", "expected 0 < alpha < 1"),
+    ("vfo_offline", "optim.batch_size=1", "optim.batch_size=1", "expected at least one of each"),
 ]
+
+
+def test_a_kernel_width_of_zero_is_the_plain_head():
+    validation.check_vfo_offline(cfg_with("vfo_offline", "network.kernel_width=0"))
 
 
 @pytest.mark.parametrize("name,override,shown,allowed", BAD, ids=[f"{b[0]}:{b[1]}" for b in BAD])
