@@ -62,7 +62,7 @@ from torchrl_vfo.checkpoint import (
 from torchrl_vfo.data import evaluate_policy
 from torchrl_vfo.data.generation import action_spec_for
 from torchrl_vfo.data.sibench import is_success_task
-from torchrl_vfo.data.store import load_dataset
+from torchrl_vfo.data.store import load_dataset, read_card
 from torchrl_vfo.envs import task_spec
 from torchrl_vfo.envs.robosuite import image_tag
 from torchrl_vfo.evaluation.results import append_curve, append_run, has_run
@@ -126,8 +126,6 @@ def cell_settings(cfg: DictConfig, spec, paths: dict) -> tuple[str, str]:
     import hashlib
     import json
 
-    from torchrl_vfo.data.store import _read_card
-
     c = OmegaConf.to_container(cfg, resolve=True)
     for key in NOT_SETTINGS:
         c.pop(key, None)
@@ -143,7 +141,7 @@ def cell_settings(cfg: DictConfig, spec, paths: dict) -> tuple[str, str]:
     if not image_keys(cfg):
         c.pop("images", None)
         c.get("network", {}).pop("conv", None)
-    cards = {name: _read_card(Path(paths[name])) for name in ("background", "observations")}
+    cards = {name: read_card(paths[name]) for name in ("background", "observations")}
     c["data"] = {name: {k: card.get(k) for k in ("return_mean", "episodes", "num_transitions")}
                  for name, card in cards.items()}
     def digest(obj) -> str:

@@ -27,6 +27,7 @@ from torchrl_vfo.data.store import (
     cached,
     dataset_exists,
     load_dataset,
+    read_card,
     return_stats,
     spec_bounds,
 )
@@ -353,9 +354,7 @@ def demos_fingerprint(demos: dict, num_demos: int) -> dict:
         >>> demos_fingerprint({"observations": path}, 1)
         {'source_policy': 'expert', 'seed': 0, 'episode_returns': [1.0]}
     """
-    from torchrl_vfo.data.store import _read_card
-
-    card = _read_card(Path(demos["observations"]))
+    card = read_card(demos["observations"])
     out = {k: card[k] for k in ("source_policy", "seed", "exploration", "noise", "expert_card_return_mean")
            if k in card}
     out["episode_returns"] = list(card.get("episode_returns", []))[:num_demos]

@@ -52,6 +52,7 @@ from torchrl_vfo.data.store import (
     cached,
     dataset_exists,
     load_dataset,
+    read_card,
     return_stats,
     save_dataset,
     spec_bounds,
@@ -356,9 +357,7 @@ def build_bimodal(
     }
     rows = []
     # which rollouts a point mixes (rebuilt expert rollouts, from another expert, are other data)
-    from torchrl_vfo.data.store import _read_card
-
-    source_cards = {name: _read_card(Path(p)) for name, p in sources.items()}
+    source_cards = {name: read_card(p) for name, p in sources.items()}
     for f in fractions:
         n_expert = round(f * num_episodes)
         path = bimodal_path(root, task, f, num_episodes, seed, image_keys)

@@ -190,6 +190,22 @@ def _read_card(path: Path) -> dict:
     return card
 
 
+def read_card(path: str | Path) -> dict:
+    """The card of the dataset at ``path`` alone (its data are not opened nor checked), e.g. to
+    name the data a result was made from; a missing or corrupt card raises
+    :class:`DatasetError`, naming it.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_vfo.data.store import read_card, save_dataset
+        >>> path = save_dataset(TensorDict(x=torch.zeros(3), batch_size=[3]), tempfile.mkdtemp() + "/d", {"kind": "doc"})
+        >>> read_card(path)["kind"], read_card(path)["num_transitions"]
+        ('doc', 3)
+    """
+    return _read_card(Path(path))
+
+
 def dataset_exists(path: str | Path) -> bool:
     """Whether ``path`` holds a complete dataset (a card marked complete and its data).
 
