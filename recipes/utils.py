@@ -4,6 +4,7 @@ from __future__ import annotations
 import csv
 import os
 import time
+import warnings
 from pathlib import Path
 
 import torch
@@ -240,6 +241,12 @@ def check_resumable(cfg: DictConfig, previous_config_path: Path) -> None:
             out.update(flat(value, name + ".") if isinstance(value, DictConfig) else {name: value})
         return out
 
+    kept = OmegaConf.select(previous, "optim.actor_ema")
+    if kept is not None and OmegaConf.select(current, "optim.actor_ema") is None:
+        # allowed (the average changes no update), but what it would have given is lost
+        warnings.warn(f"{previous_config_path.parent} was trained with optim.actor_ema={kept}: resumed without it, "
+                      f"the actor's weight average is dropped (pass optim.actor_ema={kept} to keep it).",
+                      stacklevel=2)
     old, new = flat(previous), flat(current)
     diff = {k: (old.get(k), new.get(k)) for k in sorted(set(old) | set(new)) if old.get(k) != new.get(k)}
     if diff:

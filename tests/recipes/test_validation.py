@@ -170,3 +170,14 @@ def test_the_recipes_refuse_before_any_work(tmp_path, script, overrides, shown):
     assert re.search(re.escape(shown) + ": expected", proc.stderr), proc.stderr[-2000:]
     assert not data.exists()
     assert not out.exists() or {p.name for p in out.iterdir()} <= {".hydra", "hydra", "vfo_offline.log"}  # Hydra's own
+
+
+def test_resuming_without_the_weight_average_says_it_is_dropped(tmp_path):
+    import utils
+    from omegaconf import OmegaConf
+
+    previous = cfg_with("vfo_offline", "optim.actor_ema=0.999")
+    (tmp_path / "config.yaml").write_text(OmegaConf.to_yaml(previous, resolve=True))
+    (tmp_path / "checkpoint.pt").write_bytes(b"")
+    with pytest.warns(UserWarning, match=r"optim.actor_ema=0.999: resumed without it"):
+        utils.check_resumable(cfg_with("vfo_offline"), tmp_path / "config.yaml")
