@@ -54,6 +54,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.checkpoint import (
+    atomic_copy,
     atomic_write,
     exclusive_lock,
     remove_temporaries,
@@ -270,7 +271,7 @@ def write_carry(cfg: DictConfig, run_dir: Path) -> None:
         return
     for name in CARRIED:
         if (run_dir / name).exists():
-            atomic_write(carry / name, lambda tmp, src=run_dir / name: shutil.copyfile(src, tmp))
+            atomic_copy(run_dir / name, carry / name)
 
 
 def restore_carry(cfg: DictConfig, run_dir: Path) -> None:
@@ -284,7 +285,7 @@ def restore_carry(cfg: DictConfig, run_dir: Path) -> None:
     for name in CARRIED:
         if (carry / name).exists() and not (run_dir / name).exists():
             load_checkpoint(carry / name)  # a CheckpointError names a corrupt one
-            atomic_write(run_dir / name, lambda tmp, src=carry / name: shutil.copyfile(src, tmp))
+            atomic_copy(carry / name, run_dir / name)
     print(f"{run_dir.name}: continued from its carry {carry}")
 
 

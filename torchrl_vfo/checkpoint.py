@@ -8,6 +8,7 @@ import json
 import math
 import os
 import secrets
+import shutil
 import socket
 import time
 from collections.abc import Iterator
@@ -57,6 +58,22 @@ def atomic_write(path: str | Path, write) -> Path:
         raise
     _fsync(path.parent)
     return path
+
+
+def atomic_copy(src: str | Path, dst: str | Path) -> Path:
+    """Copies the file ``src`` onto ``dst`` with :func:`atomic_write` (``dst`` is the old file or
+    the whole copy, never a part of it); returns ``dst``.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from torchrl_vfo.checkpoint import atomic_copy
+        >>> d = Path(tempfile.mkdtemp())
+        >>> _ = (d / "a.txt").write_text("kept")
+        >>> atomic_copy(d / "a.txt", d / "carry" / "a.txt").read_text()
+        'kept'
+    """
+    return atomic_write(dst, lambda tmp: shutil.copyfile(src, tmp))
 
 
 def _fsync(path: Path) -> None:

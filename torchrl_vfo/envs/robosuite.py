@@ -71,6 +71,7 @@ this module imports it only when an environment is built.
 from __future__ import annotations
 
 import importlib.util
+import inspect
 import sys
 import threading
 from collections.abc import Sequence
@@ -213,17 +214,13 @@ def robosuite_make_kwargs(
     return kwargs
 
 
-def _make_robosuite(
-    env_name: str,
-    *,
-    robots: str = "Panda",
-    control_freq: int = 20,
-    cameras: Sequence[str] = (),
-    camera_size: int = 84,
-    reward_shaping: bool = False,
-    hard_reset: bool = False,
-    **env_kwargs,
-):
+# robosuite_make_kwargs' own keywords (the rest of _make_robosuite's go to robosuite.make)
+_MAKE_KEYWORDS = tuple(inspect.signature(robosuite_make_kwargs).parameters)
+
+
+def _make_robosuite(env_name: str, **env_kwargs):
+    """``robosuite.make(env_name)`` with :func:`robosuite_make_kwargs`' settings (its keywords
+    taken from ``env_kwargs``; the others are ``robosuite.make``'s, over those settings)."""
     robosuite = _require_robosuite()
     if env_name not in robosuite.ALL_ENVIRONMENTS:
         raise ValueError(
@@ -231,9 +228,9 @@ def _make_robosuite(
             f"{', '.join(sorted(robosuite.ALL_ENVIRONMENTS))} (the paper's tasks: "
             f"{', '.join(ROBOSUITE_TASKS)})."
         )
-    kwargs = robosuite_make_kwargs(robots=robots, control_freq=control_freq, cameras=cameras,
-                                   camera_size=camera_size, reward_shaping=reward_shaping, hard_reset=hard_reset)
-    kwargs.update(env_kwargs)
+    own = {k: env_kwargs.pop(k) for k in _MAKE_KEYWORDS if k in env_kwargs}
+    cameras = own.get("cameras", ())
+    kwargs = {**robosuite_make_kwargs(**own), **env_kwargs}
     try:
         # robosuite draws parts of the model from numpy's global RNG when it builds it (Lift's
         # cube size): a fixed private stream makes every env of a task the same model, whatever

@@ -120,19 +120,26 @@ def has_run(path: str | Path, row: dict) -> bool:
 def append_run(path: str | Path, row: dict) -> bool:
     """Appends ``row`` under an exclusive file lock (parallel jobs may finish together); returns
     ``False`` without writing when an identical run is already there. Missing columns are blank."""
+    return _locked_append(path, COLUMNS, row, [{k: row.get(k, "") for k in COLUMNS}])
+
+
+def _locked_append(path: str | Path, columns: tuple, row: dict, lines: list[dict]) -> bool:
+    """Appends ``lines`` to the table ``path`` under an exclusive ``flock`` on its ``.lock``
+    file, unless the run ``row`` is already there (``False``): the header brought to
+    ``columns`` first (:func:`_header`), then the lines in one block (:func:`_append_block`)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with open(path.with_suffix(".lock"), "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        _header(path, COLUMNS)
+        _header(path, columns)
         if has_run(path, row):
             return False
         new = not path.exists() or path.stat().st_size == 0
         block = io.StringIO()
-        writer = csv.DictWriter(block, fieldnames=COLUMNS, extrasaction="ignore")
+        writer = csv.DictWriter(block, fieldnames=columns, extrasaction="ignore")
         if new:
             writer.writeheader()
-        writer.writerow({k: row.get(k, "") for k in COLUMNS})
+        writer.writerows(lines)
         _append_block(path, block.getvalue())
     return True
 
@@ -164,24 +171,10 @@ def append_curve(path: str | Path, row: dict, history: list[dict]) -> bool:
     """
     if not history:
         return False
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.with_suffix(".lock"), "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        _header(path, CURVE_COLUMNS)
-        if has_run(path, row):
-            return False
-        new = not path.exists() or path.stat().st_size == 0
-        block = io.StringIO()
-        writer = csv.DictWriter(block, fieldnames=CURVE_COLUMNS, extrasaction="ignore")
-        if new:
-            writer.writeheader()
-        for entry in history:
-            writer.writerow({**{k: row.get(k, "") for k in CURVE_COLUMNS}, "step": entry["step"],
-                             "return_mean": entry["return_mean"], "return_std": entry.get("return_std", ""),
-                             "eval_episodes": entry.get("num_episodes", "")})
-        _append_block(path, block.getvalue())
-    return True
+    lines = [{**{k: row.get(k, "") for k in CURVE_COLUMNS}, "step": entry["step"],
+              "return_mean": entry["return_mean"], "return_std": entry.get("return_std", ""),
+              "eval_episodes": entry.get("num_episodes", "")} for entry in history]
+    return _locked_append(path, CURVE_COLUMNS, row, lines)
 
 
 def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> list[dict]:

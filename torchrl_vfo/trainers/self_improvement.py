@@ -43,6 +43,7 @@ from torchrl._utils import logger as torchrl_logger
 
 from torchrl_vfo.checkpoint import (
     CheckpointError,
+    atomic_copy,
     atomic_write,
     exclusive_lock,
     load_checkpoint,
@@ -382,7 +383,7 @@ class SelfImprovementLoop:
         for name in self.CARRIED:
             src = self.iteration_dir(k) / name
             if src.exists():
-                atomic_write(self.carry_path(k) / name, lambda tmp, src=src: shutil.copyfile(src, tmp))
+                atomic_copy(src, self.carry_path(k) / name)
 
     def _prune_carry(self, k: int) -> None:
         """The carries of iterations other than ``k`` removed (once ``k`` is in the table)."""
@@ -409,7 +410,7 @@ class SelfImprovementLoop:
             for name in self.CARRIED:
                 if (carried / name).exists():
                     load_checkpoint(carried / name) if name.endswith(".pt") else load_json(carried / name)
-                    atomic_write(target / name, lambda tmp, src=carried / name: shutil.copyfile(src, tmp))
+                    atomic_copy(carried / name, target / name)
             torchrl_logger.info(f"{self.run_dir.name}: iteration {k} restored from {carried}.")
 
     def _data(self, k: int):
