@@ -52,6 +52,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_vfo._hydra_fixes import expose_editable_plugins
 from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.checkpoint import (
     atomic_copy,
@@ -480,6 +481,7 @@ def run_one_by_one(cfg: DictConfig, spec, paths: dict, rows: list[dict], run_dir
 
 
 if __name__ == "__main__":
+    expose_editable_plugins()  # hydra/launcher=torchrl_vfo_ray under an editable install
     # checked here, in the launching process: Hydra callbacks cannot stop a sweep
     # a sweep over seeds becomes one stacked job per other combination (stack=false: one job per seed)
     sys.argv[1:] = _recipe_module("utils").group_seed_sweep(sys.argv[1:])

@@ -19,6 +19,7 @@ import time
 import hydra
 from omegaconf import DictConfig
 
+from torchrl_vfo._hydra_fixes import expose_editable_plugins
 from torchrl_vfo.data.generation import build_scripted_demos
 from torchrl_vfo.data.image_rollout import check_image_keys
 from torchrl_vfo.data.interop import write_robomimic
@@ -79,4 +80,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    expose_editable_plugins()  # hydra/launcher=torchrl_vfo_ray under an editable install
     main()

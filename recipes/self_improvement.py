@@ -28,6 +28,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_vfo._hydra_fixes import expose_editable_plugins
 from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.checkpoint import atomic_write
 from torchrl_vfo.data.generation import action_spec_for
@@ -156,4 +157,5 @@ def main(cfg: DictConfig) -> list[dict]:
 
 
 if __name__ == "__main__":  # ParallelEnv and Ray start worker processes: keep the guard
+    expose_editable_plugins()  # hydra/launcher=torchrl_vfo_ray under an editable install
     main()

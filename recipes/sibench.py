@@ -38,6 +38,7 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
+from torchrl_vfo._hydra_fixes import expose_editable_plugins
 from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.data.generation import build_expert_demos, build_scripted_demos
 from torchrl_vfo.data.interop import expert_demos_from_source
@@ -163,4 +164,5 @@ def main(cfg: DictConfig) -> None:
 
 
 if __name__ == "__main__":
+    expose_editable_plugins()  # hydra/launcher=torchrl_vfo_ray under an editable install
     main()

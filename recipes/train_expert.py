@@ -30,6 +30,7 @@ import torch
 import tqdm
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_vfo._hydra_fixes import expose_editable_plugins
 from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.checkpoint import exclusive_lock
 from torchrl_vfo.data.experts import save_expert
@@ -95,4 +96,5 @@ def train(cfg: DictConfig, settings: SACSettings) -> None:
 
 
 if __name__ == "__main__":
+    expose_editable_plugins()  # hydra/launcher=torchrl_vfo_ray under an editable install
     main()

@@ -37,6 +37,7 @@ import hydra
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from torchrl_vfo._hydra_fixes import expose_editable_plugins
 from torchrl_vfo.checkpoint import (
     exclusive_lock,
     keep_aside,
@@ -332,4 +333,5 @@ def summarize_seeds(out_dir: Path, summaries: list[dict]) -> dict:
 
 
 if __name__ == "__main__":
+    expose_editable_plugins()  # hydra/launcher=torchrl_vfo_ray under an editable install
     main()

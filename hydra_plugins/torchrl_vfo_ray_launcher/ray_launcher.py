@@ -1,0 +1,123 @@
+"""A Hydra launcher that runs each job of a ``-m`` sweep as one Ray task.
+
+``python recipes/benchmark.py -m hydra/launcher=torchrl_vfo_ray hydra.launcher.address=auto ...``
+runs the sweep's jobs on a Ray cluster (``address=null``: a local instance of
+``hydra.launcher.num_cpus`` CPUs), ``hydra.launcher.cpus_per_job`` CPUs each. Every job runs in
+the launching directory (the recipes' relative paths, ``results/<name>``, mean the same thing
+there), so on a cluster that directory must be on storage every node sees; a job whose worker
+dies is retried ``max_retries`` times, and the recipes' jobs resume from their checkpoints. A
+failed job does not stop the others: the launcher waits for all of them, then Hydra raises the
+first failure. Ray is imported when the first sweep launches (the ``ray`` extra), not when
+Hydra scans its plugins.
+"""
+from __future__ import annotations
+
+import logging
+import os
+from collections.abc import Sequence
+from pathlib import Path
+
+from hydra.core.hydra_config import HydraConfig
+from hydra.core.singleton import Singleton
+from hydra.core.utils import (
+    JobReturn,
+    JobStatus,
+    configure_log,
+    filter_overrides,
+    run_job,
+    setup_globals,
+)
+from hydra.plugins.launcher import Launcher
+from hydra.types import HydraContext, TaskFunction
+from omegaconf import DictConfig, open_dict
+
+log = logging.getLogger(__name__)
+
+
+def _execute_job(idx: int, overrides: Sequence[str], hydra_context: HydraContext, config: DictConfig,
+                 task_function: TaskFunction, singleton_state: dict, cwd: str) -> JobReturn:
+    """One job in a Ray worker: Hydra's globals and singletons restored, the sweep config of
+    ``overrides`` composed, the task run in the launching directory ``cwd``."""
+    if not Path(cwd).is_dir():
+        raise FileNotFoundError(f"the launching directory {cwd} does not exist on this Ray node: "
+                                "a cluster's jobs need it on storage every node sees")
+    os.chdir(cwd)
+    setup_globals()
+    Singleton.set_state(singleton_state)
+    sweep_config = hydra_context.config_loader.load_sweep_config(config, list(overrides))
+    with open_dict(sweep_config):
+        sweep_config.hydra.job.id = f"{sweep_config.hydra.job.name}_{idx}"
+        sweep_config.hydra.job.num = idx
+    HydraConfig.instance().set_config(sweep_config)
+    return run_job(hydra_context=hydra_context, config=sweep_config, task_function=task_function,
+                   job_dir_key="hydra.sweep.dir", job_subdir_key="hydra.sweep.subdir")
+
+
+class RayLauncher(Launcher):
+    """Runs each job of a sweep as a Ray task (see the module docstring and ``config.py``)."""
+
+    def __init__(self, address: str | None = None, num_cpus: int | None = None, cpus_per_job: float = 1.0,
+                 max_retries: int = 0, forward_env: Sequence[str] = (), env_vars: dict | None = None,
+                 log_to_driver: bool = True) -> None:
+        if cpus_per_job <= 0:
+            raise ValueError(f"hydra.launcher.cpus_per_job={cpus_per_job}: must be > 0")
+        if max_retries < 0:
+            raise ValueError(f"hydra.launcher.max_retries={max_retries}: must be >= 0")
+        if num_cpus is not None and num_cpus < 1:
+            raise ValueError(f"hydra.launcher.num_cpus={num_cpus}: must be >= 1 (or null: all of this machine's)")
+        self.address, self.num_cpus, self.cpus_per_job = address, num_cpus, cpus_per_job
+        self.max_retries, self.log_to_driver = max_retries, log_to_driver
+        self.forward_env, self.env_vars = list(forward_env), dict(env_vars or {})
+        self.config: DictConfig | None = None
+        self.task_function: TaskFunction | None = None
+        self.hydra_context: HydraContext | None = None
+
+    def setup(self, *, hydra_context: HydraContext, task_function: TaskFunction, config: DictConfig) -> None:
+        self.config, self.task_function, self.hydra_context = config, task_function, hydra_context
+
+    def job_env(self) -> dict[str, str]:
+        """The environment variables every job gets: ``forward_env``'s that are set here, then ``env_vars``."""
+        env = {name: os.environ[name] for name in self.forward_env if name in os.environ}
+        return {**env, **{str(k): str(v) for k, v in self.env_vars.items()}}
+
+    def _init_ray(self):
+        try:
+            import ray
+        except ImportError as err:
+            raise ImportError("hydra/launcher=torchrl_vfo_ray needs Ray: pip install -e '.[ray]'") from err
+        if not ray.is_initialized():
+            kwargs = {"address": self.address} if self.address else {"num_cpus": self.num_cpus}
+            ray.init(include_dashboard=False, log_to_driver=self.log_to_driver, **kwargs)
+        return ray
+
+    def launch(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int) -> Sequence[JobReturn]:
+        setup_globals()
+        assert self.config is not None and self.task_function is not None and self.hydra_context is not None
+        configure_log(self.config.hydra.hydra_logging, self.config.hydra.verbose)
+        sweep_dir = Path(str(self.config.hydra.sweep.dir))
+        sweep_dir.mkdir(parents=True, exist_ok=True)
+        ray = self._init_ray()
+        log.info(f"Ray ({ray.get_runtime_context().gcs_address}) is launching {len(job_overrides)} jobs, "
+                 f"{self.cpus_per_job} CPU(s) each; sweep output dir: {sweep_dir}")
+        remote = ray.remote(num_cpus=self.cpus_per_job, max_retries=self.max_retries,
+                            runtime_env={"env_vars": self.job_env()})(_execute_job)
+        singleton_state = Singleton.get_state()
+        cwd = os.getcwd()
+        futures = []
+        for i, overrides in enumerate(job_overrides):
+            idx = initial_job_idx + i
+            log.info(f"\t#{idx} : {' '.join(filter_overrides(overrides))}")
+            futures.append(remote.remote(idx, list(overrides), self.hydra_context, self.config,
+                                         self.task_function, singleton_state, cwd))
+        results = []
+        for overrides, future in zip(job_overrides, futures):
+            try:  # each job's own outcome: one that failed does not hide the others'
+                results.append(ray.get(future))
+            except Exception as err:  # a worker or node that died past its retries, or a lost task
+                ret = JobReturn(overrides=list(overrides), status=JobStatus.FAILED)
+                ret.return_value = err
+                results.append(ret)
+        return results
+
+
+__all__ = ["RayLauncher"]
