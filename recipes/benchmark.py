@@ -67,6 +67,7 @@ from torchrl_vfo.data.sibench import is_success_task
 from torchrl_vfo.data.store import load_dataset, read_card
 from torchrl_vfo.envs import task_spec
 from torchrl_vfo.envs.robosuite import image_tag
+from torchrl_vfo.evaluation.diagnostics import IntervalMeans, policy_entropy, probe_observations
 from torchrl_vfo.evaluation.results import append_curve, append_run, has_run
 from torchrl_vfo.modules import make_discriminator
 from torchrl_vfo.seeding import derived_seed
@@ -241,6 +242,18 @@ def build_cell(cfg: DictConfig, seed: int, data: dict | None = None):
     )
 
 
+def diagnostic_probe(cfg: DictConfig, background, in_keys):
+    """The fixed background rows a run's policy entropy is measured on at every evaluation
+    (fewer for image cells, whose rows hold the camera images)."""
+    return probe_observations(background, in_keys, size=256 if image_keys(cfg) else 1024)
+
+
+def diagnostics_logging(cfg: DictConfig, diagnostics) -> dict:
+    """:func:`fit`'s ``log`` and ``log_every`` that feed ``diagnostics`` (an ``IntervalMeans``,
+    ``None`` when ``eval.diagnostics_every`` is 0: nothing logged)."""
+    return {} if diagnostics is None else {"log": diagnostics.log, "log_every": cfg.eval.diagnostics_every}
+
+
 def cell_discriminator(cfg: DictConfig, spec, data: dict, run_dir: Path):
     """The frozen discriminator of a VfO-disc or SMODICE cell (``None`` for the others):
     pre-trained on a 50/50 mixture with no reward transform (the discriminator gives the reward)."""
@@ -364,15 +377,21 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
 
         sampler = OneRunSampler(StackedBaselineSampler(rb, seeds=[row["seed"]]))
 
+    diagnostics = IntervalMeans() if cfg.eval.diagnostics_every else None
+    probe = diagnostic_probe(cfg, background, actor.in_keys) if diagnostics is not None else None
+
     def evaluate(step: int) -> dict:
         poll_threads()
         res = evaluate_policy(cfg.task, actor, cfg.eval.episodes, seed=10_000 + step, **settings)
         res.pop("returns")
+        if diagnostics is not None:
+            res.update(diagnostics.pop(), train_policy_entropy=policy_entropy(actor, probe))
         return res
 
     result = fit(updater, rb.sample if sampler is None else sampler.sample, cfg.optim.steps, sampler=sampler,
                  checkpoint_path=run_dir / "checkpoint.pt", checkpoint_every=cfg.checkpoint.every,
                  eval_every=cfg.eval.every, evaluate=evaluate, on_checkpoint=lambda _: write_carry(cfg, run_dir),
+                 **diagnostics_logging(cfg, diagnostics),
                  desc=f"{spec.label} {cfg.task} {cfg.data}={row['level']} s{row['seed']}")
     poll_threads()
     final = evaluate_policy(cfg.task, actor, cfg.eval.final_episodes, seed=FINAL_SEED, **settings)
@@ -446,12 +465,21 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
         return job.evaluate(cfg.task, episodes, seed=seed, num_envs=cfg.eval.num_envs,
                             exploration=exploration or cfg.eval.exploration, max_episode_steps=cfg.eval.max_episode_steps)
 
+    diagnostics = IntervalMeans() if cfg.eval.diagnostics_every else None
+    in_keys = engine.export_actor(0).in_keys
+    probes = [] if diagnostics is None else [  # each run's entropy on its own level's background
+        diagnostic_probe(cfg, datas[row["level"]]["background"], in_keys) for row in rows]
+
     def evaluate(step: int) -> dict:
-        return gather_runs(evaluate_all(cfg.eval.episodes, 10_000 + step))
+        out = gather_runs(evaluate_all(cfg.eval.episodes, 10_000 + step))
+        if diagnostics is not None:
+            out.update(diagnostics.pop(), train_policy_entropy=[
+                policy_entropy(engine.export_actor(run), probe) for run, probe in enumerate(probes)])
+        return out
 
     result = fit(job, job.sample, cfg.optim.steps, checkpoint_path=job_dir / "checkpoint.pt",
                  checkpoint_every=cfg.checkpoint.every, eval_every=cfg.eval.every, evaluate=evaluate,
-                 on_checkpoint=lambda _: write_carry(cfg, job_dir),
+                 on_checkpoint=lambda _: write_carry(cfg, job_dir), **diagnostics_logging(cfg, diagnostics),
                  desc=f"{spec.label} x{k} {cfg.task} {cfg.data}={'/'.join(map(str, levels))}")
     finals = evaluate_all(cfg.eval.final_episodes, FINAL_SEED)
     modes = evaluate_all(mode_episodes(cfg), FINAL_SEED, "deterministic") if mode_episodes(cfg) else [None] * k

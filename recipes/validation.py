@@ -348,6 +348,7 @@ BENCHMARK = {
     **EVAL,
     "eval.max_episode_steps": integer(1, optional=True),
     "eval.mode_episodes": integer(0, optional=True),
+    "eval.diagnostics_every": NON_NEGATIVE,
     "checkpoint.every": POSITIVE,
     "results_dir": string(),
     "runs_csv": string(),

@@ -67,6 +67,10 @@ eval:
   episodes: 5
   final_episodes: 20      # the final evaluation of the stochastic policy (the paper's protocol: 1000), runs.csv's return_mean
   mode_episodes: null     # the same episodes with the policy's mode, runs.csv's mode_return_mean; null: final_episodes; 0: none
+  # the updates' diagnostics (value, TD error, advantage, AWR weights, clipped fraction, losses) read
+  # every this many updates and averaged over each eval.every interval, with the policy's entropy on
+  # 1024 background rows, into curves.csv's train_* columns; 0: none (the result is the same either way)
+  diagnostics_every: 100
   exploration: random
   num_envs: 10
   max_episode_steps: null # the evaluation horizon; null: the task's (robomimic's 400 on robosuite, gymnasium's on locomotion)

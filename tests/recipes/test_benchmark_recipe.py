@@ -1,6 +1,7 @@
 """recipes/benchmark.py: a tiny grid through Hydra's joblib launcher, resume/skip, figures, bad grids."""
 from __future__ import annotations
 
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -37,7 +38,7 @@ def data_root(tmp_path_factory, tiny_experts):
 def test_grid_runs_in_parallel_skips_finished_cells_and_draws_figures(tmp_path, data_root):
     results = tmp_path / "results"
     out = tiny_run(data_root, results, "hydra/launcher=joblib", "hydra.launcher.n_jobs=2",
-                   "algorithm=vfo_bin,dilo,smodice,bco", "level=1,2")
+                   "algorithm=vfo_bin,dilo,smodice,bco", "level=1,2", "eval.diagnostics_every=1")
     assert out.returncode == 0, out.stderr[-4000:]
     rows = read_runs(results / "runs.csv")
     assert len(rows) == 8
@@ -54,6 +55,17 @@ def test_grid_runs_in_parallel_skips_finished_cells_and_draws_figures(tmp_path, 
     # the runs' evaluations during training (steps 3 and 6), once each whatever the re-runs
     curves = read_runs(results / "curves.csv")
     assert len(curves) == 16 and {r["step"] for r in curves} == {3.0, 6.0}
+    # beside each evaluation, the interval means of the updates' diagnostics and the policy's entropy
+    # (stacked over the two levels, each run's own)
+    for r in curves:
+        assert 0 < r["train_policy_entropy"] <= 3 * math.log(101) + 1e-4, r
+    by_alg = {a: [r for r in curves if r["algorithm"] == a] for a in ("vfo_bin", "dilo", "smodice", "bco")}
+    assert all(isinstance(r["train_advantage"], float) and r["train_weight_mean"] > 0 for r in by_alg["vfo_bin"])
+    assert all(isinstance(r["train_expert_value"], float) for r in by_alg["dilo"])
+    assert all(isinstance(r["train_residual"], float) for r in by_alg["smodice"])
+    assert all(isinstance(r["train_loss_actor"], float) for r in by_alg["bco"])
+    for level in (1.0, 2.0):  # one mean per interval (the tiny ladder's two rungs hold the same data)
+        assert len({r["train_advantage"] for r in by_alg["vfo_bin"] if r["level"] == level}) == 2
     drawn = subprocess.run([sys.executable, str(ROOT / "recipes" / "benchmark_curves.py"), str(results / "curves.csv")],
                            capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert drawn.returncode == 0, drawn.stderr[-3000:]
@@ -247,10 +259,17 @@ def test_a_seed_sweep_becomes_stacked_jobs_with_one_row_per_cell(tmp_path, data_
 def test_stacked_and_unstacked_seed_sweeps_give_the_same_cells(tmp_path, data_root):
     """stack=false keeps one job per seed; the cells' identities are the same either way."""
     a, b = tmp_path / "a", tmp_path / "b"
-    assert tiny_run(data_root, a, "algorithm=vfo_bin", "seed=0,1", "level=2").returncode == 0
-    assert tiny_run(data_root, b, "algorithm=vfo_bin", "seed=0,1", "level=2", "stack=false").returncode == 0
+    assert tiny_run(data_root, a, "algorithm=vfo_bin", "seed=0,1", "level=2", "eval.diagnostics_every=1").returncode == 0
+    assert tiny_run(data_root, b, "algorithm=vfo_bin", "seed=0,1", "level=2", "stack=false",
+                    "eval.diagnostics_every=1").returncode == 0
     key = lambda r: (r["algorithm"], r["seed"], r["level"], r["steps"])  # noqa: E731
     assert sorted(map(key, read_runs(a / "runs.csv"))) == sorted(map(key, read_runs(b / "runs.csv")))
+    # a stacked run is its one-cell run (same weights and batches): so are its training diagnostics
+    curves = {name: {(r["seed"], r["step"]): r for r in read_runs(d / "curves.csv")} for name, d in (("a", a), ("b", b))}
+    assert len(curves["a"]) == 4 and curves["a"].keys() == curves["b"].keys()
+    for point, stacked in curves["a"].items():
+        for column in ("train_value", "train_advantage", "train_weight_mean", "train_log_prob", "train_policy_entropy"):
+            assert stacked[column] == pytest.approx(curves["b"][point][column], rel=1e-4, abs=1e-5), (point, column)
     assert not list((b / "runs").glob("*seed=0-1*")) and list((a / "runs").glob("*seed=0-1*"))
 
 

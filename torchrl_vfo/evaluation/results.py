@@ -145,15 +145,22 @@ def _locked_append(path: str | Path, columns: tuple, row: dict, lines: list[dict
 
 
 # a learning curve: one row per evaluation during training of a run (the run's identity first)
+# the training diagnostics beside each evaluation (torchrl_vfo.evaluation.diagnostics): the interval
+# means of what every algorithm's update returns, and the policy's entropy on fixed data rows
+DIAGNOSTIC_COLUMNS = tuple("train_" + name for name in (
+    "value", "target_value", "td_error", "advantage", "weight_mean", "weight_max", "clip_fraction", "log_prob",
+    "loss_value", "loss_actor", "loss_bc", "loss_inverse", "label_error", "initial_value", "residual",
+    "background_value", "expert_value", "loss_qvalue", "qvalue", "policy_entropy"))
 CURVE_COLUMNS = ("task", "data", "level", "algorithm", "seed", "temperature", "alpha", "steps", "step", "return_mean",
-                 "return_std", "eval_episodes", "background_return", "settings", "eval_settings")
+                 "return_std", "eval_episodes", "background_return", "settings", "eval_settings", *DIAGNOSTIC_COLUMNS)
 assert set(KEY_COLUMNS) <= set(CURVE_COLUMNS)
 
 
 def append_curve(path: str | Path, row: dict, history: list[dict]) -> bool:
     """Appends the evaluation history of the finished run ``row`` to the curves table ``path``,
     one line per evaluation (``step``, ``return_mean``, ``return_std``, ``eval_episodes``), under
-    the same lock discipline as :func:`append_run`; returns ``False`` without writing when that
+    the same lock discipline as :func:`append_run`, with the entries' training diagnostics
+    (:data:`DIAGNOSTIC_COLUMNS`, blank where an entry has none); returns ``False`` without writing when that
     run's curve is already there, or when ``history`` is empty.
 
     Examples:
@@ -171,9 +178,13 @@ def append_curve(path: str | Path, row: dict, history: list[dict]) -> bool:
     """
     if not history:
         return False
+    def blank(value):
+        return "" if value is None else value
+
     lines = [{**{k: row.get(k, "") for k in CURVE_COLUMNS}, "step": entry["step"],
               "return_mean": entry["return_mean"], "return_std": entry.get("return_std", ""),
-              "eval_episodes": entry.get("num_episodes", "")} for entry in history]
+              "eval_episodes": entry.get("num_episodes", ""),
+              **{k: blank(entry.get(k)) for k in DIAGNOSTIC_COLUMNS}} for entry in history]
     return _locked_append(path, CURVE_COLUMNS, row, lines)
 
 
