@@ -9,6 +9,11 @@ data kind, ``curves_<task>_<data>.png`` (a panel per level, a curve per algorith
 seeds ± one standard error, the plateau step dotted), and prints a markdown table with each
 curve's plateau step (:func:`torchrl_vfo.evaluation.results.plateau_step`: the first evaluation
 no later one exceeds by more than two standard errors).
+
+``--diagnostics [COLUMN ...]`` also draws the training diagnostics the runs recorded beside their
+evaluations (``train_*`` columns: advantage, AWR weights, clipped fraction, TD error, value,
+policy entropy, ...; none named: every one the table holds), one figure per task, data kind and
+column, ``diagnostics_<task>_<data>_<column>.png``, the same panels and curves.
 """
 from __future__ import annotations
 
@@ -16,7 +21,7 @@ import argparse
 from pathlib import Path
 
 from torchrl_vfo.evaluation import plot_benchmark_curves
-from torchrl_vfo.evaluation.results import curve_summary, read_runs
+from torchrl_vfo.evaluation.results import DIAGNOSTIC_COLUMNS, curve_summary, read_runs
 from torchrl_vfo.trainers import ALGORITHMS
 
 LABELS = {name: spec.label for name, spec in ALGORITHMS.items()}
@@ -47,6 +52,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("curves_csv")
     parser.add_argument("--out", default=None, help="figure directory (default: beside the table)")
+    parser.add_argument("--diagnostics", nargs="*", default=None, metavar="COLUMN",
+                        help="also draw these training-diagnostic columns (none named: all the table holds)")
     args = parser.parse_args()
     rows = read_runs(args.curves_csv)
     if not rows:
@@ -58,6 +65,28 @@ def main() -> None:
         mine = [c for c in curves if (c["task"], c["data"]) == (task, data)]
         path = plot_benchmark_curves(mine, out / f"curves_{task}_{data}.png", labels=LABELS, title=f"{task}, {data}")
         print(f"figure: {path}")
+    if args.diagnostics is not None:
+        for column in diagnostic_columns(rows, args.diagnostics):
+            for task, data in sorted({(c["task"], c["data"]) for c in curves}):
+                mine = curve_summary([r for r in rows if (r["task"], r["data"]) == (task, data)], column)
+                if mine:
+                    path = plot_benchmark_curves(mine, out / f"diagnostics_{task}_{data}_{column}.png", labels=LABELS,
+                                                 title=f"{task}, {data}: {column}", ylabel=f"{column} (mean ± s.e.)")
+                    print(f"figure: {path}")
+
+
+def diagnostic_columns(rows: list[dict], asked: list[str]) -> list[str]:
+    """The diagnostic columns to draw: those ``asked`` (each checked against the table's
+    columns), or every one with a value in ``rows``."""
+    unknown = [c for c in asked if c not in DIAGNOSTIC_COLUMNS]
+    if unknown:
+        raise SystemExit(f"--diagnostics: unknown column(s) {unknown}; the table's diagnostics are "
+                         f"{list(DIAGNOSTIC_COLUMNS)}")
+    present = [c for c in DIAGNOSTIC_COLUMNS if any(r.get(c) not in (None, "") for r in rows)]
+    if not present:
+        raise SystemExit("--diagnostics: the table holds no training diagnostics (runs made with "
+                         "eval.diagnostics_every=0, or before they were recorded)")
+    return asked or present
 
 
 if __name__ == "__main__":

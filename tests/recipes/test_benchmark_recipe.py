@@ -71,6 +71,15 @@ def test_grid_runs_in_parallel_skips_finished_cells_and_draws_figures(tmp_path, 
     assert drawn.returncode == 0, drawn.stderr[-3000:]
     assert "| Hopper-v5 | sibench | 1 | VfO-bin | 1 | 0.5 | 1 | 2 (3–6) |" in drawn.stdout
     assert (results / "curves_Hopper-v5_sibench.png").stat().st_size > 0
+    drawn = subprocess.run([sys.executable, str(ROOT / "recipes" / "benchmark_curves.py"), str(results / "curves.csv"),
+                            "--diagnostics", "train_advantage", "train_policy_entropy"],
+                           capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert drawn.returncode == 0, drawn.stderr[-3000:]
+    for column in ("train_advantage", "train_policy_entropy"):
+        assert (results / f"diagnostics_Hopper-v5_sibench_{column}.png").stat().st_size > 0
+    bad = subprocess.run([sys.executable, str(ROOT / "recipes" / "benchmark_curves.py"), str(results / "curves.csv"),
+                          "--diagnostics", "train_nope"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert bad.returncode != 0 and "unknown column(s) ['train_nope']" in bad.stderr
 
 
 def test_other_algorithms_and_bimodal(tmp_path, data_root):

@@ -335,10 +335,13 @@ def plot_benchmark_curves(
     *,
     labels: dict | None = None,
     title: str = "",
+    ylabel: str = "return (mean ± s.e. over seeds)",
 ) -> Path:
     """Learning curves of benchmark runs: one panel per level, one curve per algorithm (the mean
     over seeds ± one standard error, from :func:`~torchrl_vfo.evaluation.results.curve_summary`),
-    the level's background return dashed and each curve's plateau step marked. Saved as a PNG.
+    the level's background return dashed (where the curves carry it) and each curve's plateau
+    step marked. Saved as a PNG. ``ylabel``: what the curves are (another column's curves, e.g.
+    a training diagnostic's, carry no background return or plateau).
 
     Examples:
         >>> import tempfile
@@ -373,5 +376,5 @@ def plot_benchmark_curves(
         backgrounds = [c["background_return"] for c in mine if c.get("background_return") is not None]
         if backgrounds:
             ax.axhline(float(np.mean(backgrounds)), color="tab:gray", ls="--", label="background data")
-        _label_panel(ax, f"level {level:g}", "gradient steps", "return (mean ± s.e. over seeds)")
+        _label_panel(ax, f"level {level:g}", "gradient steps", ylabel)
     return _finish_panels(plt, fig, path, title)

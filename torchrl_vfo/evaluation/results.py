@@ -230,12 +230,16 @@ def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> li
     return out
 
 
-def curve_summary(rows: list[dict]) -> list[dict]:
+def curve_summary(rows: list[dict], column: str = "return_mean") -> list[dict]:
     """Learning curves of a curves table (:func:`append_curve`), one entry per (task, data,
     level, algorithm, temperature, alpha, steps, eval_episodes, settings), sorted by them (numbers as
     numbers): the evaluation steps every seed reached (others are left out, with a warning, and
     counted in ``dropped_points``), the mean over seeds at each, its standard error (std over
     seeds / sqrt(seeds); NaN for one seed) and the :func:`plateau_step`.
+
+    ``column``: the curve of another column of the table, e.g. a training diagnostic
+    (:data:`DIAGNOSTIC_COLUMNS`); its blank entries are not points (a group with none is left
+    out), and ``plateau_step`` is ``None`` (a plateau is the return's notion).
 
     Examples:
         >>> from torchrl_vfo.evaluation.results import curve_summary
@@ -256,10 +260,13 @@ def curve_summary(rows: list[dict]) -> list[dict]:
         members = groups[key]
         per_seed = defaultdict(dict)
         for r in members:
-            per_seed[r["seed"]][int(float(r["step"]))] = float(r["return_mean"])
+            if r.get(column) not in (None, ""):
+                per_seed[r["seed"]][int(float(r["step"]))] = float(r[column])
+        if not per_seed:
+            continue
         steps = sorted(set.intersection(*(set(c) for c in per_seed.values())))
         dropped = sum(len(c) for c in per_seed.values()) - len(steps) * len(per_seed)
-        if dropped:
+        if dropped and column == "return_mean":
             warnings.warn(f"{dict(zip(by, key))}: {dropped} evaluations at steps not every seed reached "
                           "were left out of the curve.", stacklevel=2)
         values = np.array([[per_seed[seed][t] for t in steps] for seed in sorted(per_seed)])
@@ -268,7 +275,8 @@ def curve_summary(rows: list[dict]) -> list[dict]:
         se = values.std(0, ddof=1) / np.sqrt(n) if n > 1 else np.full(len(steps), np.nan)
         background = [float(r["background_return"]) for r in members if r.get("background_return") not in (None, "")]
         out.append({**dict(zip(by, key)), "seeds": n, "steps_evaluated": steps, "mean": mean.round(6).tolist(),
-                    "se": se.round(6).tolist(), "plateau_step": plateau_step(steps, mean, se),
+                    "se": se.round(6).tolist(),
+                    "plateau_step": plateau_step(steps, mean, se) if column == "return_mean" else None,
                     "background_return": float(np.mean(background)) if background else None,
                     "dropped_points": dropped})
     return out
