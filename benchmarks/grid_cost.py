@@ -1,26 +1,31 @@
 """The CPU cost of a benchmark grid, measured on its own cells before it is launched.
 
-For each algorithm, one stacked job of ``--runs`` seeds is built exactly as
-``recipes/benchmark.py`` builds it (the benchmark's config, composed with the Hydra overrides
-given after ``--``), then timed: its updates (``--updates`` after ``--warmup``), its batched
-evaluation (``--eval-episodes`` episodes per run of the stochastic policy) and, for VfO-disc and
-SMODICE, the discriminator's pre-training (``--disc-steps-timed`` steps, one run's). The timings
-are scaled to a run of ``--steps`` updates evaluated every ``--eval-every`` updates on
-``--curve-episodes`` episodes plus ``--final-episodes`` (the stochastic policy) and
-``--mode-episodes`` (its mode), then to ``--cells`` runs per algorithm.
+The grid is described by the benchmark's own overrides (after ``--``): its task, level (or
+``levels=[...]``: one stacked job over those rungs, one buffer per run, as the recipe stacks a
+``-m level=...`` sweep), networks, precision, ``optim.steps``, ``eval.every``, ``eval.episodes``,
+``eval.final_episodes``, ``eval.mode_episodes``, ``eval.num_envs``, ``discriminator.steps``. For
+each algorithm, one stacked job of ``--runs`` seeds per level is built as ``recipes/benchmark.py``
+builds it (the same thread, denormal and allocator settings) and timed: ``--updates`` updates
+after ``--warmup``, and, for VfO-disc and SMODICE, ``--disc-steps-timed`` steps of one run's
+discriminator pre-training. The batched evaluation is timed once (every algorithm's policy is the
+same network): one call of ``eval.num_envs`` episodes per run and one of twice as many give the
+cost per episode and per call (the environments' construction). The timings are scaled to the
+job's ``optim.steps`` updates and its evaluations (``ceil(steps / eval.every)`` during training,
+the final one and the mode's), then to ``--cells`` runs per algorithm.
 
-    python benchmarks/grid_cost.py --algorithms vfo_bin,vfo_disc,awr,bc,bco,smodice,dilo --runs 3 \\
-        --steps 300000 --eval-every 37500 --cells 42 -- task=HalfCheetah-v5 level=2 root=<data root> precision=bf16
+    python benchmarks/grid_cost.py --runs 3 --cells 6 -- task=HalfCheetah-v5 level=1 root=<data root> \\
+        precision=bf16 optim.steps=300000 eval.every=37500 eval.episodes=100 eval.final_episodes=1000 eval.num_envs=50
 
-Prints one line per algorithm (measured speeds, core-seconds per run, core-hours for the cells)
-and the total. One job per core is what a grid runs, so time it with the other core as busy as
-the grid will keep it. An episode that ends early (a falling Hopper) costs less than the full
-horizon the evaluation timing sees on HalfCheetah; the estimate is an upper bound there.
+Prints one line per algorithm (measured speeds, core-hours per run, core-hours for the cells)
+and the total. A grid runs one job per core, so time it with the other core as busy as the grid
+will keep it. An episode that ends early (a falling Hopper) costs less than the full horizon the
+evaluation timing sees on HalfCheetah; the estimate is an upper bound there.
 """
 from __future__ import annotations
 
 import argparse
 import importlib.util
+import math
 import sys
 import tempfile
 import time
@@ -47,50 +52,70 @@ def compose(overrides: list[str]):
         return hydra_compose("benchmark", overrides=overrides)
 
 
-def time_job(bench, cfg, algorithm: str, runs: int, updates: int, warmup: int, eval_episodes: int,
-             disc_steps: int) -> dict:
-    """Seconds per update of a ``runs``-seed stacked job, per evaluation episode (all runs at
-    once) and per discriminator pre-training step (one run)."""
+def build_job(bench, cfg, runs: int):
+    """``(job, data of the first level, runs in the job)``: the stacked job of ``runs`` seeds per level of ``cfg``, built as
+    ``run_stacked_cells`` builds it (a fresh discriminator per run where the algorithm has one:
+    a pre-trained one costs the same per update). Raises ``NotImplementedError`` for an
+    algorithm without a stacked engine."""
     from torchrl_vfo.modules import make_discriminator
-    from torchrl_vfo.trainers import algorithm_spec, train_discriminator
+    from torchrl_vfo.trainers import algorithm_spec
     from torchrl_vfo.trainers.algorithms import make_sampler
     from torchrl_vfo.trainers.multirun import StackedRuns, stack_frozen
     from torchrl_vfo.trainers.stacked_baselines import StackedBaselineSampler, stack_updaters
 
-    spec = algorithm_spec(algorithm)
-    paths = bench._recipe_module("utils").benchmark_paths(cfg)[cfg.level]
-    data = bench.load_cell_data(cfg, paths)
-    seeds = list(range(runs))
-    alpha = bench.cell_row(cfg, spec)["alpha"]
-    engine = stack_updaters([bench.build_cell(cfg, s)[0] for s in seeds], precision=cfg.precision,
-                            **({"seeds": seeds} if spec.name == "sqil" else {}))
-    out = {}
-    discriminator = None
+    spec = algorithm_spec(cfg.algorithm)
+    levels = [cfg.level] if cfg.get("levels") is None else list(cfg.levels)
+    paths = bench._recipe_module("utils").benchmark_paths(cfg)
+    datas = {level: bench.load_cell_data(cfg, paths[level]) for level in levels}
+    rows = [(level, seed) for level in levels for seed in range(runs)]
+    seeds = [seed for _, seed in rows]
+    extra = {"seeds": [bench.policy_sample_seed(s) for s in seeds]} if spec.name == "sqil" else {}
+    engine = stack_updaters([bench.build_cell(cfg, s)[0] for s in seeds], precision=cfg.precision, **extra)
+    discs = [None] * len(rows)
     if spec.reward in ("disc", "log_ratio"):
-        discs = [make_discriminator(data["obs_dim"], tuple(cfg.network.num_cells), encoder=cfg.network.encoder)
-                 for _ in seeds]
-        plain = make_sampler(algorithm_spec("vfo_disc"), data["expert"], data["background"], alpha=0.5,
-                             batch_size=cfg.optim.batch_size)
+        obs_dim = datas[levels[0]]["obs_dim"]
+        discs = [make_discriminator(obs_dim, tuple(cfg.network.num_cells), encoder=cfg.network.encoder)
+                 .requires_grad_(False) for _ in rows]
+    alpha = bench.cell_row(cfg, spec)["alpha"]
+
+    def buffer(level, disc):
+        data = datas[level]
+        return make_sampler(spec, data["expert"], data["background"], discriminator=disc, alpha=alpha,
+                            batch_size=cfg.optim.batch_size, expert_actions=data["actions"])
+
+    stacked = None if discs[0] is None else stack_frozen(discs)
+    if len(levels) == 1:
+        buffers = buffer(levels[0], stacked)
+    else:
+        buffers = [buffer(level, stacked if i == 0 else discs[i]) for i, (level, _) in enumerate(rows)]
+    return StackedRuns(engine, StackedBaselineSampler(buffers, seeds=seeds)), datas[levels[0]], len(rows)
+
+
+def time_discriminator(cfg, data, steps: int) -> float:
+    """Seconds per step of one run's discriminator pre-training."""
+    from torchrl_vfo.modules import make_discriminator
+    from torchrl_vfo.trainers import algorithm_spec, train_discriminator
+    from torchrl_vfo.trainers.algorithms import make_sampler
+
+    disc = make_discriminator(data["obs_dim"], tuple(cfg.network.num_cells), encoder=cfg.network.encoder)
+    plain = make_sampler(algorithm_spec("vfo_disc"), data["expert"], data["background"], alpha=0.5,
+                         batch_size=cfg.optim.batch_size)
+    t = time.perf_counter()
+    train_discriminator(disc, plain.sample, steps, lr=cfg.optim.lr)
+    return (time.perf_counter() - t) / steps
+
+
+def time_evaluation(cfg, job) -> tuple[float, float]:
+    """``(seconds per episode, seconds per call)`` of the job's batched evaluation (all runs at
+    once), from one call of ``eval.num_envs`` episodes per run and one of twice as many."""
+    times = []
+    for episodes in (cfg.eval.num_envs, 2 * cfg.eval.num_envs):
         t = time.perf_counter()
-        train_discriminator(discs[0], plain.sample, disc_steps, lr=cfg.optim.lr)
-        out["disc_s_per_step"] = (time.perf_counter() - t) / disc_steps
-        for d in discs:
-            d.eval().requires_grad_(False)
-        discriminator = stack_frozen(discs)
-    rb = make_sampler(spec, data["expert"], data["background"], discriminator=discriminator, alpha=alpha,
-                      batch_size=cfg.optim.batch_size, expert_actions=data["actions"])
-    job = StackedRuns(engine, StackedBaselineSampler(rb, seeds=seeds))
-    for _ in range(warmup):
-        job.update(job.sample())
-    t = time.perf_counter()
-    for _ in range(updates):
-        job.update(job.sample())
-    out["s_per_update"] = (time.perf_counter() - t) / updates
-    t = time.perf_counter()
-    job.evaluate(cfg.task, eval_episodes, seed=10_000, num_envs=cfg.eval.num_envs, exploration="random",
-                 max_episode_steps=cfg.eval.max_episode_steps)
-    out["s_per_eval_episode"] = (time.perf_counter() - t) / eval_episodes
-    return out
+        job.evaluate(cfg.task, episodes, seed=10_000, num_envs=cfg.eval.num_envs, exploration="random",
+                     max_episode_steps=cfg.eval.max_episode_steps)
+        times.append(time.perf_counter() - t)
+    per_episode = max(times[1] - times[0], 0.0) / cfg.eval.num_envs
+    return per_episode, max(times[0] - per_episode * cfg.eval.num_envs, 0.0)
 
 
 def main() -> None:
@@ -99,50 +124,60 @@ def main() -> None:
     argv = argv[:argv.index("--")] if "--" in argv else argv
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--algorithms", default="vfo_bin,vfo_disc,awr,bc,bco,smodice,dilo")
-    parser.add_argument("--runs", type=int, default=3, help="seeds per stacked job (K)")
+    parser.add_argument("--runs", type=int, default=3, help="seeds per level in a stacked job")
     parser.add_argument("--updates", type=int, default=200, help="timed updates per algorithm")
     parser.add_argument("--warmup", type=int, default=20)
-    parser.add_argument("--eval-episodes", type=int, default=10, help="timed evaluation episodes per run")
     parser.add_argument("--disc-steps-timed", type=int, default=200)
-    parser.add_argument("--steps", type=int, default=300_000, help="updates of one run of the grid")
-    parser.add_argument("--eval-every", type=int, default=37_500)
-    parser.add_argument("--curve-episodes", type=int, default=100)
-    parser.add_argument("--final-episodes", type=int, default=1000)
-    parser.add_argument("--mode-episodes", type=int, default=None, help="default: --final-episodes")
-    parser.add_argument("--disc-steps", type=int, default=None, help="default: the config's discriminator.steps")
     parser.add_argument("--cells", type=int, default=1, help="runs (cells) of each algorithm in the grid")
-    parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args(argv)
-    if min(args.runs, args.updates, args.eval_episodes, args.steps, args.eval_every, args.cells) < 1:
-        parser.error("--runs, --updates, --eval-episodes, --steps, --eval-every and --cells must be >= 1")
-    torch.set_num_threads(args.threads)
-    torch.set_flush_denormal(True)
+    if min(args.runs, args.updates, args.disc_steps_timed, args.cells) < 1 or args.warmup < 0:
+        parser.error("--runs, --updates, --disc-steps-timed and --cells must be >= 1, --warmup >= 0")
+    from torchrl_vfo.allocator import keep_freed_memory
+    from torchrl_vfo.threads import configure_threads
+    from torchrl_vfo.trainers import algorithm_spec
+
     bench = _recipe("benchmark")
-    mode = args.final_episodes if args.mode_episodes is None else args.mode_episodes
-    episodes = (args.steps // args.eval_every) * args.curve_episodes + args.final_episodes + mode
-    print(f"a run: {args.steps} updates, {episodes} evaluation episodes; {args.cells} cells per algorithm; "
-          f"jobs of {args.runs} runs; overrides: {' '.join(overrides) or '(none)'}")
-    total = 0.0
+    total, evaluation = 0.0, None
     with tempfile.TemporaryDirectory() as tmp:
         for algorithm in args.algorithms.split(","):
-            seeds = ",".join(map(str, range(args.runs)))
-            cfg = compose([f"results_dir={tmp}", f"seeds=[{seeds}]", f"algorithm={algorithm}", *overrides])
-            disc_steps = cfg.discriminator.steps if args.disc_steps is None else args.disc_steps
-            m = time_job(bench, cfg, algorithm, args.runs, args.updates, args.warmup, args.eval_episodes,
-                         args.disc_steps_timed)
-            job_s = (args.steps * m["s_per_update"] + episodes * m["s_per_eval_episode"]
-                     + args.runs * disc_steps * m.get("disc_s_per_step", 0.0))
-            per_run = job_s / args.runs
+            cfg = compose([f"results_dir={tmp}", f"seeds=[{','.join(map(str, range(args.runs)))}]",
+                           f"algorithm={algorithm}", *overrides])
+            configure_threads(int(cfg.threads))  # what start_job sets for a job
+            torch.set_flush_denormal(True)
+            keep_freed_memory()
+            try:
+                job, data, k = build_job(bench, cfg, args.runs)
+            except NotImplementedError as err:
+                print(f"{algorithm}: no stacked engine ({err}); not timed", flush=True)
+                continue
+            for _ in range(args.warmup):
+                job.update(job.sample())
+            t = time.perf_counter()
+            for _ in range(args.updates):
+                job.update(job.sample())
+            s_update = (time.perf_counter() - t) / args.updates
+            if evaluation is None:
+                evaluation = time_evaluation(cfg, job)
+            per_episode, per_call = evaluation
+            calls = math.ceil(cfg.optim.steps / cfg.eval.every)  # fit also evaluates at the last step
+            mode = bench.mode_episodes(cfg)
+            episodes = calls * cfg.eval.episodes + cfg.eval.final_episodes + mode
+            eval_s = episodes * per_episode + (calls + 1 + bool(mode)) * per_call
+            disc = ""
+            disc_s = 0.0
+            if algorithm_spec(algorithm).reward in ("disc", "log_ratio"):
+                s_disc = time_discriminator(cfg, data, args.disc_steps_timed)
+                disc_s = k * cfg.discriminator.steps * s_disc
+                disc = f", discriminator {1 / s_disc:.0f} steps/s"
+            per_run = (cfg.optim.steps * s_update + eval_s + disc_s) / k
             hours = per_run * args.cells / 3600
             total += hours
-            disc = f", discriminator {1 / m['disc_s_per_step']:.0f} steps/s" if "disc_s_per_step" in m else ""
-            print(f"{algorithm}: {args.runs / m['s_per_update']:.1f} updates/s aggregate, "
-                  f"{args.runs / m['s_per_eval_episode']:.2f} evaluation episodes/s aggregate{disc}; "
-                  f"{per_run / 3600:.2f} core-hours per run "
-                  f"(training {args.steps * m['s_per_update'] / args.runs / 3600:.2f}, "
-                  f"evaluation {episodes * m['s_per_eval_episode'] / args.runs / 3600:.2f}); "
+            print(f"{algorithm}: jobs of {k} runs, {k / s_update:.1f} updates/s aggregate{disc}; "
+                  f"evaluation {k / per_episode:.2f} episodes/s aggregate + {per_call:.1f} s per call; "
+                  f"{per_run / 3600:.2f} core-hours per run (training {cfg.optim.steps * s_update / k / 3600:.2f}, "
+                  f"evaluation {eval_s / k / 3600:.2f}, {episodes} episodes); "
                   f"{args.cells} cells: {hours:.1f} core-hours", flush=True)
-    print(f"total: {total:.1f} core-hours")
+    print(f"total: {total:.1f} core-hours ({' '.join(overrides) or 'the config defaults'})")
 
 
 if __name__ == "__main__":

@@ -473,8 +473,9 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
     def evaluate(step: int) -> dict:
         out = gather_runs(evaluate_all(cfg.eval.episodes, 10_000 + step))
         if diagnostics is not None:
-            out.update(diagnostics.pop(), train_policy_entropy=[
-                policy_entropy(engine.export_actor(run), probe) for run, probe in enumerate(probes)])
+            out.update(diagnostics.pop(), train_policy_entropy=[  # blank for a run that stopped
+                None if run in engine.failures else policy_entropy(engine.export_actor(run), probe)
+                for run, probe in enumerate(probes)])
         return out
 
     result = fit(job, job.sample, cfg.optim.steps, checkpoint_path=job_dir / "checkpoint.pt",

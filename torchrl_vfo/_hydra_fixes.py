@@ -6,7 +6,9 @@ namespace package with :func:`pkgutil.walk_packages`. An editable install
 ``hydra_plugins.torchrl_vfo_ray_launcher`` (the ``hydra/launcher=torchrl_vfo_ray`` launcher),
 through an import hook that ``pkgutil`` cannot list, so Hydra never sees the launcher unless
 the repository root happens to be the working directory. The recipes call this before Hydra
-starts; it adds the portion's real directory to ``hydra_plugins.__path__``. A regular
+starts; it adds the portion's real directory to ``hydra_plugins.__path__`` and has Hydra scan its
+plugins at once (the namespace path is recomputed, without the added entry, whenever
+``sys.path`` changes; Hydra scans once per process and keeps what it found). A regular
 (non-editable) install puts the package under ``site-packages/hydra_plugins`` and needs none of
 it. Tested by ``tests/recipes/test_ray_launcher.py`` (its app runs outside the repository).
 """
@@ -42,4 +44,7 @@ def expose_editable_plugins() -> bool:
     if any(Path(p) == Path(portion) for p in namespace.__path__ if not p.startswith("__editable__")):
         return False
     namespace.__path__.append(portion)
+    from hydra.core.plugins import Plugins
+
+    Plugins.instance()  # the scan, now, while the entry is there
     return True

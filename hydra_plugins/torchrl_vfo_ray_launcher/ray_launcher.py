@@ -1,8 +1,9 @@
 """A Hydra launcher that runs each job of a ``-m`` sweep as one Ray task.
 
 ``python recipes/benchmark.py -m hydra/launcher=torchrl_vfo_ray hydra.launcher.address=auto ...``
-runs the sweep's jobs on a Ray cluster (``address=null``: a local instance of
-``hydra.launcher.num_cpus`` CPUs), ``hydra.launcher.cpus_per_job`` CPUs each. Every job runs in
+runs the sweep's jobs on a Ray cluster (``address=null``: a new local instance of
+``hydra.launcher.num_cpus`` CPUs), ``hydra.launcher.cpus_per_job`` CPUs each, every job in a
+fresh worker process. Every job runs in
 the launching directory (the recipes' relative paths, ``results/<name>``, mean the same thing
 there), so on a cluster that directory must be on storage every node sees; a job whose worker
 dies is retried ``max_retries`` times, and the recipes' jobs resume from their checkpoints. A
@@ -85,9 +86,18 @@ class RayLauncher(Launcher):
             import ray
         except ImportError as err:
             raise ImportError("hydra/launcher=torchrl_vfo_ray needs Ray: pip install -e '.[ray]'") from err
-        if not ray.is_initialized():
-            kwargs = {"address": self.address} if self.address else {"num_cpus": self.num_cpus}
+        if ray.is_initialized():
+            log.warning("Ray is already initialised in this process: the sweep runs on it as it is "
+                        "(hydra.launcher.address, num_cpus and log_to_driver are not applied)")
+        else:
+            # address=None would let Ray join whatever cluster RAY_ADDRESS or /tmp/ray names
+            kwargs = {"address": self.address} if self.address else {"address": "local", "num_cpus": self.num_cpus}
             ray.init(include_dashboard=False, log_to_driver=self.log_to_driver, **kwargs)
+        largest = max((float(n.get("Resources", {}).get("CPU", 0.0)) for n in ray.nodes() if n.get("Alive")),
+                      default=0.0)
+        if self.cpus_per_job > largest:  # Ray would only warn that the task is infeasible, and wait forever
+            raise ValueError(f"hydra.launcher.cpus_per_job={self.cpus_per_job}: no node of this Ray cluster has "
+                             f"that many CPUs (the largest has {largest:g})")
         return ray
 
     def launch(self, job_overrides: Sequence[Sequence[str]], initial_job_idx: int) -> Sequence[JobReturn]:
@@ -99,16 +109,16 @@ class RayLauncher(Launcher):
         ray = self._init_ray()
         log.info(f"Ray ({ray.get_runtime_context().gcs_address}) is launching {len(job_overrides)} jobs, "
                  f"{self.cpus_per_job} CPU(s) each; sweep output dir: {sweep_dir}")
-        remote = ray.remote(num_cpus=self.cpus_per_job, max_retries=self.max_retries,
+        remote = ray.remote(num_cpus=self.cpus_per_job, max_retries=self.max_retries, max_calls=1,
                             runtime_env={"env_vars": self.job_env()})(_execute_job)
-        singleton_state = Singleton.get_state()
+        # what every job shares, put in the object store once
+        shared = [ray.put(x) for x in (self.hydra_context, self.config, self.task_function, Singleton.get_state())]
         cwd = os.getcwd()
         futures = []
         for i, overrides in enumerate(job_overrides):
             idx = initial_job_idx + i
             log.info(f"\t#{idx} : {' '.join(filter_overrides(overrides))}")
-            futures.append(remote.remote(idx, list(overrides), self.hydra_context, self.config,
-                                         self.task_function, singleton_state, cwd))
+            futures.append(remote.remote(idx, list(overrides), *shared, cwd))
         results = []
         for overrides, future in zip(job_overrides, futures):
             try:  # each job's own outcome: one that failed does not hide the others'

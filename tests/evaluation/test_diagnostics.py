@@ -40,13 +40,15 @@ def test_every_update_output_has_a_column(spec, name):
     assert 0 < entropy <= 2 * torch.log(torch.tensor(5.0)).item() + 1e-5
 
 
-def test_interval_means_reset_and_blank_what_is_not_finite():
+def test_interval_means_reset_and_leave_out_what_is_not_finite():
     means = IntervalMeans()
     for step, v in enumerate((1.0, 2.0, float("inf")), 1):
         means.log({"train/value": v, "train/failed": [0.0, 1.0], "train/advantage": [v, 2 * v]}, step)
-    out = means.pop()
-    assert out == {"train_value": None, "train_advantage": [None, None]}
-    means.log({"train/value": 4.0}, 4)
+    out = means.pop()  # the failure's interval keeps what came before it
+    assert out == {"train_value": 1.5, "train_advantage": [1.5, 3.0]}
+    means.log({"train/value": float("nan"), "train/advantage": [float("nan"), 1.0]}, 4)
+    assert means.pop() == {"train_value": None, "train_advantage": [None, 1.0]}
+    means.log({"train/value": 4.0}, 5)
     assert means.pop() == {"train_value": 4.0}
 
 

@@ -315,3 +315,20 @@ def test_a_level_and_seed_sweep_becomes_one_stacked_job_per_algorithm(tmp_path, 
     assert len(read_runs(per_level / "runs.csv")) == 4
     assert len(list((per_level / "runs").glob("*_seed=0-1_*"))) == 2
     assert not list((per_level / "runs").glob("*level=1-2*"))
+
+
+def test_grid_cost_times_the_stacked_jobs_the_grid_runs(data_root):
+    """benchmarks/grid_cost.py builds each algorithm's job as the recipe does (here: two levels x
+    two seeds, one buffer per run) and prints its cost; nothing is written."""
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "grid_cost.py"), "--algorithms", "vfo_disc,bc",
+                          "--runs", "2", "--updates", "2", "--warmup", "1", "--disc-steps-timed", "2", "--cells", "3",
+                          "--", f"root={data_root}", "task=Hopper-v5", "levels=[1,2]", "datasets.demos_episodes=3",
+                          "datasets.ladder_episodes=3", "network.num_cells=[8]", "optim.steps=10", "eval.every=4",
+                          "eval.episodes=2", "eval.final_episodes=2", "eval.num_envs=2", "optim.batch_size=8"],
+                         capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    lines = [line for line in out.stdout.splitlines() if line.split(":")[0] in ("vfo_disc", "bc", "total")]
+    assert [line.split(":")[0] for line in lines] == ["vfo_disc", "bc", "total"]
+    assert all("jobs of 4 runs" in line and "(training" in line for line in lines[:2])
+    assert "discriminator" in lines[0] and "discriminator" not in lines[1]
+    assert "10 episodes" in lines[0]  # ceil(10 / 4) = 3 evaluations of 2, the final 2 and the mode's 2

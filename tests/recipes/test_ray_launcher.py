@@ -59,6 +59,8 @@ def test_jobs_run_in_the_launching_directory_and_a_failure_leaves_the_others(tmp
 @pytest.mark.parametrize("override, message", [
     ("hydra.launcher.cpus_per_job=0", "hydra.launcher.cpus_per_job=0.0: must be > 0"),
     ("hydra.launcher.max_retries=-1", "hydra.launcher.max_retries=-1: must be >= 0"),
+    # more than any node has: Ray itself would only warn and wait for ever
+    ("hydra.launcher.cpus_per_job=3", "no node of this Ray cluster has that many CPUs (the largest has 2)"),
 ])
 def test_bad_launcher_settings_are_named(tmp_path, override, message):
     out = launch(tmp_path, override)

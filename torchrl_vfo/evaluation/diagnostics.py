@@ -22,8 +22,10 @@ class IntervalMeans:
     ``log(values, step)`` takes fit's ``{"train/<name>": float or [K floats]}`` (other keys,
     such as ``eval/...``, and ``train/failed`` are ignored); :meth:`pop` returns
     ``{"train_<name>": mean}`` (a list of ``K`` means for a stacked job's lists) over the values
-    logged since the last ``pop`` and starts a new interval. A mean that is not finite (a
-    stacked member that failed) is ``None``, so it is written blank and never stops the run.
+    logged since the last ``pop`` and starts a new interval. Non-finite values (a stacked
+    member's once it failed) are left out of their run's mean; a mean with no finite value is
+    ``None``, written blank. The means are not checkpointed: after a resume, the interval's
+    mean covers the updates since the resume.
 
     Examples:
         >>> from torchrl_vfo.evaluation.diagnostics import IntervalMeans
@@ -31,14 +33,14 @@ class IntervalMeans:
         >>> means.log({"train/advantage": 1.0, "train/weight_mean": [1.0, 3.0], "eval/return_mean": 5.0}, 100)
         >>> means.log({"train/advantage": 3.0, "train/weight_mean": [2.0, float("nan")]}, 200)
         >>> means.pop()
-        {'train_advantage': 2.0, 'train_weight_mean': [1.5, None]}
+        {'train_advantage': 2.0, 'train_weight_mean': [1.5, 3.0]}
         >>> means.pop()
         {}
     """
 
     def __init__(self) -> None:
         self._sums: dict[str, list[float]] = {}
-        self._counts: dict[str, int] = {}
+        self._counts: dict[str, list[int]] = {}
         self._scalar: dict[str, bool] = {}
 
     def log(self, values: dict, step: int) -> None:
@@ -49,16 +51,17 @@ class IntervalMeans:
             scalar = not isinstance(value, (list, tuple))
             vals = [float(value)] if scalar else [float(v) for v in value]
             if len(self._sums.get(name, ())) != len(vals):
-                self._sums[name], self._counts[name] = [0.0] * len(vals), 0
-            self._sums[name] = [s + v for s, v in zip(self._sums[name], vals)]
-            self._counts[name] += 1
+                self._sums[name], self._counts[name] = [0.0] * len(vals), [0] * len(vals)
+            for i, v in enumerate(vals):  # a run's non-finite value is left out of its mean alone
+                if math.isfinite(v):
+                    self._sums[name][i] += v
+                    self._counts[name][i] += 1
             self._scalar[name] = scalar
 
     def pop(self) -> dict:
         out = {}
         for name, sums in self._sums.items():
-            means = [s / self._counts[name] for s in sums]
-            means = [m if math.isfinite(m) else None for m in means]
+            means = [s / n if n else None for s, n in zip(sums, self._counts[name])]
             out[name] = means[0] if self._scalar[name] else means
         self._sums, self._counts, self._scalar = {}, {}, {}
         return out
