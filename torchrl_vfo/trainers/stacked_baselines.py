@@ -392,8 +392,11 @@ class StackedLossUpdater:
 
     def _dist(self, net: str, inputs: Sequence[torch.Tensor]):
         """The ``[K, n]`` distribution of the stacked actor ``net`` on its ``[K, n, ...]`` inputs."""
+        return self._dist_of(net, self._run_net(net, *inputs))
+
+    def _dist_of(self, net: str, outs):
+        """The distribution of the stacked actor ``net`` from its outputs (:meth:`_run_net`'s)."""
         _, out_keys, dist_class, dist_kwargs, dist_keys = self._dists[net]
-        outs = self._run_net(net, *inputs)
         outs = dict(zip(out_keys, outs if isinstance(outs, tuple) else (outs,)))
         return dist_class(**{d: outs[t] for d, t in dist_keys}, **dist_kwargs)
 
@@ -950,15 +953,17 @@ class StackedSQILUpdater(StackedLossUpdater):
         self._setup_td()
         self._setup_weights()
 
-    def _sample(self, obs: torch.Tensor, like: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def _sample(self, obs: torch.Tensor, like: torch.Tensor, outs=None) -> tuple[torch.Tensor, torch.Tensor]:
         """``(ok, a)``: each run's sample of its policy at ``obs[k]``, drawn from its generator;
         a run whose distribution parameters are not finite (a distribution would refuse them)
-        gets zeros and ``ok`` false."""
+        gets zeros and ``ok`` false. ``outs``: the actor's outputs at ``obs`` when already
+        computed (their values are used, without gradient)."""
         _, out_keys, dist_class, dist_kwargs, dist_keys = self._dists["actor_network"]
         with torch.no_grad():
-            outs = self._run_net("actor_network", obs)
+            if outs is None:
+                outs = self._run_net("actor_network", obs)
             outs = dict(zip(out_keys, outs if isinstance(outs, tuple) else (outs,)))
-            params = {d: outs[t] for d, t in dist_keys}
+            params = {d: outs[t].detach() for d, t in dist_keys}
             ok = torch.stack([torch.isfinite(v).flatten(1).all(1) for v in params.values()]).all(0)
             samples = []
             for run, good in enumerate(ok.tolist()):
@@ -976,17 +981,20 @@ class StackedSQILUpdater(StackedLossUpdater):
         obs, next_obs = batch.get(obs_key), batch.get(next_key(obs_key))
         ok, action = _finite_rows(batch.get(keys.action))
         ok_next, next_action = self._sample(next_obs, action)
-        ok_now, sampled = self._sample(obs, action)
+        # the policy at s, with gradient, serves both the sample ã (drawn after a', as the single
+        # run draws them) and the actor loss: one forward pass instead of two
+        actor_outs = self._run_net("actor_network", obs)
+        ok_now, sampled = self._sample(obs, action, actor_outs)
         steps = self._steps(batch)
         loss_q, loss_actor, diag, td_error = self._losses_fn(
             obs, action, next_obs, next_action, sampled, batch.get(next_key(keys.reward)),
-            batch.get(next_key(keys.terminated)), steps)
+            batch.get(next_key(keys.terminated)), steps, actor_outs)
         batch.set(keys.priority, td_error)
         checks = [(ok, "non-finite action (offline SQIL needs the expert actions)"),
                   (ok_next & ok_now, "non-finite policy distribution")]
         return {"loss_qvalue": loss_q, "loss_actor": loss_actor}, diag, checks
 
-    def _losses(self, obs, action, next_obs, next_action, sampled, reward, terminated, steps):
+    def _losses(self, obs, action, next_obs, next_action, sampled, reward, terminated, steps, actor_outs):
         q = self._run_net("value_network", obs, action)
         with torch.no_grad():
             next_q = self._run_net("value_network", next_obs, next_action, target=True)
@@ -997,7 +1005,7 @@ class StackedSQILUpdater(StackedLossUpdater):
         td_error = (q.detach() - target).abs().squeeze(-1)
         loss_q = (q - target).pow(2).flatten(1).mean(1)
         weights, clipped = self._per_run_weights(advantage)
-        loss_actor = -(weights * self._dist("actor_network", [obs]).log_prob(action)).mean(1)
+        loss_actor = -(weights * self._dist_of("actor_network", actor_outs).log_prob(action)).mean(1)
         diag = {"qvalue": q.detach().flatten(1).mean(1), "advantage": advantage.mean(1),
                 "weight_mean": weights.mean(1), "clip_fraction": clipped.to(weights.dtype).mean(1)}
         return loss_q, loss_actor, diag, td_error
