@@ -53,42 +53,29 @@ def compose(overrides: list[str]):
 
 
 def build_job(bench, cfg, runs: int):
-    """``(job, data of the first level, runs in the job)``: the stacked job of ``runs`` seeds per level of ``cfg``, built as
-    ``run_stacked_cells`` builds it (a fresh discriminator per run where the algorithm has one:
-    a pre-trained one costs the same per update). Raises ``NotImplementedError`` for an
-    algorithm without a stacked engine."""
+    """``(job, data of the first level, runs in the job)``: the stacked job of ``runs`` seeds per
+    level of ``cfg``, built with the recipe's own ``stacked_engine`` and ``stacked_sampler`` (a
+    fresh discriminator per run where the algorithm has one: a pre-trained one costs the same
+    per update). Raises ``NotImplementedError`` for an algorithm without a stacked engine."""
     from torchrl_vfo.modules import make_discriminator
     from torchrl_vfo.trainers import algorithm_spec
-    from torchrl_vfo.trainers.algorithms import make_sampler
-    from torchrl_vfo.trainers.multirun import StackedRuns, stack_frozen
-    from torchrl_vfo.trainers.stacked_baselines import StackedBaselineSampler, stack_updaters
+    from torchrl_vfo.trainers.multirun import StackedRuns
 
     spec = algorithm_spec(cfg.algorithm)
     levels = [cfg.level] if cfg.get("levels") is None else list(cfg.levels)
     paths = bench._recipe_module("utils").benchmark_paths(cfg)
     datas = {level: bench.load_cell_data(cfg, paths[level]) for level in levels}
-    rows = [(level, seed) for level in levels for seed in range(runs)]
-    seeds = [seed for _, seed in rows]
-    extra = {"seeds": [bench.policy_sample_seed(s) for s in seeds]} if spec.name == "sqil" else {}
-    engine = stack_updaters([bench.build_cell(cfg, s)[0] for s in seeds], precision=cfg.precision, **extra)
+    alpha = bench.cell_row(cfg, spec)["alpha"]
+    rows = [{"level": level, "seed": seed, "alpha": alpha} for level in levels for seed in range(runs)]
+    engine = bench.stacked_engine(cfg, spec, [bench.build_cell(cfg, row["seed"])[0] for row in rows],
+                                  [row["seed"] for row in rows])
     discs = [None] * len(rows)
     if spec.reward in ("disc", "log_ratio"):
         obs_dim = datas[levels[0]]["obs_dim"]
         discs = [make_discriminator(obs_dim, tuple(cfg.network.num_cells), encoder=cfg.network.encoder)
                  .requires_grad_(False) for _ in rows]
-    alpha = bench.cell_row(cfg, spec)["alpha"]
-
-    def buffer(level, disc):
-        data = datas[level]
-        return make_sampler(spec, data["expert"], data["background"], discriminator=disc, alpha=alpha,
-                            batch_size=cfg.optim.batch_size, expert_actions=data["actions"])
-
-    stacked = None if discs[0] is None else stack_frozen(discs)
-    if len(levels) == 1:
-        buffers = buffer(levels[0], stacked)
-    else:
-        buffers = [buffer(level, stacked if i == 0 else discs[i]) for i, (level, _) in enumerate(rows)]
-    return StackedRuns(engine, StackedBaselineSampler(buffers, seeds=seeds)), datas[levels[0]], len(rows)
+    job = StackedRuns(engine, bench.stacked_sampler(cfg, spec, rows, datas, discs))
+    return job, datas[levels[0]], len(rows)
 
 
 def time_discriminator(cfg, data, steps: int) -> float:

@@ -418,8 +418,7 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
     from the weights its one-cell run starts from, draws its batches from a generator seeded
     with its seed and trains on its level's datasets (``paths[level]``). Algorithms without a
     stacked engine, and image cells, train their cells one after the other in this process."""
-    from torchrl_vfo.trainers.multirun import StackedRuns, gather_runs, run_histories, stack_frozen
-    from torchrl_vfo.trainers.stacked_baselines import StackedBaselineSampler, stack_updaters
+    from torchrl_vfo.trainers.multirun import StackedRuns, gather_runs, run_histories
 
     run_dirs = [Path(cfg.results_dir) / "runs" / run_name(row) for row in rows]
     if image_keys(cfg):
@@ -438,27 +437,14 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
         discs.append(cell_discriminator(cfg, spec, datas[row["level"]], run_dir))
         write_carry(cfg, run_dir)
     try:
-        # SQIL's policy samples come from a generator per run, seeded apart from its batches'
-        extra = {"seeds": [policy_sample_seed(s) for s in seeds]} if spec.name == "sqil" else {}
-        engine = stack_updaters(updaters, precision=cfg.precision, **extra)
+        engine = stacked_engine(cfg, spec, updaters, seeds)
     except NotImplementedError as err:
         print(f"{spec.label} has no stacked engine ({err}): its {k} cells train one after the other")
         return run_one_by_one(cfg, spec, paths, rows, run_dirs)
     del updaters
-    discriminator = None if discs[0] is None else stack_frozen(discs)
-
-    def buffer(level, disc):
-        data = datas[level]
-        return make_sampler(spec, data["expert"], data["background"], discriminator=disc,
-                            alpha=rows[0]["alpha"], batch_size=cfg.optim.batch_size, expert_actions=data["actions"])
-
-    if len(levels) == 1:
-        buffers = buffer(levels[0], discriminator)
-    else:  # one buffer per run; the first one's transform (the stacked discriminator's) serves all
-        buffers = [buffer(row["level"], discriminator if i == 0 else discs[i]) for i, row in enumerate(rows)]
     names = [f"{cfg.data}={row['level']} seed {row['seed']}" if len(levels) > 1 else f"seed {row['seed']}"
              for row in rows]
-    job = StackedRuns(engine, StackedBaselineSampler(buffers, seeds=seeds), names=names)
+    job = StackedRuns(engine, stacked_sampler(cfg, spec, rows, datas, discs), names=names)
 
     def evaluate_all(episodes: int, seed: int, exploration: str | None = None) -> list[dict]:
         poll_threads()
@@ -497,6 +483,38 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
     for run_dir in (job_dir, *run_dirs):  # every row is in: the job is done
         drop_carry(cfg, run_dir)
     return out
+
+
+def stacked_engine(cfg: DictConfig, spec, updaters: list, seeds: list[int]):
+    """The stacked engine of a job's updaters (one per run, seeds ``seeds``); raises
+    ``NotImplementedError`` for an algorithm that has none."""
+    from torchrl_vfo.trainers.stacked_baselines import stack_updaters
+
+    # SQIL's policy samples come from a generator per run, seeded apart from its batches'
+    extra = {"seeds": [policy_sample_seed(s) for s in seeds]} if spec.name == "sqil" else {}
+    return stack_updaters(updaters, precision=cfg.precision, **extra)
+
+
+def stacked_sampler(cfg: DictConfig, spec, rows: list[dict], datas: dict, discs: list):
+    """A stacked job's batch stream: each run (``rows``: its ``level``, ``seed`` and ``alpha``)
+    drawing from its own generator on its level's datasets (``datas[level]``), rewarded by its
+    frozen discriminator (``discs``, ``None`` each for the algorithms without one)."""
+    from torchrl_vfo.trainers.multirun import stack_frozen
+    from torchrl_vfo.trainers.stacked_baselines import StackedBaselineSampler
+
+    levels = list(dict.fromkeys(row["level"] for row in rows))
+    discriminator = None if discs[0] is None else stack_frozen(discs)
+
+    def buffer(level, disc):
+        data = datas[level]
+        return make_sampler(spec, data["expert"], data["background"], discriminator=disc,
+                            alpha=rows[0]["alpha"], batch_size=cfg.optim.batch_size, expert_actions=data["actions"])
+
+    if len(levels) == 1:
+        buffers = buffer(levels[0], discriminator)
+    else:  # one buffer per run; the first one's transform (the stacked discriminator's) serves all
+        buffers = [buffer(row["level"], discriminator if i == 0 else discs[i]) for i, row in enumerate(rows)]
+    return StackedBaselineSampler(buffers, seeds=[row["seed"] for row in rows])
 
 
 def run_one_by_one(cfg: DictConfig, spec, paths: dict, rows: list[dict], run_dirs: list[Path]) -> list:
