@@ -396,9 +396,14 @@ class StackedLossUpdater:
 
     def _dist_of(self, net: str, outs):
         """The distribution of the stacked actor ``net`` from its outputs (:meth:`_run_net`'s)."""
-        _, out_keys, dist_class, dist_kwargs, dist_keys = self._dists[net]
+        _, _, dist_class, dist_kwargs, _ = self._dists[net]
+        return dist_class(**self._dist_params(net, outs), **dist_kwargs)
+
+    def _dist_params(self, net: str, outs) -> dict:
+        """The distribution's keyword arguments from the stacked actor ``net``'s outputs."""
+        _, out_keys, _, _, dist_keys = self._dists[net]
         outs = dict(zip(out_keys, outs if isinstance(outs, tuple) else (outs,)))
-        return dist_class(**{d: outs[t] for d, t in dist_keys}, **dist_kwargs)
+        return {d: outs[t] for d, t in dist_keys}
 
     def _inputs(self, batch: TensorDictBase, net: str, rows=slice(None)) -> list:
         return [batch.get(key)[:, rows] for key in self._dists[net][0]]
@@ -958,12 +963,11 @@ class StackedSQILUpdater(StackedLossUpdater):
         a run whose distribution parameters are not finite (a distribution would refuse them)
         gets zeros and ``ok`` false. ``outs``: the actor's outputs at ``obs`` when already
         computed (their values are used, without gradient)."""
-        _, out_keys, dist_class, dist_kwargs, dist_keys = self._dists["actor_network"]
+        _, _, dist_class, dist_kwargs, _ = self._dists["actor_network"]
         with torch.no_grad():
             if outs is None:
                 outs = self._run_net("actor_network", obs)
-            outs = dict(zip(out_keys, outs if isinstance(outs, tuple) else (outs,)))
-            params = {d: outs[t].detach() for d, t in dist_keys}
+            params = {d: v.detach() for d, v in self._dist_params("actor_network", outs).items()}
             ok = torch.stack([torch.isfinite(v).flatten(1).all(1) for v in params.values()]).all(0)
             samples = []
             for run, good in enumerate(ok.tolist()):
