@@ -33,6 +33,7 @@ from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.checkpoint import atomic_write
 from torchrl_vfo.data.generation import action_spec_for
 from torchrl_vfo.data.sibench import cell_datasets
+from torchrl_vfo.data.store import read_card
 from torchrl_vfo.envs import task_spec
 from torchrl_vfo.evaluation.plots import plot_self_improvement
 from torchrl_vfo.modules import make_discriminator
@@ -124,10 +125,25 @@ def run_on_ray(cfg: DictConfig, loops: list[tuple[str, int]]) -> list[dict]:
     return [row for rows in ray.get(futures) for row in rows]
 
 
+def check_seed_rung(cfg: DictConfig) -> None:
+    """The seed rung was built with ``seed_bc_steps`` BC steps (its card's ``bc_steps``), so that
+    every loop of a study starts from the same kind of ``D_0`` whatever the ladder default of
+    the machine that built it; raises naming both and the way out."""
+    paths = cell_datasets(cfg.root, cfg.task, "sibench", cfg.seed_level, **cfg.datasets)
+    built = read_card(paths["background"]).get("bc_steps")
+    if cfg.seed_bc_steps is not None and built != cfg.seed_bc_steps:
+        raise ValueError(
+            f"seed_bc_steps={cfg.seed_bc_steps}: the seed rung {paths['background']} was built with "
+            f"{built} BC steps. Build the rung with recipes/sibench.py task={cfg.task} "
+            f"'ladder.levels=[{cfg.seed_level}]' ladder.bc_steps={cfg.seed_bc_steps} into another root, "
+            f"or pass seed_bc_steps={built} (seed_bc_steps=null: any).")
+
+
 def check(cfg: DictConfig) -> list[tuple[str, int]]:
     """Every setting, and every loop's datasets and checkpoints, checked before any work;
     returns the grid's loops."""
     _recipe_module("validation").check_self_improvement(cfg)
+    check_seed_rung(cfg)
     loops = grid(cfg)
     for algorithm, seed in loops:
         make_loop(cfg, algorithm, seed).check()

@@ -608,6 +608,7 @@ SELF_IMPROVEMENT = {
                                                         and len(set(v)) == len(v))),
     "task": TASK,
     "seed_level": POSITIVE,
+    "seed_bc_steps": integer(1, optional=True),
     "iterations": POSITIVE,
     "episodes": POSITIVE,
     "updates": POSITIVE,

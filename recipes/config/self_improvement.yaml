@@ -10,6 +10,9 @@ seed: 0                   # or a list of seeds: the grid is algorithms x seeds, 
 task: Hopper-v5
 seed_level: 1             # the SIBench rung d of the seed dataset D_0. Paper: "seed with data with bad but
                           # non-zero performance" -> d = 1, BC on one demonstration (docs/sibench.md has each rung's return)
+seed_bc_steps: 5_000      # the BC steps the seed rung must have been built with (its card is checked; null: any):
+                          # this project's, the rung of results/self_improvement/ (recipes/sibench.py ladder.bc_steps=5000;
+                          # BC on one demonstration scores alike at 5,000 and 50,000 steps, docs/sibench.md)
 iterations: 20            # paper: "We perform 20 iterations in total"
 episodes: 1000            # collected per iteration; paper: "we collect 1,000 episodes to form a new dataset"
 updates: 20_000           # per iteration; paper: 1e6 (Appendix A), this project's CPU budget (benchmark's)

@@ -21,7 +21,7 @@ ladder:
   seeds: [0]                  # one ladder per seed (BC training + rollouts)
   head: discrete              # BC policy head: discrete (101 bins) | tanh_normal
   num_cells: [512, 512]
-  bc_steps: null              # BC steps per policy; null: the task's default (5,000; PickPlaceCan and NutAssemblySquare 50,000, docs/robosuite.md)
+  bc_steps: null              # BC steps per policy; null: the task's default (50,000; Lift 5,000: docs/sibench.md, docs/robosuite.md)
   exploration: random         # the BC policy is sampled, as a stochastic behaviour policy
 bimodal:
   enabled: true

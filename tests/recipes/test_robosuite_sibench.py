@@ -16,8 +16,8 @@ from torchrl_vfo.data.generation import success_stats
 from torchrl_vfo.data.sibench import (
     DEFAULT_BC_STEPS,
     ROBOMIMIC_LEVELS,
-    ROBOSUITE_BC_STEPS,
     SUCCESS_NOTE,
+    TASK_BC_STEPS,
     cell_datasets,
     default_bc_steps,
     default_demos_episodes,
@@ -51,15 +51,16 @@ def test_task_defaults_and_groups():
 def test_bc_steps_default_per_task_and_override():
     import sibench as recipe
 
-    assert default_bc_steps("Hopper-v5") == default_bc_steps("Lift") == DEFAULT_BC_STEPS == 5_000
-    assert default_bc_steps("PickPlaceCan") == ROBOSUITE_BC_STEPS["PickPlaceCan"] > DEFAULT_BC_STEPS
-    assert default_bc_steps("NutAssemblySquare") == ROBOSUITE_BC_STEPS["NutAssemblySquare"] > DEFAULT_BC_STEPS
+    assert default_bc_steps("Hopper-v5") == default_bc_steps("PickPlaceCan") == DEFAULT_BC_STEPS == 50_000
+    assert default_bc_steps("NutAssemblySquare") == DEFAULT_BC_STEPS
+    assert default_bc_steps("Lift") == TASK_BC_STEPS["Lift"] == 5_000
     with pytest.raises(ValueError, match="Unknown task 'Pong'"):
         default_bc_steps("Pong")
     cfg = OmegaConf.load(ROOT / "recipes" / "config" / "sibench.yaml")
     assert cfg.ladder.bc_steps is None  # the recipe's default is the task's
-    assert recipe.task_settings(cfg, "PickPlaceCan") == (200, list(ROBOMIMIC_LEVELS), ROBOSUITE_BC_STEPS["PickPlaceCan"])
+    assert recipe.task_settings(cfg, "PickPlaceCan") == (200, list(ROBOMIMIC_LEVELS), DEFAULT_BC_STEPS)
     assert recipe.task_settings(cfg, "Hopper-v5")[2] == DEFAULT_BC_STEPS
+    assert recipe.task_settings(cfg, "Lift")[2] == TASK_BC_STEPS["Lift"]
     cfg.ladder.bc_steps = 7
     assert recipe.task_settings(cfg, "PickPlaceCan")[2] == 7
     for bad in (0, -3, 2.5, "many"):

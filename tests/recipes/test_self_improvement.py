@@ -21,12 +21,17 @@ ROOT = Path(__file__).resolve().parents[2]
 RUN = "Hopper-v5_{}_sibench_bc1_scratch_s{}"
 
 
+def _seed_bc_steps(overrides):
+    """The tiny seed rung's BC steps (ladder.bc_steps=3 below), unless the test sets its own."""
+    return [] if any(o.startswith("seed_bc_steps=") for o in overrides) else ["seed_bc_steps=3"]
+
+
 def tiny_loop(root, results, *overrides, timeout=600):
     cmd = [sys.executable, str(ROOT / "recipes" / "self_improvement.py"), f"root={root}", f"results_dir={results}",
            "task=Hopper-v5", "datasets.demos_episodes=3", "datasets.ladder_episodes=3", "network.num_cells=[8]",
            "updates=4", "optim.batch_size=8", "eval.episodes=2", "eval.num_envs=2", "episodes=3",
            "collect.num_envs=2", "collect.chunk_episodes=2", "discriminator.steps=2", "bco.pretrain_steps=2",
-           "checkpoint.every=2", "iterations=2", *overrides]
+           "checkpoint.every=2", "iterations=2", *_seed_bc_steps(overrides), *overrides]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
 
 
@@ -146,7 +151,7 @@ def cfg_with(root, results, *overrides):
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
         return compose("self_improvement", overrides=[f"root={root}", f"results_dir={results}",
                                                       "datasets.demos_episodes=3", "datasets.ladder_episodes=3",
-                                                      "iterations=2", *overrides])
+                                                      "iterations=2", *_seed_bc_steps(overrides), *overrides])
 
 
 @pytest.mark.parametrize("override,error,message", [
@@ -154,6 +159,8 @@ def cfg_with(root, results, *overrides):
     ("algorithm=[vfo_bin,vfo_bin]", "ConfigError", "or a list of distinct ones"),
     ("iterations=0", "ConfigError", "iterations=0: expected an integer >= 1"),
     ("seed_level=7", "FileNotFoundError", "missing datasets"),
+    ("seed_bc_steps=5000", "ValueError", "was built with 3 BC steps"),
+    ("seed_bc_steps=0", "ConfigError", "seed_bc_steps=0: expected an integer >= 1"),
     ("collector=gym", "ConfigError", "collector='gym': expected one of"),
     ("init=warm", "ConfigError", "init='warm': expected one of 'scratch', 'previous'"),
     ("stop_after=2", "ConfigError", "stop_after=2: expected fewer than iterations=2"),

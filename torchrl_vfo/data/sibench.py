@@ -67,11 +67,14 @@ PAPER_LEVELS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)
 DEFAULT_LEVELS = (1, 2, 5, 10, 20, 50, 100)
 # The robomimic ladder: 200 demonstrations per task (robomimic's proficient-human sets).
 ROBOMIMIC_LEVELS = (1, 2, 5, 10, 20, 50, 100, 200)
-# BC steps of a ladder's policies (this project's: the paper gives none). Locomotion and Lift:
-# 5,000. PickPlaceCan's BC succeeds in 10% of episodes after 5,000 steps and 65% after 50,000
-# (d = 200, docs/robosuite.md); NutAssemblySquare, the harder task, is given Can's, unmeasured.
-DEFAULT_BC_STEPS = 5_000
-ROBOSUITE_BC_STEPS = {"PickPlaceCan": 50_000, "NutAssemblySquare": 50_000}
+# BC steps of a ladder's policies (this project's: the paper gives none). 50,000 by default: BC
+# on the 100 demonstrations of a locomotion ladder's top rung scores 265 (Walker2d), 888 (Hopper)
+# and 4005 (HalfCheetah) after 5,000 steps and 2316, 2869 and 5516 after 50,000, where BC on one
+# demonstration stays "bad but non-zero" (Walker2d: 177 and 168); PickPlaceCan's BC on 200 demos
+# succeeds in 10% of episodes after 5,000 steps and 65% after 50,000 (docs/sibench.md,
+# docs/robosuite.md). Lift keeps 5,000: its ladder already spans 12-86% success there.
+DEFAULT_BC_STEPS = 50_000
+TASK_BC_STEPS = {"Lift": 5_000}
 # Every task SIBench can be built on; "all" is the locomotion tasks, "robomimic" the robosuite ones.
 SIBENCH_TASKS = tuple(LOCOMOTION_TASKS) + tuple(ROBOSUITE_TASKS)
 TASK_GROUPS = {"all": tuple(LOCOMOTION_TASKS), "robomimic": tuple(ROBOSUITE_TASKS)}
@@ -112,18 +115,18 @@ def default_levels(task: str) -> list[int]:
 
 def default_bc_steps(task: str) -> int:
     """The BC training steps of a ladder's policies when ``ladder.bc_steps`` is null:
-    :data:`ROBOSUITE_BC_STEPS` for a robosuite task that has an entry, else
-    :data:`DEFAULT_BC_STEPS`. The paper gives no BC budget for its ladders; these are this
-    project's, measured in docs/robosuite.md (5,000 steps leave PickPlaceCan's BC policies at
-    0–10% success).
+    :data:`TASK_BC_STEPS` for a task that has an entry (Lift), else :data:`DEFAULT_BC_STEPS`.
+    The paper gives no BC budget for its ladders; these are this project's, measured in
+    docs/sibench.md and docs/robosuite.md (5,000 steps leave BC on 100 Walker2d demonstrations
+    at 265, 50,000 at 2316; PickPlaceCan's at 10% and 65% success).
 
     Examples:
         >>> from torchrl_vfo.data.sibench import default_bc_steps
         >>> default_bc_steps("HalfCheetah-v5"), default_bc_steps("Lift"), default_bc_steps("PickPlaceCan")
-        (5000, 5000, 50000)
+        (50000, 5000, 50000)
     """
     _check_sibench_task(task)
-    return ROBOSUITE_BC_STEPS.get(task, DEFAULT_BC_STEPS)
+    return TASK_BC_STEPS.get(task, DEFAULT_BC_STEPS)
 
 
 def _check_images(task: str, image_keys) -> None:
