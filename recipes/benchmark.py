@@ -113,6 +113,10 @@ NOT_SETTINGS = ("name", "results_dir", "runs_csv", "curves_csv", "hydra", "threa
                 "seeds", "level", "levels", "stack", "task", "data", "algorithm")
 
 
+# datasets.* settings added after tables were written: left out of a cell's digest while null
+ADDED_DATASET_KEYS = ("demos_source", "demos_robomimic_obs_keys")
+
+
 def cell_settings(cfg: DictConfig, spec, paths: dict) -> tuple[str, str]:
     """Two digests (12 hex digits of a SHA-256 each) of what else shapes a cell's result:
 
@@ -134,6 +138,8 @@ def cell_settings(cfg: DictConfig, spec, paths: dict) -> tuple[str, str]:
         c.pop(key, None)
     c["loss"] = {k: v for k, v in c["loss"].items() if k not in ("temperature", "alpha")}
     c["optim"] = {k: v for k, v in c["optim"].items() if k != "steps"}
+    # an unset external demos source is the datasets of before the setting existed: their digests stay
+    c["datasets"] = {k: v for k, v in c["datasets"].items() if not (k in ADDED_DATASET_KEYS and v is None)}
     final = c.pop("eval")
     evaluation = {k: final.get(k) for k in ("final_episodes", "exploration", "max_episode_steps")}
     evaluation["mode_episodes"] = mode_episodes(cfg)

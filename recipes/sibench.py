@@ -102,6 +102,7 @@ def expert_demos(cfg: DictConfig, task: str, episodes: int, **kw) -> dict:
         return expert_demos_from_source(
             cfg.demos.source, cfg.root, task_spec(task).obs_dim, episodes,
             minari_root=cfg.demos.minari_root, d4rl_root=cfg.demos.d4rl_root,
+            obs_keys=list(cfg.demos.robomimic_obs_keys) if cfg.demos.robomimic_obs_keys else None,
         )
     if task in ROBOSUITE_TASKS:
         return build_scripted_demos(cfg.root, task, episodes, seed=cfg.demos.seed, progress=True,

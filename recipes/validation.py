@@ -189,6 +189,12 @@ EVAL = {
     "eval.num_envs": POSITIVE,
 }
 
+# a robomimic file's low-dimensional observation keys, concatenated in the list's order
+OBS_KEYS = Rule("a non-empty list of distinct observation keys, e.g. [object, robot0_eef_pos], or null",
+                lambda v: isinstance(v, (list, ListConfig)) and len(v) > 0 and len(set(v)) == len(v)
+                and all(isinstance(k, str) and k != "" for k in v), optional=True)
+
+
 VFO_OFFLINE = {
     "env.task": TASK,
     "env.seed": NON_NEGATIVE,
@@ -197,6 +203,7 @@ VFO_OFFLINE = {
     "data.root": string(),
     "data.expert_dir": OPTIONAL_PATH,
     "data.expert_source": OPTIONAL_PATH,
+    "data.robomimic_obs_keys": OBS_KEYS,
     "data.minari_root": OPTIONAL_PATH,
     "data.d4rl_root": OPTIONAL_PATH,
     "data.expert_episodes": POSITIVE,
@@ -250,6 +257,7 @@ VFO_OFFLINE = {
 def check_vfo_offline(cfg: DictConfig) -> None:
     """recipes/vfo_offline.py's settings."""
     extra = []
+    extra += obs_keys_errors(cfg, "data.expert_source", "data.robomimic_obs_keys")
     if _valid(cfg, VFO_OFFLINE, "data.bc_demos", "data.expert_episodes") \
             and cfg.data.bc_demos > cfg.data.expert_episodes:
         extra.append(f"data.bc_demos={cfg.data.bc_demos}: expected at most data.expert_episodes="
@@ -317,6 +325,15 @@ CAMERA_LIST = Rule("a non-empty list of distinct camera names, e.g. [agentview, 
                    lambda v: isinstance(v, (list, ListConfig)) and len(v) > 0 and len(set(v)) == len(v)
                    and all(isinstance(c, str) and c != "" and not c.endswith("_image") for c in v))
 
+def obs_keys_errors(cfg: DictConfig, source_key: str, keys_key: str) -> list[str]:
+    """``keys_key`` (robomimic observation keys) is given only with a ``robomimic:`` ``source_key``."""
+    keys, source = _get(cfg, keys_key), _get(cfg, source_key)
+    if keys and not (isinstance(source, str) and source.startswith("robomimic:")):
+        return [f"{keys_key}={list(keys)} with {source_key}={source}: observation keys are chosen for a "
+                "robomimic:<file> source only"]
+    return []
+
+
 BENCHMARK = {
     "name": string(),
     "algorithm": Rule("one of the benchmark's algorithms (torchrl_vfo.trainers.ALGORITHMS)",
@@ -333,6 +350,8 @@ BENCHMARK = {
     "root": string(),
     **_datasets("demos", "ladder", "bimodal"),
     "datasets.demos_episodes": integer(1, optional=True),  # null: the task's default (100, robosuite 200)
+    "datasets.demos_source": OPTIONAL_PATH,
+    "datasets.demos_robomimic_obs_keys": OBS_KEYS,
     **ALGORITHM_SETTINGS,
     # the benchmark also trains on camera images (images.enabled=true, robosuite tasks)
     "network.encoder": choice(*ENCODERS, *IMAGE_ENCODERS),
@@ -378,6 +397,7 @@ def check_benchmark(cfg: DictConfig) -> None:
         extra.append("precision=bf16 is the stacked jobs' precision: give the seeds as a list (seeds=[0]) or "
                      "sweep seed=... with stack=true; a one-seed cell trains in fp32")
     extra += image_errors(cfg)
+    extra += obs_keys_errors(cfg, "datasets.demos_source", "datasets.demos_robomimic_obs_keys")
     if _valid(cfg, BENCHMARK, "network.conv.num_cells", "network.conv.kernel_sizes", "network.conv.strides"):
         sizes = {k: len(cfg.network.conv[k]) for k in ("num_cells", "kernel_sizes", "strides")}
         if len(set(sizes.values())) > 1:
@@ -427,6 +447,7 @@ SIBENCH = {
     "demos.seed": NON_NEGATIVE,
     "demos.exploration": choice(*EXPLORATIONS),
     "demos.source": OPTIONAL_PATH,
+    "demos.robomimic_obs_keys": OBS_KEYS,
     "demos.minari_root": OPTIONAL_PATH,
     "demos.d4rl_root": OPTIONAL_PATH,
     "ladder.levels": Rule(int_list().allowed, int_list().test, optional=True),  # null: the task's default
@@ -481,6 +502,7 @@ def check_sibench(cfg: DictConfig) -> None:
             if cfg.demos.source:
                 extra.append(f"images.enabled=true with demos.source={cfg.demos.source}: an external expert "
                              "set has no images of these cameras (the scripted demonstrations are rendered here)")
+    extra += obs_keys_errors(cfg, "demos.source", "demos.robomimic_obs_keys")
     validate(cfg, SIBENCH, extra)
 
 

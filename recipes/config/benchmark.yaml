@@ -31,6 +31,8 @@ datasets:                 # how recipes/sibench.py built them (defaults = its de
   ladder_head: discrete
   bimodal_episodes: 50
   bimodal_seed: 0
+  demos_source: null      # the ladder's demos.source (recipes/sibench.py), e.g. robomimic:<.hdf5>; null: the shipped expert's / scripted demos
+  demos_robomimic_obs_keys: null   # its demos.robomimic_obs_keys
 images:
   # robosuite tasks only: train on the datasets recorded with these cameras (recipes/sibench.py
   # images.enabled=true, directories ending _images-<cameras>), with network.encoder=conv; runs.csv's

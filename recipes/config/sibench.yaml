@@ -12,7 +12,9 @@ demos:
   episodes: null              # expert demonstrations (observations-only + actions apart); null: 100, or 200 scripted ones on a robosuite task
   seed: 0
   exploration: deterministic   # the shipped expert's (a robosuite task's demonstrator has its own noise)
-  source: null                # null: roll out the expert; or minari:<id> | d4rl:<id or .hdf5> | dataset:<dir>
+  source: null                # null: roll out the expert; or minari:<id> | d4rl:<id or .hdf5> | robomimic:<.hdf5> | dataset:<dir>
+  robomimic_obs_keys: null    # a robomimic source's low-dimensional keys, concatenated in this order
+                              # (null: every one, sorted); the robosuite env's: [object,robot0_eef_pos,robot0_eef_quat,robot0_gripper_qpos]
   minari_root: null
   d4rl_root: null
 ladder:

@@ -332,3 +332,30 @@ def test_grid_cost_times_the_stacked_jobs_the_grid_runs(data_root):
     assert all("jobs of 4 runs" in line and "(training" in line for line in lines[:2])
     assert "discriminator" in lines[0] and "discriminator" not in lines[1]
     assert "10 episodes" in lines[0]  # ceil(10 / 4) = 3 evaluations of 2, the final 2 and the mode's 2
+
+
+def test_an_unset_demos_source_leaves_the_cells_digests_as_before(data_root):
+    """datasets.demos_source and its keys came after tables were written: while null they are
+    left out of a cell's digest, so those tables' cells are still found (skipped, resumed)."""
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf, open_dict
+
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import benchmark
+    import utils
+
+    from torchrl_vfo.trainers import algorithm_spec
+
+    overrides = [f"root={data_root}", "task=Hopper-v5", "datasets.demos_episodes=3", "datasets.ladder_episodes=3",
+                 "level=1", "algorithm=vfo_bin"]
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        cfg = compose("benchmark", overrides=overrides)
+    paths = utils.benchmark_paths(cfg)[1]
+    spec = algorithm_spec("vfo_bin")
+    before = OmegaConf.create(OmegaConf.to_container(cfg))
+    with open_dict(before):
+        for key in benchmark.ADDED_DATASET_KEYS:
+            del before.datasets[key]
+    assert benchmark.cell_settings(cfg, spec, paths) == benchmark.cell_settings(before, spec, paths)
+    other = OmegaConf.merge(cfg, {"datasets": {"demos_source": "robomimic:lift.hdf5"}})
+    assert benchmark.cell_settings(other, spec, paths)[0] != benchmark.cell_settings(cfg, spec, paths)[0]

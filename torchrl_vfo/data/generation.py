@@ -341,8 +341,9 @@ def load_demos(demos: dict, num_demos: int | None = None, *, keys=None) -> Tenso
 
 def demos_fingerprint(demos: dict, num_demos: int) -> dict:
     """What identifies the first ``num_demos`` demonstrations of ``demos`` (the paths of
-    :func:`build_expert_demos` or :func:`build_scripted_demos`): their source and seed, the
-    expert's card return or the demonstrator's noise, and the episodes' returns.
+    :func:`build_expert_demos` or :func:`build_scripted_demos`): their source and seed (an
+    imported robomimic file's observation keys), the expert's card return or the
+    demonstrator's noise, and the episodes' returns.
 
     Examples:
         >>> import tempfile, torch
@@ -355,7 +356,7 @@ def demos_fingerprint(demos: dict, num_demos: int) -> dict:
         {'source_policy': 'expert', 'seed': 0, 'episode_returns': [1.0]}
     """
     card = read_card(demos["observations"])
-    out = {k: card[k] for k in ("source_policy", "seed", "exploration", "noise", "expert_card_return_mean")
+    out = {k: card[k] for k in ("source_policy", "obs_keys", "seed", "exploration", "noise", "expert_card_return_mean")
            if k in card}
     out["episode_returns"] = list(card.get("episode_returns", []))[:num_demos]
     return out

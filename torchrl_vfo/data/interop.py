@@ -515,22 +515,46 @@ def read_source(source: str, **kwargs) -> tuple[TensorDict, int]:
     return load_dataset(ref)[0].to_tensordict(), 0
 
 
+def imported_path(source: str, root: str | Path, *, obs_keys=None) -> Path:
+    """Where :func:`import_dataset` caches ``source``: ``root/imported/<kind>_<slug>_<digest>``,
+    the digest covering the source string and, for a robomimic file, the ``obs_keys`` it was
+    read with (the same file read with other keys is another dataset).
+
+    Examples:
+        >>> from torchrl_vfo.data.interop import imported_path
+        >>> imported_path("robomimic:/data/lift/low_dim.hdf5", "root").name
+        'robomimic__data_lift_low_dim.hdf5_f413ae0a'
+        >>> a = imported_path("robomimic:lift.hdf5", "root", obs_keys=["object", "robot0_eef_pos"])
+        >>> a != imported_path("robomimic:lift.hdf5", "root")
+        True
+    """
+    kind, ref = parse_source(source)
+    if obs_keys and kind != "robomimic":
+        raise ValueError(f"obs_keys={list(obs_keys)} with {source!r}: observation keys are chosen for a "
+                         "robomimic source only (the other formats store one observation vector).")
+    slug = "".join(c if c.isalnum() or c in "-_." else "_" for c in ref)[-60:]
+    key = str(source) if not obs_keys else f"{source}|obs_keys={','.join(obs_keys)}"
+    digest = hashlib.sha1(key.encode()).hexdigest()[:8]
+    return Path(root) / "imported" / f"{kind}_{slug}_{digest}"
+
+
 def import_dataset(source: str, root: str | Path, *, obs_dim: int | None = None, **kwargs) -> Path:
-    """Imports ``source`` once into ``root/imported/<name>`` (a dataset with a card: source,
-    episodes, return statistics, dropped rows) and returns its path; cached afterwards.
+    """Imports ``source`` once into :func:`imported_path` (a dataset with a card: source,
+    episodes, return statistics, dropped rows, a robomimic file's ``obs_keys``) and returns its
+    path; cached afterwards.
 
     ``obs_dim``, when given, is checked against the source's observations (e.g. a Hopper
     dataset offered for HalfCheetah fails here, with both sizes in the message).
     """
-    kind, ref = parse_source(source)
-    slug = "".join(c if c.isalnum() or c in "-_." else "_" for c in ref)[-60:]
-    digest = hashlib.sha1(str(source).encode()).hexdigest()[:8]
-    path = Path(root) / "imported" / f"{kind}_{slug}_{digest}"
+    obs_keys = kwargs.get("obs_keys")
+    path = imported_path(source, root, obs_keys=obs_keys)
     if not dataset_exists(path):
         data, dropped = read_source(source, **kwargs)
         returns = episode_returns(data)
         card = {"kind": "imported", "source": str(source), "episodes": len(returns),
                 "dropped_rows": dropped, **return_stats(returns), "episode_returns": returns}
+        if obs_keys:
+            card["obs_keys"] = list(obs_keys)
         save_dataset(data, path, card, overwrite=True)
     data, _ = load_dataset(path, check_values=False)
     if obs_dim is not None and data["observation"].shape[-1] != obs_dim:
@@ -541,10 +565,18 @@ def import_dataset(source: str, root: str | Path, *, obs_dim: int | None = None,
     return path
 
 
+def split_paths(path: str | Path, num_episodes: int) -> dict:
+    """The ``observations`` / ``actions`` paths :func:`split_expert_dataset` writes for the
+    first ``num_episodes`` episodes of the dataset at ``path``."""
+    group = Path(path).parent / f"{Path(path).name}_demos_n{num_episodes}"
+    return {"observations": group / "observations", "actions": group / "actions"}
+
+
 def split_expert_dataset(path: str | Path, num_episodes: int | None = None) -> dict:
     """Splits a full dataset (e.g. an imported expert dataset) into this package's expert-demo
     layout: ``observations`` (no action, no reward) and ``actions``, optionally keeping only the
-    first ``num_episodes`` episodes. Cached beside the source; returns the two paths."""
+    first ``num_episodes`` episodes. Cached beside the source (:func:`split_paths`); returns the
+    two paths."""
     from torchrl_vfo.data.generation import EXPERT_KEYS, select_episodes
 
     path = Path(path)
@@ -553,13 +585,13 @@ def split_expert_dataset(path: str | Path, num_episodes: int | None = None) -> d
     n = available if num_episodes is None else num_episodes
     if n > available:
         raise ValueError(f"{n} expert episodes requested but {card.get('source', path)} holds {available}.")
-    group = path.parent / f"{path.name}_demos_n{n}"
-    paths = {"observations": group / "observations", "actions": group / "actions"}
+    paths = split_paths(path, n)
     if all(dataset_exists(p) for p in paths.values()):
         return paths
     demos = select_episodes(data, n).to_tensordict()
     returns = episode_returns(demos)
     base = {"kind": "expert", "source_policy": card.get("source", str(path)), "episodes": n,
+            **({"obs_keys": card["obs_keys"]} if "obs_keys" in card else {}),
             **return_stats(returns), "episode_returns": returns}
     save_dataset(demos.select(*EXPERT_KEYS), paths["observations"], base, overwrite=True)
     save_dataset(demos.select("action", "episode", "step", ("next", "reward")), paths["actions"],

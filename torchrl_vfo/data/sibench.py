@@ -464,6 +464,8 @@ def cell_datasets(
     bimodal_episodes: int = 50,
     bimodal_seed: int = 0,
     image_keys: Sequence[str] = (),
+    demos_source: str | None = None,
+    demos_robomimic_obs_keys: Sequence[str] | None = None,
 ) -> dict:
     """The datasets of one benchmark cell: ``{"observations", "actions", "background"}`` paths.
 
@@ -476,6 +478,9 @@ def cell_datasets(
     built by ``recipes/sibench.py images.enabled=true``); a locomotion task has none.
     Raises naming the bad setting, or the missing datasets and the ``recipes/sibench.py``
     command that builds them. The keyword defaults are ``recipes/sibench.py``'s.
+    ``demos_source`` (and a robomimic file's ``demos_robomimic_obs_keys``): the expert set of a
+    ladder built with ``recipes/sibench.py demos.source=...`` (a Minari, D4RL or robomimic
+    dataset, e.g. robomimic's human demonstrations), imported under ``root/imported/``.
 
     Examples:
         >>> import tempfile
@@ -500,19 +505,30 @@ def cell_datasets(
     _check_images(task, image_keys)
     if demos_episodes is None:
         demos_episodes = default_demos_episodes(task)
-    demos = expert_demos_path(root, task, demos_episodes, demos_seed, demos_exploration, image_keys)
+    source = ""
+    if demos_source:
+        if image_keys:
+            raise ValueError(f"demos_source={demos_source!r} with image_keys {list(image_keys)}: an external "
+                             "expert set has no images of these cameras.")
+        from torchrl_vfo.data.interop import imported_path, split_paths
+
+        keys = list(demos_robomimic_obs_keys) if demos_robomimic_obs_keys else None
+        demos = split_paths(imported_path(demos_source, root, obs_keys=keys), demos_episodes)["observations"].parent
+        source = f" demos.source={demos_source}" + (f" 'demos.robomimic_obs_keys=[{','.join(keys)}]'" if keys else "")
+    else:
+        demos = expert_demos_path(root, task, demos_episodes, demos_seed, demos_exploration, image_keys)
     if data == "sibench":
         if float(level) != int(level) or int(level) <= 0:
             raise ValueError(f"level={level}: a SIBench level is a positive number of demonstrations.")
         background = ladder_path(root, task, int(level), ladder_episodes, ladder_seed, ladder_head, image_keys)
         build = (f"python recipes/sibench.py task={task} root={root} 'ladder.levels=[{int(level)}]' "
-                 f"ladder.episodes={ladder_episodes} demos.episodes={demos_episodes}")
+                 f"ladder.episodes={ladder_episodes} demos.episodes={demos_episodes}{source}")
     else:
         if not 0.0 <= float(level) <= 1.0:
             raise ValueError(f"level={level}: a bimodal level is an expert fraction in [0, 1].")
         background = bimodal_path(root, task, float(level), bimodal_episodes, bimodal_seed, image_keys)
         build = (f"python recipes/sibench.py task={task} root={root} bimodal.episodes={bimodal_episodes} "
-                 "bimodal.points=<a sweep with this fraction>")
+                 f"bimodal.points=<a sweep with this fraction>{source}")
     if image_keys:  # rendered offscreen; a shard of image episodes is held in memory while it is rolled out
         cameras = ",".join(key[: -len("_image")] for key in image_keys)
         build = f"MUJOCO_GL=egl {build} images.enabled=true 'images.cameras=[{cameras}]' chunk_episodes=10"
