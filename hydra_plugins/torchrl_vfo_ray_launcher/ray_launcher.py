@@ -8,7 +8,7 @@ the launching directory (the recipes' relative paths, ``results/<name>``, mean t
 there), so on a cluster that directory must be on storage every node sees; a job whose worker
 dies is retried ``max_retries`` times, and the recipes' jobs resume from their checkpoints. A
 failed job does not stop the others: the launcher waits for all of them, then Hydra raises the
-first failure. Ray is imported when the first sweep launches (the ``ray`` extra), not when
+first failure; ``hydra.callbacks``' ``on_job_end`` sees every job, a lost one's called here. Ray is imported when the first sweep launches (the ``ray`` extra), not when
 Hydra scans its plugins.
 """
 from __future__ import annotations
@@ -124,10 +124,21 @@ class RayLauncher(Launcher):
             try:  # each job's own outcome: one that failed does not hide the others'
                 results.append(ray.get(future))
             except Exception as err:  # a worker or node that died past its retries, or a lost task
-                ret = JobReturn(overrides=list(overrides), status=JobStatus.FAILED)
-                ret.return_value = err
-                results.append(ret)
+                results.append(self._lost_job(overrides, err))
         return results
+
+    def _lost_job(self, overrides: Sequence[str], err: Exception) -> JobReturn:
+        """The failed result of a job whose worker died, with its composed config, and the
+        ``on_job_end`` that its worker could not call (``hydra.callbacks`` see every job end)."""
+        ret = JobReturn(overrides=list(overrides), status=JobStatus.FAILED)
+        ret.return_value = err
+        try:
+            ret.cfg = self.hydra_context.config_loader.load_sweep_config(self.config, list(overrides))
+        except Exception as compose_err:  # the job's error stays the one Hydra raises
+            log.warning(f"the config of the lost job {' '.join(overrides)} could not be composed: {compose_err}")
+            return ret
+        self.hydra_context.callbacks.on_job_end(config=ret.cfg, job_return=ret)
+        return ret
 
 
 __all__ = ["RayLauncher"]

@@ -25,10 +25,25 @@ APP = textwrap.dedent("""
 
     from torchrl_vfo._hydra_fixes import expose_editable_plugins
 
+    from hydra.experimental.callback import Callback
+
+
+    class Record(Callback):  # appends each job's end (its x and status) to path
+
+        def __init__(self, path):
+            self.path = path
+
+        def on_job_end(self, config, job_return, **kwargs):
+            with open(self.path, "a") as f:
+                f.write(f"{config.x}:{job_return.status.name}\\n")
+
+
     @hydra.main(version_base=None, config_path=None, config_name=None)
     def main(cfg: DictConfig) -> int:
         if cfg.x == 2:
             raise ValueError("job x=2 refuses")
+        if cfg.x == 4:
+            os._exit(3)  # the worker dies: no exception, no on_job_end of its own
         out = Path("written")  # relative: the launching directory
         out.mkdir(exist_ok=True)
         (out / f"x{cfg.x}.txt").write_text(os.environ.get("VFO_RAY_TEST", "unset"))
@@ -40,9 +55,9 @@ APP = textwrap.dedent("""
 """)
 
 
-def launch(tmp_path, *overrides):
+def launch(tmp_path, *overrides, xs="1,2,3"):
     (tmp_path / "app.py").write_text(APP)
-    cmd = [sys.executable, "app.py", "-m", "+x=1,2,3", "hydra/launcher=torchrl_vfo_ray",
+    cmd = [sys.executable, "app.py", "-m", f"+x={xs}", "hydra/launcher=torchrl_vfo_ray",
            "hydra.launcher.num_cpus=2", "hydra.launcher.cpus_per_job=0.5", f"hydra.sweep.dir={tmp_path / 'sweep'}",
            *overrides]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
@@ -54,6 +69,15 @@ def test_jobs_run_in_the_launching_directory_and_a_failure_leaves_the_others(tmp
     assert out.returncode != 0 and "job x=2 refuses" in out.stderr
     assert sorted(p.name for p in (tmp_path / "written").iterdir()) == ["x1.txt", "x3.txt"]
     assert (tmp_path / "written" / "x3.txt").read_text() == "forwarded"
+
+
+def test_a_job_whose_worker_dies_fails_alone_and_its_end_is_reported(tmp_path):
+    ends = tmp_path / "ends.txt"
+    out = launch(tmp_path, "+hydra.callbacks.record._target_=__main__.Record",
+                 f"+hydra.callbacks.record.path={ends}", xs="1,3,4")
+    assert out.returncode != 0
+    assert sorted(p.name for p in (tmp_path / "written").iterdir()) == ["x1.txt", "x3.txt"]
+    assert sorted(ends.read_text().split()) == ["1:COMPLETED", "3:COMPLETED", "4:FAILED"]
 
 
 @pytest.mark.parametrize("override, message", [
