@@ -41,7 +41,7 @@ from omegaconf import DictConfig
 from torchrl_vfo._hydra_fixes import expose_editable_plugins
 from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.data.generation import build_expert_demos, build_scripted_demos
-from torchrl_vfo.data.interop import expert_demos_from_source
+from torchrl_vfo.data.interop import expert_demos_from_source, imported_path, source_episodes
 from torchrl_vfo.data.sibench import (
     bimodal_fractions,
     build_bimodal,
@@ -95,6 +95,11 @@ def image_keys(cfg: DictConfig) -> tuple[str, ...]:
     return tuple(f"{c}_image" for c in cfg.images.cameras) if cfg.images.enabled else ()
 
 
+def robomimic_keys(cfg: DictConfig) -> list[str] | None:
+    """``demos.robomimic_obs_keys`` as a list (``None``: a robomimic source's every low-dimensional key)."""
+    return list(cfg.demos.robomimic_obs_keys) if cfg.demos.robomimic_obs_keys else None
+
+
 def expert_demos(cfg: DictConfig, task: str, episodes: int, **kw) -> dict:
     """The expert demonstrations of ``task``: ``demos.source``'s dataset, the scripted
     demonstrations of a robosuite task, or the shipped expert's rollouts."""
@@ -102,7 +107,7 @@ def expert_demos(cfg: DictConfig, task: str, episodes: int, **kw) -> dict:
         return expert_demos_from_source(
             cfg.demos.source, cfg.root, task_spec(task).obs_dim, episodes,
             minari_root=cfg.demos.minari_root, d4rl_root=cfg.demos.d4rl_root,
-            obs_keys=list(cfg.demos.robomimic_obs_keys) if cfg.demos.robomimic_obs_keys else None,
+            obs_keys=robomimic_keys(cfg),
         )
     if task in ROBOSUITE_TASKS:
         return build_scripted_demos(cfg.root, task, episodes, seed=cfg.demos.seed, progress=True,
@@ -111,6 +116,20 @@ def expert_demos(cfg: DictConfig, task: str, episodes: int, **kw) -> dict:
         cfg.root, task, episodes, seed=cfg.demos.seed, expert_dir=cfg.expert_dir,
         exploration=cfg.demos.exploration, **kw,
     )
+
+
+def source_expert_half(cfg: DictConfig, episodes: int):
+    """With ``demos.source``, the bimodal mixtures' expert half: the source's ``bimodal.episodes``
+    episodes after the ``episodes`` demonstrations (the paper mixes expert demonstrations with
+    random trajectories); ``None`` without a source (the shipped expert's or scripted rollouts)."""
+    if not cfg.demos.source:
+        return None
+    imported = imported_path(cfg.demos.source, cfg.root, obs_keys=robomimic_keys(cfg))  # by expert_demos
+    try:
+        return source_episodes(imported, episodes, cfg.bimodal.episodes)
+    except ValueError as err:
+        raise ValueError(f"demos.source={cfg.demos.source}: {err} Lower bimodal.episodes or demos.episodes, "
+                         "or set bimodal.enabled=false.") from err
 
 
 @hydra.main(version_base="1.3", config_path="config", config_name="sibench")
@@ -147,7 +166,8 @@ def main(cfg: DictConfig) -> None:
             rows = build_bimodal(
                 cfg.root, task, bimodal_fractions(cfg.bimodal.points), cfg.bimodal.episodes,
                 seed=cfg.bimodal.seed, expert_dir=cfg.expert_dir,
-                exploration=cfg.bimodal.exploration, image_keys=image_keys(cfg), **kw,
+                exploration=cfg.bimodal.exploration, image_keys=image_keys(cfg),
+                expert_rollouts=source_expert_half(cfg, episodes), **kw,
             )
             bimodals[f"{task} bimodal"] = rows
             print(f"\n## {task} bimodal sweep ({cfg.bimodal.episodes} episodes per point; {what})\n")

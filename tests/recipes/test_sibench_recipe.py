@@ -40,3 +40,30 @@ def test_bad_config_fails_before_building(tmp_path, tiny_experts):
     out = run(tmp_path, tiny_experts, *TINY, "ladder.levels=[1,5]")
     assert out.returncode != 0 and "ladder.levels=[1, 5]: levels [5] exceed demos.episodes=3" in out.stderr
     assert not (tmp_path / "data").exists()
+
+
+def test_an_external_expert_set_gives_the_demos_and_the_bimodal_expert_half(tmp_path, tiny_experts):
+    """demos.source: the first demos.episodes episodes are the demonstrations, the next
+    bimodal.episodes the mixtures' expert half (not the shipped expert's rollouts)."""
+    from torchrl_vfo.data.interop import episode_returns
+    from torchrl_vfo.data.rollout import rollout_episodes
+    from torchrl_vfo.data.store import load_dataset, save_dataset
+
+    external, _ = rollout_episodes("Hopper-v5", None, 5, num_envs=2, seed=11)  # stands in for a D4RL expert set
+    returns = episode_returns(external)
+    source = f"dataset:{save_dataset(external, tmp_path / 'external', {'source_policy': 'test'})}"
+    overrides = [*TINY, f"demos.source={source}", "ladder.levels=[1]", "bimodal.points=2"]
+    out = run(tmp_path, tiny_experts, *overrides)
+    assert out.returncode == 0, out.stderr[-3000:]
+    data = tmp_path / "data" / "Hopper-v5"
+    _, point = load_dataset(data / "bimodal_e100_n2_s0", check_values=False)
+    assert point["expert_exploration"] == "dataset" and point["expert_episodes"] == 2
+    assert point["episode_returns"] == returns[3:5]  # the source's episodes 3 and 4
+    assert point["source_rollouts"]["expert"]["source_policy"].endswith("(episodes 3-4)")
+    _, demos = load_dataset(next((tmp_path / "data" / "imported").glob("*_demos_n3")) / "observations",
+                            check_values=False)
+    assert demos["episode_returns"] == returns[:3]
+    too_few = run(tmp_path, tiny_experts, *overrides, "bimodal.episodes=3", "bimodal.seed=1")
+    assert too_few.returncode != 0
+    assert "holds 5 episodes: 3 more after its first 3 (the demonstrations) are needed" in too_few.stderr
+    assert "Lower bimodal.episodes or demos.episodes, or set bimodal.enabled=false" in too_few.stderr

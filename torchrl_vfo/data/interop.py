@@ -599,6 +599,45 @@ def split_expert_dataset(path: str | Path, num_episodes: int | None = None) -> d
     return paths
 
 
+def source_episodes(path: str | Path, first: int, count: int) -> Path:
+    """Episodes ``first`` to ``first + count - 1`` of an imported dataset, full TED (actions and
+    rewards kept) beside it: the episodes of an external expert set after its first ``first``
+    demonstrations, e.g. the expert half of the bimodal mixtures
+    (:func:`~torchrl_vfo.data.sibench.build_bimodal`'s ``expert_rollouts``). Cached; raises
+    naming the source and its episode count when it holds too few.
+
+    Examples:
+        >>> import tempfile, torch
+        >>> from tensordict import TensorDict
+        >>> from torchrl_vfo.data.interop import source_episodes
+        >>> from torchrl_vfo.data.store import load_dataset, save_dataset
+        >>> td = TensorDict({"observation": torch.zeros(6, 2), "action": torch.zeros(6, 1),
+        ...                  "episode": torch.tensor([0, 0, 1, 1, 2, 2]), "step": torch.tensor([0, 1] * 3),
+        ...                  ("next", "reward"): torch.arange(6.).unsqueeze(-1)}, [6])
+        >>> path = save_dataset(td, tempfile.mkdtemp() + "/imported", {"source": "d4rl:x.hdf5"})
+        >>> data, card = load_dataset(source_episodes(path, 1, 2), check_values=False)
+        >>> data["episode"].tolist(), card["episode_returns"], card["source_policy"]
+        ([0, 0, 1, 1], [5.0, 9.0], 'd4rl:x.hdf5 (episodes 1-2)')
+    """
+    path = Path(path)
+    data, card = load_dataset(path, required_keys=("action",), check_values=False)
+    available = int(data["episode"].max()) + 1
+    if first + count > available:
+        raise ValueError(f"{card.get('source', path)} holds {available} episodes: {count} more after its first "
+                         f"{first} (the demonstrations) are needed.")
+    out = path.parent / f"{path.name}_episodes_{first}-{first + count - 1}"
+    if dataset_exists(out):
+        return out
+    part = data[(data["episode"] >= first) & (data["episode"] < first + count)].to_tensordict()
+    part["episode"] -= first
+    returns = episode_returns(part)
+    source = card.get("source", str(path))
+    out_card = {"kind": "rollouts_expert", "source_policy": f"{source} (episodes {first}-{first + count - 1})",
+                "episodes": count, **({"obs_keys": card["obs_keys"]} if "obs_keys" in card else {}),
+                **return_stats(returns), "episode_returns": returns}
+    return save_dataset(part, out, out_card, overwrite=True)
+
+
 def expert_demos_from_source(
     source: str, root: str | Path, task_obs_dim: int, num_episodes: int, **kwargs
 ) -> dict:

@@ -331,6 +331,7 @@ def build_bimodal(
     num_envs: int = 16,
     chunk_episodes: int = 100,
     image_keys=(),
+    expert_rollouts: str | Path | None = None,
 ) -> list[dict]:
     """Builds the bimodal datasets: at fraction ``f``, ``round(f * num_episodes)`` expert
     episodes and the rest uniform-random ones (paper: 1000 episodes at each point). Both sources
@@ -343,7 +344,10 @@ def build_bimodal(
     every point's card, and a point built from other expert rollouts is refused. On a robosuite
     task the expert half is scripted-demonstrator episodes (:func:`build_rollouts`). With
     ``image_keys`` (robosuite only) every point holds the cameras' ``uint8`` images too
-    (:func:`bimodal_path`).
+    (:func:`bimodal_path`). ``expert_rollouts``: a dataset of full expert episodes to take the
+    expert half from instead (an external expert set's episodes after its demonstrations,
+    :func:`~torchrl_vfo.data.interop.source_episodes`; its exploration is recorded as
+    ``"dataset"``).
 
     Returns one dict per point: ``level`` (the expert fraction), ``path``, return statistics.
     """
@@ -351,13 +355,21 @@ def build_bimodal(
         if not 0.0 <= f <= 1.0:
             raise ValueError(f"Bimodal expert fractions must lie in [0, 1], got {f}.")
     kw = {"seed": seed, "num_envs": num_envs, "chunk_episodes": chunk_episodes, "image_keys": image_keys}
-    if task in ROBOSUITE_TASKS:
-        exploration = "scripted"
-    sources = {
-        "expert": build_rollouts(root, task, "expert", num_episodes, expert_dir=expert_dir,
-                                 exploration=exploration, **kw),
-        "random": build_rollouts(root, task, "random", num_episodes, **kw),
-    }
+    if expert_rollouts is not None:
+        if image_keys:
+            raise ValueError("expert_rollouts with image_keys: an external expert set has no images of these cameras.")
+        exploration = "dataset"
+        expert = Path(expert_rollouts)
+        _, card = load_dataset(expert, required_keys=("action", ("next", "reward")), check_values=False)
+        if card.get("episodes", 0) < num_episodes:
+            raise ValueError(f"expert_rollouts {expert} holds {card.get('episodes')} episodes: a point of "
+                             f"{num_episodes} episodes may need all of them expert.")
+    else:
+        if task in ROBOSUITE_TASKS:
+            exploration = "scripted"
+        expert = build_rollouts(root, task, "expert", num_episodes, expert_dir=expert_dir,
+                                exploration=exploration, **kw)
+    sources = {"expert": expert, "random": build_rollouts(root, task, "random", num_episodes, **kw)}
     rows = []
     # which rollouts a point mixes (rebuilt expert rollouts, from another expert, are other data)
     source_cards = {name: read_card(p) for name, p in sources.items()}
