@@ -132,11 +132,14 @@ def check_seed_rung(cfg: DictConfig) -> None:
     paths = cell_datasets(cfg.root, cfg.task, "sibench", cfg.seed_level, **cfg.datasets)
     built = read_card(paths["background"]).get("bc_steps")
     if cfg.seed_bc_steps is not None and built != cfg.seed_bc_steps:
+        d = cfg.datasets
         raise ValueError(
             f"seed_bc_steps={cfg.seed_bc_steps}: the seed rung {paths['background']} was built with "
-            f"{built} BC steps. Build the rung with recipes/sibench.py task={cfg.task} "
-            f"'ladder.levels=[{cfg.seed_level}]' ladder.bc_steps={cfg.seed_bc_steps} into another root, "
-            f"or pass seed_bc_steps={built} (seed_bc_steps=null: any).")
+            f"{'unrecorded' if built is None else built} BC steps. Build the rung into another root with "
+            f"recipes/sibench.py task={cfg.task} root=<other root> 'ladder.levels=[{cfg.seed_level}]' "
+            f"ladder.bc_steps={cfg.seed_bc_steps} ladder.episodes={d.ladder_episodes} "
+            f"demos.episodes={d.demos_episodes} and run with root=<other root>, or pass "
+            f"seed_bc_steps={'null' if built is None else built} (seed_bc_steps=null: any).")
 
 
 def check(cfg: DictConfig) -> list[tuple[str, int]]:

@@ -144,6 +144,8 @@ def main(cfg: DictConfig) -> None:
         t0 = time.time()
         episodes, levels, bc_steps = task_settings(cfg, task)
         demos = expert_demos(cfg, task, episodes, **kw)
+        # with demos.source, the bimodal expert half (checked here, before any rung is trained)
+        expert_half = source_expert_half(cfg, episodes) if cfg.bimodal.enabled else None
         expert_returns[task] = load_dataset(demos["observations"], check_values=False)[1]["return_mean"]
         what = "success rate and return" if is_success_task(task) else "return"
         for seed in cfg.ladder.seeds:
@@ -167,7 +169,7 @@ def main(cfg: DictConfig) -> None:
                 cfg.root, task, bimodal_fractions(cfg.bimodal.points), cfg.bimodal.episodes,
                 seed=cfg.bimodal.seed, expert_dir=cfg.expert_dir,
                 exploration=cfg.bimodal.exploration, image_keys=image_keys(cfg),
-                expert_rollouts=source_expert_half(cfg, episodes), **kw,
+                expert_rollouts=expert_half, **kw,
             )
             bimodals[f"{task} bimodal"] = rows
             print(f"\n## {task} bimodal sweep ({cfg.bimodal.episodes} episodes per point; {what})\n")

@@ -398,6 +398,9 @@ def check_benchmark(cfg: DictConfig) -> None:
                      "sweep seed=... with stack=true; a one-seed cell trains in fp32")
     extra += image_errors(cfg)
     extra += obs_keys_errors(cfg, "datasets.demos_source", "datasets.demos_robomimic_obs_keys")
+    if _get(cfg, "images.enabled") is True and _get(cfg, "datasets.demos_source"):
+        extra.append(f"images.enabled=true with datasets.demos_source={cfg.datasets.demos_source}: an external "
+                     "expert set has no images of these cameras")
     if _valid(cfg, BENCHMARK, "network.conv.num_cells", "network.conv.kernel_sizes", "network.conv.strides"):
         sizes = {k: len(cfg.network.conv[k]) for k in ("num_cells", "kernel_sizes", "strides")}
         if len(set(sizes.values())) > 1:

@@ -13,6 +13,7 @@ Hydra scans its plugins.
 """
 from __future__ import annotations
 
+import copy
 import logging
 import os
 from collections.abc import Sequence
@@ -30,9 +31,19 @@ from hydra.core.utils import (
 )
 from hydra.plugins.launcher import Launcher
 from hydra.types import HydraContext, TaskFunction
-from omegaconf import DictConfig, open_dict
+from omegaconf import DictConfig, open_dict, read_write
 
 log = logging.getLogger(__name__)
+
+
+def _job_config(idx: int, overrides: Sequence[str], hydra_context: HydraContext, config: DictConfig) -> DictConfig:
+    """Job ``idx``'s composed sweep config, with its id and number, set as Hydra's config."""
+    sweep_config = hydra_context.config_loader.load_sweep_config(config, list(overrides))
+    with open_dict(sweep_config):
+        sweep_config.hydra.job.id = f"{sweep_config.hydra.job.name}_{idx}"
+        sweep_config.hydra.job.num = idx
+    HydraConfig.instance().set_config(sweep_config)
+    return sweep_config
 
 
 def _execute_job(idx: int, overrides: Sequence[str], hydra_context: HydraContext, config: DictConfig,
@@ -45,11 +56,7 @@ def _execute_job(idx: int, overrides: Sequence[str], hydra_context: HydraContext
     os.chdir(cwd)
     setup_globals()
     Singleton.set_state(singleton_state)
-    sweep_config = hydra_context.config_loader.load_sweep_config(config, list(overrides))
-    with open_dict(sweep_config):
-        sweep_config.hydra.job.id = f"{sweep_config.hydra.job.name}_{idx}"
-        sweep_config.hydra.job.num = idx
-    HydraConfig.instance().set_config(sweep_config)
+    sweep_config = _job_config(idx, overrides, hydra_context, config)
     return run_job(hydra_context=hydra_context, config=sweep_config, task_function=task_function,
                    job_dir_key="hydra.sweep.dir", job_subdir_key="hydra.sweep.subdir")
 
@@ -120,24 +127,34 @@ class RayLauncher(Launcher):
             log.info(f"\t#{idx} : {' '.join(filter_overrides(overrides))}")
             futures.append(remote.remote(idx, list(overrides), *shared, cwd))
         results = []
-        for overrides, future in zip(job_overrides, futures):
+        for i, (overrides, future) in enumerate(zip(job_overrides, futures)):
             try:  # each job's own outcome: one that failed does not hide the others'
                 results.append(ray.get(future))
             except Exception as err:  # a worker or node that died past its retries, or a lost task
-                results.append(self._lost_job(overrides, err))
+                results.append(self._lost_job(initial_job_idx + i, overrides, err))
         return results
 
-    def _lost_job(self, overrides: Sequence[str], err: Exception) -> JobReturn:
-        """The failed result of a job whose worker died, with its composed config, and the
-        ``on_job_end`` that its worker could not call (``hydra.callbacks`` see every job end)."""
+    def _lost_job(self, idx: int, overrides: Sequence[str], err: Exception) -> JobReturn:
+        """The failed result of job ``idx`` whose worker died, shaped as ``run_job``'s (its task
+        config, its Hydra config), and the ``on_job_end`` that its worker could not call, so that
+        ``hydra.callbacks`` see every job end. (A result lost after its worker had called
+        ``on_job_end``, in transfer, is reported a second time, as failed.)"""
         ret = JobReturn(overrides=list(overrides), status=JobStatus.FAILED)
         ret.return_value = err
         try:
-            ret.cfg = self.hydra_context.config_loader.load_sweep_config(self.config, list(overrides))
+            config = _job_config(idx, overrides, self.hydra_context, self.config)
+            with read_write(config.hydra.runtime), open_dict(config.hydra.runtime):
+                config.hydra.runtime.output_dir = os.path.abspath(os.path.join(
+                    str(config.hydra.sweep.dir), str(config.hydra.sweep.subdir)))
+            HydraConfig.instance().set_config(config)
+            ret.hydra_cfg = copy.deepcopy(HydraConfig.instance().cfg)
+            ret.cfg = copy.deepcopy(config)
+            with read_write(ret.cfg), open_dict(ret.cfg):
+                del ret.cfg["hydra"]
         except Exception as compose_err:  # the job's error stays the one Hydra raises
             log.warning(f"the config of the lost job {' '.join(overrides)} could not be composed: {compose_err}")
             return ret
-        self.hydra_context.callbacks.on_job_end(config=ret.cfg, job_return=ret)
+        self.hydra_context.callbacks.on_job_end(config=config, job_return=ret)
         return ret
 
 

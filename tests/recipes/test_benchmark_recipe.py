@@ -169,6 +169,8 @@ def test_a_killed_cell_continues_on_another_machine_from_its_carry(tmp_path, dat
     ("eval.every=0", "eval.every=0: expected an integer >= 1"),
     ("algorithm=bco bco.pretrain_steps=100000", "policy is never trained"),
     ("precision=bf16 seed=0,1 stack=false", "precision=bf16 is the stacked jobs' precision"),
+    ("datasets.demos_robomimic_obs_keys=[object]", "observation keys are chosen for a robomimic:<file> source only"),
+    ("datasets.demos_source=robomimic:x.hdf5", "missing datasets"),
 ])
 def test_bad_grid_fails_before_any_run(tmp_path, data_root, override, message):
     results = tmp_path / "results"

@@ -35,7 +35,9 @@ APP = textwrap.dedent("""
 
         def on_job_end(self, config, job_return, **kwargs):
             with open(self.path, "a") as f:
-                f.write(f"{config.x}:{job_return.status.name}\\n")
+                # what run_job's result carries: the job's number, output dir, and task config
+                num, out = config.hydra.job.num, config.hydra.runtime.output_dir
+                f.write(f"{config.x}:{job_return.status.name}:{num}:{Path(out).name}:{'hydra' in job_return.cfg}\\n")
 
 
     @hydra.main(version_base=None, config_path=None, config_name=None)
@@ -77,7 +79,7 @@ def test_a_job_whose_worker_dies_fails_alone_and_its_end_is_reported(tmp_path):
                  f"+hydra.callbacks.record.path={ends}", xs="1,3,4")
     assert out.returncode != 0
     assert sorted(p.name for p in (tmp_path / "written").iterdir()) == ["x1.txt", "x3.txt"]
-    assert sorted(ends.read_text().split()) == ["1:COMPLETED", "3:COMPLETED", "4:FAILED"]
+    assert sorted(ends.read_text().split()) == ["1:COMPLETED:0:0:False", "3:COMPLETED:1:1:False", "4:FAILED:2:2:False"]
 
 
 @pytest.mark.parametrize("override, message", [

@@ -256,3 +256,13 @@ def test_robomimic_keys_need_a_robomimic_source():
         validation.check_sibench(cfg)
     with pytest.raises(validation.ConfigError, match=r"demos.robomimic_obs_keys=\[\]: expected a non-empty list"):
         validation.check_sibench(OmegaConf.merge(cfg, {"demos": {"source": None, "robomimic_obs_keys": []}}))
+
+
+def test_the_benchmark_refuses_images_from_an_external_expert_set():
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        cfg = compose("benchmark", overrides=["task=Lift", "images.enabled=true", "network.encoder=conv",
+                                              "datasets.demos_source=robomimic:lift.hdf5"])
+    with pytest.raises(validation.ConfigError, match="images.enabled=true with datasets.demos_source=robomimic:lift.hdf5"):
+        validation.check_benchmark(cfg)

@@ -124,7 +124,7 @@ def test_killed_loop_continues_at_its_step(tmp_path, data_root):
     cmd = [sys.executable, str(ROOT / "recipes" / "self_improvement.py"), f"root={data_root}",
            f"results_dir={results}", "task=Hopper-v5", "datasets.demos_episodes=3", "datasets.ladder_episodes=3",
            "network.num_cells=[8]", "updates=100000", "optim.batch_size=8", "checkpoint.every=50",
-           "algorithm=bc", "iterations=2"]
+           "algorithm=bc", "iterations=2", "seed_bc_steps=3"]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
     checkpoint = results / "runs" / RUN.format("bc", 0) / "iter_000" / "checkpoint.pt"
     deadline = time.time() + 120

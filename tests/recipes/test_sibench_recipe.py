@@ -5,6 +5,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[2]
 RECIPE = ROOT / "recipes" / "sibench.py"
 TINY = ["task=Hopper-v5", "demos.episodes=3", "ladder.levels=[1,3]", "ladder.episodes=2",
@@ -63,6 +65,20 @@ def test_an_external_expert_set_gives_the_demos_and_the_bimodal_expert_half(tmp_
     _, demos = load_dataset(next((tmp_path / "data" / "imported").glob("*_demos_n3")) / "observations",
                             check_values=False)
     assert demos["episode_returns"] == returns[:3]
+    # the benchmark reads these cells with datasets.demos_source; without it, the shipped expert's
+    # demos (built here for another rung) do not match the rung's BC nor the point's expert half
+    from torchrl_vfo.data.sibench import cell_datasets
+
+    kw = {"demos_episodes": 3, "ladder_episodes": 2, "bimodal_episodes": 2}
+    for data_kind, level in (("sibench", 1), ("bimodal", 1.0)):
+        assert cell_datasets(tmp_path / "data", "Hopper-v5", data_kind, level, demos_source=source, **kw)
+    shipped = run(tmp_path, tiny_experts, *TINY, "ladder.levels=[3]", "bimodal.enabled=false")
+    assert shipped.returncode == 0, shipped.stderr[-3000:]
+    with pytest.raises(ValueError, match="was trained on other demonstrations"):
+        cell_datasets(tmp_path / "data", "Hopper-v5", "sibench", 1, **kw)
+    with pytest.raises(ValueError, match=r"expert half is .*\(episodes 3-4\)"):
+        cell_datasets(tmp_path / "data", "Hopper-v5", "bimodal", 1.0, **kw)
+    assert cell_datasets(tmp_path / "data", "Hopper-v5", "sibench", 3, **kw)  # the shipped expert's own rung
     too_few = run(tmp_path, tiny_experts, *overrides, "bimodal.episodes=3", "bimodal.seed=1")
     assert too_few.returncode != 0
     assert "holds 5 episodes: 3 more after its first 3 (the demonstrations) are needed" in too_few.stderr

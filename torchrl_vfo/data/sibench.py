@@ -40,6 +40,7 @@ from torchrl_vfo.data.experts import load_expert, load_expert_card
 from torchrl_vfo.data.generation import (
     action_spec_for,
     build_bc_background,
+    demos_fingerprint,
     demos_path,
     ladder_path,
     rollout_into,
@@ -540,7 +541,7 @@ def cell_datasets(
             raise ValueError(f"level={level}: a bimodal level is an expert fraction in [0, 1].")
         background = bimodal_path(root, task, float(level), bimodal_episodes, bimodal_seed, image_keys)
         build = (f"python recipes/sibench.py task={task} root={root} bimodal.episodes={bimodal_episodes} "
-                 f"bimodal.points=<a sweep with this fraction>{source}")
+                 f"bimodal.points=<a sweep with this fraction> demos.episodes={demos_episodes}{source}")
     if image_keys:  # rendered offscreen; a shard of image episodes is held in memory while it is rolled out
         cameras = ",".join(key[: -len("_image")] for key in image_keys)
         build = f"MUJOCO_GL=egl {build} images.enabled=true 'images.cameras=[{cameras}]' chunk_episodes=10"
@@ -549,4 +550,32 @@ def cell_datasets(
     if missing:
         raise FileNotFoundError(f"Benchmark cell {task}/{data}/{level}: missing datasets {missing}. "
                                 f"Build them with: {build}")
+    _check_cell_sources(f"{task}/{data}/{level}", paths, data, level, demos_source, demos_episodes, bimodal_episodes)
     return paths
+
+
+def _check_cell_sources(cell: str, paths: dict, data: str, level, demos_source, demos_episodes: int,
+                        bimodal_episodes: int) -> None:
+    """A cell's background was built from its demonstrations: a rung's BC from these very demos
+    (its card's fingerprint, :func:`~torchrl_vfo.data.generation.demos_fingerprint`), a bimodal
+    point's expert half from the same source, after the demonstrations. Raises ``ValueError``
+    naming both otherwise (datasets of other settings share these directory names)."""
+    card = read_card(paths["background"])
+    if data == "sibench" and "demonstrations" in card:  # rungs built before it was recorded: not checked
+        mine = demos_fingerprint({"observations": paths["observations"]}, int(level))
+        if card["demonstrations"] != mine:
+            raise ValueError(
+                f"Benchmark cell {cell}: the rung {paths['background']} was trained on other demonstrations "
+                f"({card['demonstrations'].get('source_policy')}) than the cell's {paths['observations']} "
+                f"({mine.get('source_policy')}): its datasets settings (demos_source, demos_episodes, demos_seed) "
+                "are not those the ladder was built with.")
+    if data == "bimodal" and card.get("expert_episodes"):
+        expert = card.get("source_rollouts", {}).get("expert", {}).get("source_policy")
+        wanted = (f"{demos_source} (episodes {demos_episodes}-{demos_episodes + bimodal_episodes - 1})"
+                  if demos_source else None)
+        from_source = card.get("expert_exploration") == "dataset"
+        if (wanted is not None and expert != wanted) or (wanted is None and from_source):
+            raise ValueError(
+                f"Benchmark cell {cell}: the bimodal point {paths['background']}'s expert half is {expert!r}, "
+                f"where the cell's demonstrations ({demos_source or 'the shipped expert or scripted demos'}, "
+                f"{demos_episodes} episodes) call for {wanted or 'their rollouts'}.")
