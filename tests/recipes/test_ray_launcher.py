@@ -65,21 +65,20 @@ def launch(tmp_path, *overrides, xs="1,2,3"):
     return subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
 
 
-def test_jobs_run_in_the_launching_directory_and_a_failure_leaves_the_others(tmp_path):
-    out = launch(tmp_path, "+hydra.launcher.env_vars.VFO_RAY_TEST=forwarded")
-    # the sweep fails with the failed job's own error, once every job has run
+def test_jobs_run_in_the_launching_directory_and_failures_leave_the_others(tmp_path):
+    """x=2 raises, x=4's worker dies: x=1 and x=3 still run, in the launching directory with
+    the forwarded variable, and hydra.callbacks see every job's end, the lost one's too."""
+    ends = tmp_path / "ends.txt"
+    out = launch(tmp_path, "+hydra.launcher.env_vars.VFO_RAY_TEST=forwarded",
+                 "+hydra.callbacks.record._target_=__main__.Record", f"+hydra.callbacks.record.path={ends}",
+                 xs="1,2,3,4")
+    # the sweep fails with the first failed job's own error, once every job has run
     assert out.returncode != 0 and "job x=2 refuses" in out.stderr
     assert sorted(p.name for p in (tmp_path / "written").iterdir()) == ["x1.txt", "x3.txt"]
     assert (tmp_path / "written" / "x3.txt").read_text() == "forwarded"
-
-
-def test_a_job_whose_worker_dies_fails_alone_and_its_end_is_reported(tmp_path):
-    ends = tmp_path / "ends.txt"
-    out = launch(tmp_path, "+hydra.callbacks.record._target_=__main__.Record",
-                 f"+hydra.callbacks.record.path={ends}", xs="1,3,4")
-    assert out.returncode != 0
-    assert sorted(p.name for p in (tmp_path / "written").iterdir()) == ["x1.txt", "x3.txt"]
-    assert sorted(ends.read_text().split()) == ["1:COMPLETED:0:0:False", "3:COMPLETED:1:1:False", "4:FAILED:2:2:False"]
+    # job number, output directory name, and a task config without its hydra node, as run_job gives
+    assert sorted(ends.read_text().split()) == [
+        "1:COMPLETED:0:0:False", "2:FAILED:1:1:False", "3:COMPLETED:2:2:False", "4:FAILED:3:3:False"]
 
 
 @pytest.mark.parametrize("override, message", [
