@@ -1,7 +1,7 @@
 """The converged grid (docs/benchmark.md), stage by stage, in the order that finishes the
-headline first: the data, then HalfCheetah (SIBench ladder, bimodal sweep, offline SQIL), then
-Hopper, then Walker2d and Ant with the four methods the paper's claims there concern, the
-Appendix D ablations, and the other baselines on Walker2d and Ant.
+headline first: HalfCheetah (its data, then the SIBench ladder, the bimodal sweep, offline
+SQIL), then Hopper, then Walker2d and Ant with the four methods the paper's claims there
+concern, the Appendix D ablations, and the other baselines on Walker2d and Ant.
 
 Every stage is one ``recipes/benchmark.py -m`` sweep (or ``recipes/sibench.py`` for the data)
 into one results directory, so re-running the same command skips every finished cell and
@@ -15,7 +15,8 @@ the committed carry on another machine); commit ``results/<name>/`` as it grows.
 
 ``--steps``: the budget the budget study settled (never below 100k updates: the grid's floor,
 this project's plan). Everything after ``--`` goes to every benchmark sweep (a launcher, a data
-root, ``precision=bf16`` on CPUs with AMX). Evaluation follows the paper's protocol: the
+root, ``precision=bf16`` on CPUs with AMX), but ``sibench:<override>`` goes to the data stages
+alone (``root=`` goes to both). Evaluation follows the paper's protocol: the
 final 1000 episodes of the stochastic policy (the mode on the same episodes beside them), and
 ``--evaluations`` evaluations of 100 episodes during training for the learning curves.
 """
@@ -56,23 +57,29 @@ def _join(values) -> str:
 def stages(levels=LEVELS, bimodal=BIMODAL, ablation_levels=ABLATION_LEVELS) -> list[Stage]:
     """The grid's stages, in the order they run."""
     lv, ab, bi = _join(levels), _join(ablation_levels), _join(bimodal)
-    ladder = f"'ladder.levels=[{_join(sorted(set(levels) | set(ablation_levels)))}]'"
+    ladder = f"ladder.levels=[{_join(sorted(set(levels) | set(ablation_levels)))}]"
 
     def sweep(name, what, task, data, algorithms, level, *extra):
         return Stage(name, what, ("recipes/benchmark.py", "-m", f"task={task}", f"data={data}",
                                   f"algorithm={','.join(algorithms)}", f"level={level}", *extra))
 
-    out = [Stage(f"data_{t.split('-')[0].lower()}", f"{t}: demonstrations, the ladder's rungs, the bimodal sweep",
-                 ("recipes/sibench.py", f"task={t}", ladder, "bimodal.points=5"), sweep=False)
-           for t in ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "Ant-v5")]
-    out += [
+    def data(task):
+        return Stage(f"data_{task.split('-')[0].lower()}", f"{task}: demonstrations, the ladder's rungs, the bimodal sweep",
+                     ("recipes/sibench.py", f"task={task}", ladder, "bimodal.points=5"), sweep=False)
+
+    # each task's data just before its cells (a rung at 50,000 BC steps takes ~20 min of a core)
+    out = [
+        data("HalfCheetah-v5"),
         sweep("hc_sibench", "HalfCheetah SIBench, seven methods (the headline)", "HalfCheetah-v5", "sibench", SEVEN, lv),
         sweep("hc_bimodal", "HalfCheetah bimodal, seven methods", "HalfCheetah-v5", "bimodal", SEVEN, bi),
         sweep("hc_sqil", "HalfCheetah SIBench, offline SQIL with the expert actions", "HalfCheetah-v5", "sibench",
               ("sqil",), lv),
+        data("Hopper-v5"),
         sweep("hopper_sibench", "Hopper SIBench, seven methods", "Hopper-v5", "sibench", SEVEN, lv),
         sweep("hopper_bimodal", "Hopper bimodal, seven methods", "Hopper-v5", "bimodal", SEVEN, bi),
+        data("Walker2d-v5"),
         sweep("walker_sibench", "Walker2d SIBench, VfO-bin, VfO-disc, AWR, BC", "Walker2d-v5", "sibench", FOUR, lv),
+        data("Ant-v5"),
         sweep("ant_sibench", "Ant SIBench, VfO-bin, VfO-disc, AWR, BC", "Ant-v5", "sibench", FOUR, lv),
         sweep("ablation_temperature", "HalfCheetah VfO-bin, temperature (Appendix D)", "HalfCheetah-v5", "sibench",
               ("vfo_bin",), ab, f"loss.temperature={_join(TEMPERATURES)}"),
@@ -114,9 +121,12 @@ def commands(args, passthrough: list[str]) -> list[tuple[Stage, list[str]]]:
                                                            *stage.args[i + 1:])))
         chosen = kept
     shared = common(args.name, args.steps, args.seeds, args.evaluations)
+    sweeps = [a for a in passthrough if not a.startswith("sibench:")]
+    data = [a for a in passthrough if a.split("=")[0] == "root"] + [
+        a[len("sibench:"):] for a in passthrough if a.startswith("sibench:")]
     out = []
     for stage in chosen:
-        extra = [*shared, *passthrough] if stage.sweep else [a for a in passthrough if a.split("=")[0] == "root"]
+        extra = [*shared, *sweeps] if stage.sweep else data
         out.append((stage, [sys.executable, *stage.args, *extra]))
     return out
 

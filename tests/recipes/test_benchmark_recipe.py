@@ -363,7 +363,7 @@ def test_an_unset_demos_source_leaves_the_cells_digests_as_before(data_root):
     assert benchmark.cell_settings(other, spec, paths)[0] != benchmark.cell_settings(cfg, spec, paths)[0]
 
 
-def test_converged_grid_plans_the_headline_first_and_resumes(tmp_path, data_root):
+def test_converged_grid_plans_the_headline_first_and_resumes(tmp_path, tiny_experts):
     script = ROOT / "benchmarks" / "converged_grid.py"
 
     def grid(*args):
@@ -372,8 +372,8 @@ def test_converged_grid_plans_the_headline_first_and_resumes(tmp_path, data_root
     plan = grid("--steps", "300000", "--dry-run")
     assert plan.returncode == 0, plan.stderr[-3000:]
     names = [line.split("] ")[1].split(":")[0] for line in plan.stdout.splitlines() if line.startswith("[")]
-    assert names[:4] == ["data_halfcheetah", "data_hopper", "data_walker2d", "data_ant"]
-    assert names[4:8] == ["hc_sibench", "hc_bimodal", "hc_sqil", "hopper_sibench"] and len(names) == 15
+    assert names[:6] == ["data_halfcheetah", "hc_sibench", "hc_bimodal", "hc_sqil", "data_hopper", "hopper_sibench"]
+    assert len(names) == 15 and names[-2:] == ["walker_others", "ant_others"]
     headline = plan.stdout.split("hc_sibench:")[1].splitlines()[1]
     for part in ("algorithm=vfo_bin,vfo_disc,awr,bc,bco,smodice,dilo", "level=1,2,5,20,100", "seed=0,1,2,3,4",
                  "optim.steps=300000", "eval.every=37500", "eval.final_episodes=1000", "name=converged",
@@ -383,11 +383,14 @@ def test_converged_grid_plans_the_headline_first_and_resumes(tmp_path, data_root
     floor = grid("--steps", "20000", "--dry-run")
     assert floor.returncode != 0 and "runs at least 100000 updates, 3 seeds and 8 evaluations" in floor.stderr
     assert "unknown; the stages are" in grid("--steps", "300000", "--stage", "nope", "--dry-run").stderr
-    # a real (tiny) stage, twice: the second run skips every cell
+    # a task's data and its stage for real (tiny), twice: the second run skips every cell
     results = tmp_path / "results"
+    data = [f"sibench:{o}" for o in TINY_DATA if not o.startswith(("task=", "ladder.levels="))]
     tiny = ["--below-floor", "--steps", "4", "--seeds", "1", "--evaluations", "2", "--levels", "1", "2",
-            "--stage", "hopper_sibench", "--algorithms", "bc", "vfo_bin", "--",
-            f"root={data_root}", f"results_dir={results}", "datasets.demos_episodes=3", "datasets.ladder_episodes=3",
+            "--ablation-levels", "2", "--stage", "data_hopper", "--stage", "hopper_sibench",
+            "--algorithms", "bc", "vfo_bin", "--", f"root={tmp_path / 'data'}", *data,
+            f"sibench:expert_dir={tiny_experts}", f"sibench:hydra.run.dir={tmp_path / 'hydra'}",
+            f"results_dir={results}", "datasets.demos_episodes=3", "datasets.ladder_episodes=3",
             "network.num_cells=[8]", "optim.batch_size=8", "eval.episodes=2", "eval.final_episodes=2",
             "eval.num_envs=2", "discriminator.steps=2", "bco.pretrain_steps=2"]
     first = grid(*tiny)
