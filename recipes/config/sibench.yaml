@@ -1,7 +1,7 @@
 # SIBench (paper Section 4.1): expert demos + a ladder of BC policies trained on d demos, each
 # rolled out into a background dataset, + the bimodal expert/random mixtures.
-# Defaults build one task's ladder in ~2.5 h of one core, nearly all of it BC at 50,000 steps per rung
-# (~22 min each: 1,308 s measured on PickPlaceCan, docs/robosuite.md); ladder.bc_steps=5000: minutes. The paper's scale is
+# Defaults build one task's ladder in ~2.5-3 h of one core, nearly all of it BC at 50,000 steps per rung
+# (~24 min each, docs/sibench.md); ladder.bc_steps=5000: minutes. The paper's scale is
 # demos.episodes=1000 ladder.levels=[1,2,5,10,20,50,100,200,500,1000] ladder.episodes=1000
 # bimodal.episodes=1000 (README: measured time and disk size).
 # a task name, "all" (HalfCheetah, Hopper, Walker2d, Ant v5) or "robomimic" (Lift, PickPlaceCan,
