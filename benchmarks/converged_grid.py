@@ -131,6 +131,18 @@ def commands(args, passthrough: list[str]) -> list[tuple[Stage, list[str]]]:
     return out
 
 
+def runs(stage: Stage, seeds: int) -> int:
+    """How many runs (cells x seeds) a sweep stage trains: the product of its swept values."""
+    if not stage.sweep:
+        return 0
+    count = seeds
+    for arg in stage.args:
+        key, _, value = arg.partition("=")
+        if key in ("algorithm", "level", "loss.temperature", "loss.alpha"):
+            count *= len(value.split(","))
+    return count
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     passthrough = argv[argv.index("--") + 1:] if "--" in argv else []
@@ -156,9 +168,13 @@ def main(argv=None) -> int:
     if args.steps < 1 or args.seeds < 1 or args.evaluations < 1:
         parser.error("--steps, --seeds and --evaluations must be positive")
     plan = commands(args, passthrough)
+    total = sum(runs(stage, args.seeds) for stage, _ in plan)
+    print(f"{len(plan)} stages, {total} runs of {args.steps} updates "
+          "(python benchmarks/grid_cost.py measures the core-hours per run)", flush=True)
     for i, (stage, cmd) in enumerate(plan, 1):
         shown = shlex.join(["python", *cmd[1:]])
-        print(f"[{i}/{len(plan)}] {stage.name}: {stage.what}\n    {shown}", flush=True)
+        n = runs(stage, args.seeds)
+        print(f"[{i}/{len(plan)}] {stage.name}: {stage.what}{f' ({n} runs)' if n else ''}\n    {shown}", flush=True)
         if args.dry_run:
             continue
         done = subprocess.run(cmd, cwd=ROOT)

@@ -380,6 +380,9 @@ def test_converged_grid_plans_the_headline_first_and_resumes(tmp_path, tiny_expe
                  "carry_dir=${results_dir}/carry", "stack=seeds"):
         assert part in headline, part
     assert "loss.temperature=0.1,0.3,3,10" in plan.stdout and "level=0,0.25,0.5,0.75" in plan.stdout
+    # 7 x 5 x 5 per ladder, 7 x 4 x 5 per bimodal sweep, SQIL 25, 4 x 5 x 5 twice, 2 x 4 x 3 x 5, 3 x 5 x 5 twice
+    assert "hc_sibench: HalfCheetah SIBench, seven methods (the headline) (175 runs)" in plan.stdout
+    assert plan.stdout.startswith(f"15 stages, {2 * 175 + 2 * 140 + 25 + 2 * 100 + 2 * 60 + 2 * 75} runs of 300000")
     floor = grid("--steps", "20000", "--dry-run")
     assert floor.returncode != 0 and "runs at least 100000 updates, 3 seeds and 8 evaluations" in floor.stderr
     assert "unknown; the stages are" in grid("--steps", "300000", "--stage", "nope", "--dry-run").stderr
