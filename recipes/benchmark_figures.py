@@ -6,7 +6,10 @@ Writes, per data kind (sibench / bimodal): ``<data>_improvement.png`` (the paper
 and 4: improvement over the background return, per task, one curve per algorithm, mean ± std
 over seeds), ``<data>_absolute.png`` (Appendix E) and, where the table holds runs of one
 algorithm at several temperatures or mixing ratios, ``ablation_temperature_<algo>.png`` and
-``ablation_alpha_<algo>.png`` (Appendix D). Prints a markdown table of the aggregated runs.
+``ablation_alpha_<algo>.png`` (Appendix D). Prints a markdown table of the aggregated runs,
+and writes the paper's findings checked on them (``findings.md``, or ``findings_steps<N>.md`` per
+budget; ``--findings`` prints them too: :mod:`torchrl_vfo.evaluation.findings`, each statement reproduced / not reproduced /
+reversed / not measured, with the improvements and standard errors behind it).
 """
 from __future__ import annotations
 
@@ -14,6 +17,7 @@ import argparse
 from pathlib import Path
 
 from torchrl_vfo.evaluation import plot_benchmark
+from torchrl_vfo.evaluation.findings import check_findings, findings_markdown, is_default_run
 from torchrl_vfo.evaluation.results import aggregate, read_runs
 from torchrl_vfo.trainers import ALGORITHMS
 
@@ -49,6 +53,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs_csv")
     parser.add_argument("--out", default=None, help="figure directory (default: beside the table)")
+    parser.add_argument("--findings", action="store_true", help="also print the findings tables")
     args = parser.parse_args()
     rows = read_runs(args.runs_csv)
     if not rows:
@@ -58,7 +63,7 @@ def main() -> None:
     for data in sorted({r["data"] for r in rows}):
         subset = [r for r in rows if r["data"] == data]
         # the main figures compare algorithms at their default temperature / mixing ratio
-        main_rows = [r for r in subset if _is_default(r)] or subset
+        main_rows = [r for r in subset if is_default_run(r)] or subset
         # one figure per training budget: two budgets' seeds never merge into one point
         budgets = sorted({float(r["steps"]) for r in main_rows})
         for steps in budgets:
@@ -76,29 +81,23 @@ def main() -> None:
     print(markdown(rows))
     for path in written:
         print(f"figure: {path}")
+    budgets = sorted({float(r["steps"]) for r in rows if is_default_run(r)})
+    for steps in budgets:
+        name = "findings.md" if len(budgets) == 1 else f"findings_steps{steps:g}.md"
+        table = findings_markdown(check_findings([r for r in rows if float(r["steps"]) == steps]))
+        (out / name).write_text(f"# The paper's findings at {steps:g} updates ({args.runs_csv})\n\n{table}\n")
+        if args.findings:
+            print(f"\n## The paper's findings at {steps:g} updates\n\n{table}")
+        print(f"findings: {out / name}")
 
 
 def ablation_runs(rows: list[dict], algorithm: str, param: str) -> list[dict]:
     """The runs of ``algorithm`` for an ablation of ``param`` (``"temperature"`` or ``"alpha"``):
     one knob at a time, the other one at the algorithm's default, on the tasks where ``param``
     was varied."""
-    runs = [r for r in rows if r["algorithm"] == algorithm and _is_default(r, ignore=param)]
-    varied = {r["task"] for r in runs if not _is_default(r)}
+    runs = [r for r in rows if r["algorithm"] == algorithm and is_default_run(r, ignore=param)]
+    varied = {r["task"] for r in runs if not is_default_run(r)}
     return [r for r in runs if r["task"] in varied]
-
-
-def _is_default(row: dict, ignore: str | None = None) -> bool:
-    """Whether a run used its algorithm's default mixing ratio and temperature 1 (``ignore``:
-    the one of the two that an ablation varies)."""
-    spec = ALGORITHMS.get(row["algorithm"])
-    if spec is None:
-        return True
-    alpha = 1.0 if spec.background_only else spec.default_alpha
-    ok_alpha = ignore == "alpha" or abs(float(row["alpha"]) - alpha) < 1e-9
-    # a blank temperature: an algorithm that has none (runs.csv since the settings column)
-    ok_temperature = (ignore == "temperature" or row["temperature"] in ("", None)
-                      or abs(float(row["temperature"]) - 1.0) < 1e-9)
-    return ok_alpha and ok_temperature
 
 
 if __name__ == "__main__":

@@ -52,6 +52,10 @@ def test_grid_runs_in_parallel_skips_finished_cells_and_draws_figures(tmp_path, 
     assert figs.returncode == 0, figs.stderr[-3000:]
     assert "| Hopper-v5 | sibench | 1 | VfO-bin | 1 | 0.5 | 6 | 1 |" in figs.stdout
     assert (results / "sibench_improvement.png").stat().st_size > 0 and (results / "sibench_absolute.png").exists()
+    # the paper's findings on the table (Hopper's only here: every other one is not measured)
+    findings = (results / "findings.md").read_text()
+    assert findings.startswith("# The paper's findings at 6 updates") and "| Hopper: no method improves | **" in findings
+    assert "| HalfCheetah: vfo_bin improves | **not measured** |" in findings and f"findings: {results / 'findings.md'}" in figs.stdout
     # the runs' evaluations during training (steps 3 and 6), once each whatever the re-runs
     curves = read_runs(results / "curves.csv")
     assert len(curves) == 16 and {r["step"] for r in curves} == {3.0, 6.0}

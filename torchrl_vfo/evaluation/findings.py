@@ -1,0 +1,286 @@
+"""The VfO paper's benchmark findings, checked against a ``runs.csv``.
+
+Bloesch et al. (2025), "Value from Observations", Sections 5.1 and 5.2
+(https://arxiv.org/abs/2507.06701), state what the SIBench and bimodal grids show on the D4RL
+tasks. :data:`FINDINGS` holds those statements in the paper's words, each with a check over
+the table's cells at their algorithm's default settings (temperature 1, the default mixing
+ratio) and one budget; :func:`check_findings` gives each a verdict and the numbers behind it.
+
+How a statement becomes a verdict is this project's reading, not the paper's (which states
+them from its figures): per cell (task, data, level, algorithm), the improvement over the
+background's return, mean over seeds with its standard error (the sample std over
+sqrt(seeds)). A difference is *significant* when it exceeds two standard errors (of the
+improvement, or of the difference of two algorithms' improvements, their s.e. combined in
+quadrature). A claim about a task's rungs is **reproduced** when it holds significantly on a
+majority of the rungs and is significantly contradicted on none, **reversed** when it is
+significantly contradicted on a majority, **not reproduced** otherwise, and **not measured**
+when the table lacks the cells (or has one seed, which gives no standard error).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+from torchrl_vfo.evaluation.results import aggregate
+
+REPRODUCED, NOT_REPRODUCED, REVERSED, NOT_MEASURED = "reproduced", "not reproduced", "reversed", "not measured"
+Z = 2.0  # standard errors for a significant difference
+
+
+def is_default_run(row: dict, ignore: str | None = None) -> bool:
+    """Whether a run used its algorithm's default mixing ratio and temperature 1 (``ignore``:
+    the one of the two that an ablation varies); an unknown algorithm counts as default."""
+    from torchrl_vfo.trainers import ALGORITHMS
+
+    spec = ALGORITHMS.get(row["algorithm"])
+    if spec is None:
+        return True
+    alpha = 1.0 if spec.background_only else spec.default_alpha
+    ok_alpha = ignore == "alpha" or abs(float(row["alpha"]) - alpha) < 1e-9
+    # a blank temperature: an algorithm that has none (runs.csv since the settings column)
+    ok_temperature = (ignore == "temperature" or row["temperature"] in ("", None)
+                      or abs(float(row["temperature"]) - 1.0) < 1e-9)
+    return ok_alpha and ok_temperature
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One (task, data, level, algorithm) of the table: the improvement's mean and s.e. over
+    seeds, and the policy's and background's returns."""
+
+    level: float
+    improvement: float
+    se: float
+    seeds: int
+    ret: float
+    background: float
+
+
+class Cells:
+    """The table's default-setting cells, ``cells(task, data, algorithm)`` -> by level."""
+
+    def __init__(self, rows: Sequence[dict]):
+        self._by: dict[tuple, dict[float, Cell]] = {}
+        for s in aggregate([r for r in rows if is_default_run(r)], by=("task", "data", "algorithm", "level")):
+            cell = Cell(float(s["level"]), s["improvement_mean"], s["improvement_se"], s["seeds"],
+                        s["return_mean_mean"], s["background_return_mean"])
+            self._by.setdefault((s["task"], s["data"], s["algorithm"]), {})[cell.level] = cell
+
+    def __call__(self, task: str, data: str, algorithm: str) -> dict[float, Cell]:
+        return self._by.get((task, data, algorithm), {})
+
+
+def _measured(cell: Cell | None) -> bool:
+    return cell is not None and cell.seeds > 1 and not math.isnan(cell.se)
+
+
+def _tally(signs: list[int]) -> str:
+    """+1 significantly for the claim, -1 significantly against it, 0 neither, one per rung."""
+    if not signs:
+        return NOT_MEASURED
+    majority = len(signs) // 2 + 1
+    if signs.count(1) >= majority and -1 not in signs:
+        return REPRODUCED
+    if signs.count(-1) >= majority:
+        return REVERSED
+    return NOT_REPRODUCED
+
+
+def _sign(value: float, se: float) -> int:
+    return 1 if value > Z * se else (-1 if value < -Z * se else 0)
+
+
+def _fmt(level: float, value: float, se: float) -> str:
+    return f"{level:g}: {value:+.0f} ± {se:.0f}"
+
+
+def improves(task: str, data: str, algorithm: str) -> Callable[[Cells], tuple[str, str]]:
+    """``algorithm`` improves significantly on its background on the task's rungs."""
+    def check(cells: Cells):
+        mine = {lv: c for lv, c in cells(task, data, algorithm).items() if _measured(c)}
+        signs = [_sign(c.improvement, c.se) for c in mine.values()]
+        return _tally(signs), "; ".join(_fmt(lv, c.improvement, c.se) for lv, c in sorted(mine.items()))
+    return check
+
+
+def compares(task: str, data: str, a: str, b: str, relation: str) -> Callable[[Cells], tuple[str, str]]:
+    """``a``'s improvement against ``b``'s, rung by rung: ``relation`` ``"better"`` (a > b),
+    ``"not_worse"`` (a not significantly below b: "close to", "on par") or ``"worse"`` (a < b)."""
+    def check(cells: Cells):
+        ca, cb = cells(task, data, a), cells(task, data, b)
+        signs, parts = [], []
+        for lv in sorted(set(ca) & set(cb)):
+            if not (_measured(ca[lv]) and _measured(cb[lv])):
+                continue
+            diff, se = ca[lv].improvement - cb[lv].improvement, math.hypot(ca[lv].se, cb[lv].se)
+            s = _sign(diff, se)
+            if relation == "better":
+                signs.append(s)
+            elif relation == "worse":
+                signs.append(-s)
+            else:  # not_worse: for the claim unless significantly below
+                signs.append(-1 if s < 0 else 1)
+            parts.append(_fmt(lv, diff, se))
+        return _tally(signs), f"{a} − {b}: " + "; ".join(parts) if parts else ""
+    return check
+
+
+def at_most_scattered(task: str, data: str, algorithm: str) -> Callable[[Cells], tuple[str, str]]:
+    """``algorithm`` improves significantly on at most a third of the rungs ("only improving
+    on the data on scattered occasions"); reversed when it does on a majority."""
+    def check(cells: Cells):
+        mine = {lv: c for lv, c in cells(task, data, algorithm).items() if _measured(c)}
+        if not mine:
+            return NOT_MEASURED, ""
+        ups = sum(_sign(c.improvement, c.se) > 0 for c in mine.values())
+        verdict = (REPRODUCED if ups <= len(mine) / 3 else REVERSED if ups > len(mine) / 2 else NOT_REPRODUCED)
+        return verdict, f"{ups} of {len(mine)} rungs significantly above the data: " + "; ".join(
+            _fmt(lv, c.improvement, c.se) for lv, c in sorted(mine.items()))
+    return check
+
+
+def none_improves(task: str, data: str, algorithms: Sequence[str]) -> Callable[[Cells], tuple[str, str]]:
+    """No algorithm improves significantly on a majority of the task's rungs ("all methods
+    underperform"); reversed when one does."""
+    def check(cells: Cells):
+        verdicts, parts = [], []
+        for algorithm in algorithms:
+            verdict, evidence = improves(task, data, algorithm)(cells)
+            if verdict != NOT_MEASURED:
+                verdicts.append(verdict)
+                parts.append(f"{algorithm}: {evidence}")
+        if not verdicts:
+            return NOT_MEASURED, ""
+        return (REVERSED if REPRODUCED in verdicts else REPRODUCED), " | ".join(parts)
+    return check
+
+
+def low_fraction_gain(task: str, a: Sequence[str], b: Sequence[str]) -> Callable[[Cells], tuple[str, str]]:
+    """On the bimodal sweep's lowest expert fractions above 0 (the lower half of the points),
+    every algorithm of ``a`` improves significantly more than every one of ``b`` (``b`` empty:
+    significantly above the data)."""
+    def check(cells: Cells):
+        levels = sorted({lv for alg in a for lv in cells(task, "bimodal", alg) if 0 < lv < 1})
+        low = levels[: max(1, (len(levels) + 1) // 2)]
+        signs, parts = [], []
+        for lv in low:
+            for alg in a:
+                ca = cells(task, "bimodal", alg).get(lv)
+                if not _measured(ca):
+                    continue
+                if not b:
+                    signs.append(_sign(ca.improvement, ca.se))
+                    parts.append(f"{alg} {_fmt(lv, ca.improvement, ca.se)}")
+                for other in b:
+                    cb = cells(task, "bimodal", other).get(lv)
+                    if _measured(cb):
+                        diff, se = ca.improvement - cb.improvement, math.hypot(ca.se, cb.se)
+                        signs.append(_sign(diff, se))
+                        parts.append(f"{alg} − {other} {_fmt(lv, diff, se)}")
+        return _tally(signs), "; ".join(parts)
+    return check
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One statement of the paper, in its words, with the check that reads it off the table."""
+
+    key: str
+    paper: str
+    check: Callable[[Cells], tuple[str, str]]
+
+
+LOCOMOTION = ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "Ant-v5")
+SEVEN = ("vfo_bin", "vfo_disc", "awr", "bc", "bco", "smodice", "dilo")
+_SIBENCH_CLAIM = ("Both VfO-bin and VfO-disc perform well on the Ant and HalfCheetah tasks, getting close to "
+                  "the oracle AWR performance across the full spectrum of background data.")
+
+
+def _findings() -> tuple[Finding, ...]:
+    out = []
+    for task in ("HalfCheetah-v5", "Ant-v5"):
+        short = task.split("-")[0]
+        for algo in ("vfo_bin", "vfo_disc"):
+            out.append(Finding(f"{short}: {algo} improves", _SIBENCH_CLAIM, improves(task, "sibench", algo)))
+            out.append(Finding(f"{short}: {algo} close to AWR", _SIBENCH_CLAIM,
+                               compares(task, "sibench", algo, "awr", "not_worse")))
+    out += [
+        Finding("Hopper: no method improves", "All methods underperform on the Hopper task.",
+                none_improves("Hopper-v5", "sibench", SEVEN)),
+        Finding("Walker2d: vfo_disc on par with AWR", "On Walker2D, VfO-disc performs on par with AWR and better "
+                "than VfO-bin.", compares("Walker2d-v5", "sibench", "vfo_disc", "awr", "not_worse")),
+        Finding("Walker2d: vfo_disc better than vfo_bin", "On Walker2D, VfO-disc performs on par with AWR and "
+                "better than VfO-bin.", compares("Walker2d-v5", "sibench", "vfo_disc", "vfo_bin", "better")),
+    ]
+    for task in LOCOMOTION:
+        for algo in ("smodice", "dilo"):
+            out.append(Finding(f"{task.split('-')[0]}: {algo} improves at most on scattered rungs",
+                               "SMODICE and DILO perform poorly in comparison on all tasks, only improving on the "
+                               "data on scattered occasions.", at_most_scattered(task, "sibench", algo)))
+    for task in ("HalfCheetah-v5", "Hopper-v5"):
+        short = task.split("-")[0]
+        out.append(Finding(f"{short} bimodal: smodice and dilo improve with few expert episodes",
+                           "DILO and SMODICE exhibit strong improvement, particularly when the data is composed of "
+                           "relatively few expert demonstrations.", low_fraction_gain(task, ("smodice", "dilo"), ())))
+        out.append(Finding(f"{short} bimodal: BC above VfO-bin and VfO-disc",
+                           "VfO-bin and VfO-disc underperform when compared to BC.",
+                           compares_all(task, "bimodal", "bc", ("vfo_bin", "vfo_disc"))))
+    return tuple(out)
+
+
+def compares_all(task: str, data: str, a: str, others: Sequence[str]) -> Callable[[Cells], tuple[str, str]]:
+    """``a`` significantly better than each of ``others``, tallied over every (rung, other) pair."""
+    def check(cells: Cells):
+        signs, parts = [], []
+        for other in others:
+            ca, cb = cells(task, data, a), cells(task, data, other)
+            shown = []
+            for lv in sorted(set(ca) & set(cb)):
+                if _measured(ca[lv]) and _measured(cb[lv]):
+                    diff, se = ca[lv].improvement - cb[lv].improvement, math.hypot(ca[lv].se, cb[lv].se)
+                    signs.append(_sign(diff, se))
+                    shown.append(_fmt(lv, diff, se))
+            if shown:
+                parts.append(f"{a} − {other}: " + "; ".join(shown))
+        return _tally(signs), " | ".join(parts)
+    return check
+
+
+FINDINGS = _findings()
+
+
+def check_findings(rows: Sequence[dict], findings: Sequence[Finding] = FINDINGS) -> list[dict]:
+    """Each finding's verdict on ``rows`` (a ``runs.csv``'s, one budget: rows of several
+    ``steps`` are refused) with its evidence: ``{"finding", "paper", "verdict", "evidence"}``.
+
+    Examples:
+        >>> from torchrl_vfo.evaluation.findings import check_findings
+        >>> rows = [{"task": "HalfCheetah-v5", "data": "sibench", "algorithm": a, "level": float(d), "seed": s,
+        ...          "temperature": 1.0, "alpha": 0.5 if a == "vfo_bin" else 1.0, "steps": 1000.0,
+        ...          "return_mean": 100.0 + gain + s, "background_return": 100.0, "improvement": gain + s}
+        ...         for a, gain in (("vfo_bin", 300.0), ("awr", 320.0)) for d in (1, 5, 20) for s in (0, 1, 2)]
+        >>> [(f["finding"], f["verdict"]) for f in check_findings(rows)][:2]
+        [('HalfCheetah: vfo_bin improves', 'reproduced'), ('HalfCheetah: vfo_bin close to AWR', 'reversed')]
+    """
+    budgets = {float(r["steps"]) for r in rows if is_default_run(r)}
+    if len(budgets) > 1:
+        raise ValueError(f"The table holds runs of {sorted(budgets)} updates: check one budget at a time.")
+    cells = Cells(rows)
+    out = []
+    for f in findings:
+        verdict, evidence = f.check(cells)
+        out.append({"finding": f.key, "paper": f.paper, "verdict": verdict if evidence else NOT_MEASURED,
+                    "evidence": evidence})
+    return out
+
+
+def findings_markdown(results: Sequence[dict]) -> str:
+    """The findings as a markdown table (the paper's words once per statement)."""
+    lines = ["| finding | verdict | improvement ± s.e. by level (or the difference) | the paper |", "|---|---|---|---|"]
+    seen = set()
+    for r in results:
+        paper = "〃" if r["paper"] in seen else r["paper"]
+        seen.add(r["paper"])
+        lines.append(f"| {r['finding']} | **{r['verdict']}** | {r['evidence'] or '—'} | {paper} |")
+    return "\n".join(lines)
