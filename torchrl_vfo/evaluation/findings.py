@@ -95,6 +95,13 @@ def _fmt(level: float, value: float, se: float) -> str:
     return f"{level:g}: {value:+.0f} ± {se:.0f}"
 
 
+def _differences(ca: dict[float, Cell], cb: dict[float, Cell]):
+    """``(level, a's improvement - b's, its s.e.)`` on the rungs both measured."""
+    for lv in sorted(set(ca) & set(cb)):
+        if _measured(ca[lv]) and _measured(cb[lv]):
+            yield lv, ca[lv].improvement - cb[lv].improvement, math.hypot(ca[lv].se, cb[lv].se)
+
+
 def improves(task: str, data: str, algorithm: str) -> Callable[[Cells], tuple[str, str]]:
     """``algorithm`` improves significantly on its background on the task's rungs."""
     def check(cells: Cells):
@@ -108,12 +115,8 @@ def compares(task: str, data: str, a: str, b: str, relation: str) -> Callable[[C
     """``a``'s improvement against ``b``'s, rung by rung: ``relation`` ``"better"`` (a > b),
     ``"not_worse"`` (a not significantly below b: "close to", "on par") or ``"worse"`` (a < b)."""
     def check(cells: Cells):
-        ca, cb = cells(task, data, a), cells(task, data, b)
         signs, parts = [], []
-        for lv in sorted(set(ca) & set(cb)):
-            if not (_measured(ca[lv]) and _measured(cb[lv])):
-                continue
-            diff, se = ca[lv].improvement - cb[lv].improvement, math.hypot(ca[lv].se, cb[lv].se)
+        for lv, diff, se in _differences(cells(task, data, a), cells(task, data, b)):
             s = _sign(diff, se)
             if relation == "better":
                 signs.append(s)
@@ -234,13 +237,10 @@ def compares_all(task: str, data: str, a: str, others: Sequence[str]) -> Callabl
     def check(cells: Cells):
         signs, parts = [], []
         for other in others:
-            ca, cb = cells(task, data, a), cells(task, data, other)
             shown = []
-            for lv in sorted(set(ca) & set(cb)):
-                if _measured(ca[lv]) and _measured(cb[lv]):
-                    diff, se = ca[lv].improvement - cb[lv].improvement, math.hypot(ca[lv].se, cb[lv].se)
-                    signs.append(_sign(diff, se))
-                    shown.append(_fmt(lv, diff, se))
+            for lv, diff, se in _differences(cells(task, data, a), cells(task, data, other)):
+                signs.append(_sign(diff, se))
+                shown.append(_fmt(lv, diff, se))
             if shown:
                 parts.append(f"{a} − {other}: " + "; ".join(shown))
         return _tally(signs), " | ".join(parts)
