@@ -16,12 +16,16 @@ TINY_DATA = ["task=Hopper-v5", "demos.episodes=3", "ladder.levels=[1,2]", "ladde
              "num_envs=2"]
 
 
+def tiny_run_overrides() -> list[str]:
+    return ["task=Hopper-v5", "datasets.demos_episodes=3", "datasets.ladder_episodes=3", "datasets.bimodal_episodes=2",
+            "network.num_cells=[8]", "optim.steps=6", "optim.batch_size=8", "eval.every=3", "eval.episodes=2",
+            "eval.final_episodes=2", "eval.num_envs=2", "discriminator.steps=2", "bco.pretrain_steps=2",
+            "checkpoint.every=3"]
+
+
 def tiny_run(root, results, *overrides, multirun=True):
     cmd = [sys.executable, str(ROOT / "recipes" / "benchmark.py"), *(["-m"] if multirun else []),
-           f"root={root}", f"results_dir={results}", "task=Hopper-v5", "datasets.demos_episodes=3",
-           "datasets.ladder_episodes=3", "datasets.bimodal_episodes=2", "network.num_cells=[8]",
-           "optim.steps=6", "optim.batch_size=8", "eval.every=3", "eval.episodes=2", "eval.final_episodes=2",
-           "eval.num_envs=2", "discriminator.steps=2", "bco.pretrain_steps=2", "checkpoint.every=3", *overrides]
+           f"root={root}", f"results_dir={results}", *tiny_run_overrides(), *overrides]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=900, cwd=ROOT)
 
 
@@ -165,7 +169,7 @@ def test_a_killed_cell_continues_on_another_machine_from_its_carry(tmp_path, dat
     assert all(torch.equal(kept[k], v) for k, v in disc.items() if isinstance(v, torch.Tensor))
 
 
-@pytest.mark.parametrize("override,message", [
+BAD_GRIDS = [
     ("algorithm=vfo_bin,gail", "algorithm='gail': expected one of the benchmark's algorithms"),
     ("level=1,7", "missing datasets"),
     ("task=Pong-v5", "task='Pong-v5': expected a known task"),
@@ -175,12 +179,32 @@ def test_a_killed_cell_continues_on_another_machine_from_its_carry(tmp_path, dat
     ("precision=bf16 seed=0,1 stack=false", "precision=bf16 is the stacked jobs' precision"),
     ("datasets.demos_robomimic_obs_keys=[object]", "observation keys are chosen for a robomimic:<file> source only"),
     ("datasets.demos_source=robomimic:x.hdf5", "missing datasets"),
-])
-def test_bad_grid_fails_before_any_run(tmp_path, data_root, override, message):
+]
+
+
+def test_a_bad_grid_fails_before_any_run(tmp_path, data_root):
+    """The command itself: a grid with a bad cell exits naming it, and nothing is written."""
     results = tmp_path / "results"
-    out = tiny_run(data_root, results, *override.split())
-    assert out.returncode != 0 and message in out.stderr and "nothing was run" in out.stderr
+    out = tiny_run(data_root, results, "level=1,7")
+    assert out.returncode != 0 and "missing datasets" in out.stderr and "nothing was run" in out.stderr
+    # the missing rung is named, with the command that builds it
+    assert "Hopper-v5/sibench/7" in out.stderr and "'ladder.levels=[7]'" in out.stderr
     assert not (results / "runs.csv").exists() and not (results / "runs").exists()
+
+
+@pytest.mark.parametrize("override,message", BAD_GRIDS)
+def test_bad_grids_are_refused_by_the_launching_checks(tmp_path, data_root, override, message):
+    """Each kind of bad grid, through the checks recipes/benchmark.py's ``__main__`` runs before
+    Hydra launches a job (in this process: the command above shows they are what it runs)."""
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import utils
+
+    results = tmp_path / "results"
+    argv = ["-m", f"root={data_root}", f"results_dir={results}", *tiny_run_overrides(), *override.split()]
+    with pytest.raises(SystemExit) as refused:
+        utils.check_benchmark_grid(utils.group_seed_sweep(argv), ROOT / "recipes" / "config")
+    assert message in str(refused.value) and "nothing was run" in str(refused.value)
+    assert not results.exists()
 
 
 def test_cluster_launcher_runs_locally(tmp_path, data_root):

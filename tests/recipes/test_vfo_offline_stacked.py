@@ -31,6 +31,8 @@ def test_seeds_train_stacked_in_one_process_and_each_resumes_alone(tmp_path, tin
     assert "2 seeds: policy return" in proc.stdout
     rows = [r["return_mean"] for r in group["runs"]]
     assert rows[0] != rows[1], "two seeds, two policies"
+    if reward == "env":  # resuming does not depend on the reward (bin and disc resume below)
+        return
     # the job resumes from its own checkpoint ...
     run(tmp_path, tiny_experts, "env.seeds=[3,5]", "optim.steps=15", "eval.every=5", f"loss.reward={reward}")
     res = json.loads((out / "seed_5" / "results.json").read_text())
@@ -56,9 +58,9 @@ def test_stacked_bf16_and_one_seed_stacked(tmp_path, tiny_experts):
 
 def test_a_one_seed_run_is_its_seed_of_a_stacked_job(tmp_path, tiny_experts):
     """A one-seed run draws the batches its seed draws in a stacked job, from the same initial
-    weights: env.seed=5, env.seeds=[5] and env.seeds=[3,5]'s seed 5 train the same run (to the
-    rounding of the stacked engine's batched GEMMs), and a stacked run exported at step 6 goes on
-    as a one-seed run on its own stream (the exported checkpoint holds it)."""
+    weights: env.seed=5 and env.seeds=[3,5]'s seed 5 train the same run (to the rounding of the
+    stacked engine's batched GEMMs), and env.seeds=[5] exported at step 6 goes on as a one-seed
+    run on its own stream (the exported checkpoint holds it) to that same run."""
     from torchrl_vfo.checkpoint import load_checkpoint
 
     def actor(path):
@@ -67,12 +69,11 @@ def test_a_one_seed_run_is_its_seed_of_a_stacked_job(tmp_path, tiny_experts):
 
     common = ("optim.steps=12", "eval.every=6")
     run(tmp_path, tiny_experts, "env.seed=5", *common, out="single")
-    run(tmp_path, tiny_experts, "env.seeds=[5]", *common, out="k1")
     run(tmp_path, tiny_experts, "env.seeds=[3,5]", *common, out="k2")
     run(tmp_path, tiny_experts, "env.seeds=[5]", "optim.steps=6", "eval.every=6", out="half")
     run(tmp_path, tiny_experts, "env.seed=5", *common, out="half/seed_5")
     ref = actor(tmp_path / "single" / "checkpoint.pt")
-    for other in ("k1/seed_5", "k2/seed_5", "half/seed_5"):
+    for other in ("k2/seed_5", "half/seed_5"):
         torch.testing.assert_close(actor(tmp_path / other / "checkpoint.pt"), ref, atol=1e-6, rtol=1e-5, msg=other)
     seed_3 = actor(tmp_path / "k2" / "seed_3" / "checkpoint.pt")
     assert any(not torch.allclose(seed_3[k], ref[k], atol=1e-4) for k in ref), "another seed, another run"
