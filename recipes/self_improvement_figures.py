@@ -32,11 +32,13 @@ def main(argv: list[str]) -> None:
     plot_self_improvement(rows, out, labels={k: v.label for k, v in ALGORITHMS.items()})
     groups = defaultdict(list)
     for r in rows:
-        groups[(r["task"], r["algorithm"], int(r["iteration"]))].append(r["policy_return_mean"])
-    print("| task | algorithm | iteration | seeds | policy return |\n|---|---|---|---|---|")
-    for (task, algorithm, k), values in sorted(groups.items()):
-        print(f"| {task} | {algorithm} | {k} | {len(values)} | {np.mean(values):.1f} ± {np.std(values):.1f} |")
-    print("\n| task | algorithm | seeds | seed data | iteration 0 − data (proxy) | last iteration | "
+        groups[(r["task"], r["algorithm"], r.get("seed_data", ""), r.get("init", ""), int(r["iteration"]))].append(
+            r["policy_return_mean"])
+    print("| task | algorithm | seed data | init | iteration | seeds | policy return |\n|---|---|---|---|---|---|---|")
+    for (task, algorithm, seed_data, init, k), values in sorted(groups.items()):
+        print(f"| {task} | {algorithm} | {seed_data} | {init} | {k} | {len(values)} | "
+              f"{np.mean(values):.1f} ± {np.std(values):.1f} |")
+    print("\n| task | algorithm | seeds | seed data return | iteration 0 − data (proxy) | last iteration | "
           "last − data | best iteration |\n|---|---|---|---|---|---|---|---|")
     def pm(mean, se):  # one seed has no spread over seeds
         return f"{mean:+.1f} ± {se:.1f}" if np.isfinite(se) else f"{mean:+.1f} (1 seed)"

@@ -76,7 +76,7 @@ def test_every_algorithm_two_iterations_table_cards_figure(tmp_path, data_root):
                            str(results / "iterations.csv"), str(tmp_path / "again.png")],
                           capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert figs.returncode == 0, figs.stderr[-3000:]
-    assert (tmp_path / "again.png").stat().st_size > 0 and "| vfo_bin | 0 |" in figs.stdout
+    assert (tmp_path / "again.png").stat().st_size > 0 and "| vfo_bin | sibench_bc1 | scratch | 0 |" in figs.stdout
     assert "last − data" in figs.stdout and "| Hopper-v5 | vfo_bin | 1 |" in figs.stdout
 
 

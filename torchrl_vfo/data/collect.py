@@ -25,8 +25,10 @@ Every path gives the same layout, that of the SIBench datasets plus the imitatio
 "imitation_reward" | "terminated" | "truncated" | "done")``. ``("next", "reward")`` is the true
 environment reward (as in SIBench data: the AWR oracle reads it, the card's returns are its
 sums); ``("next", "imitation_reward")`` is what the pipeline's ``ObservationRewardTransform``
-wrote, the reward VfO gives these rows offline (background: ``0`` for VfO-bin, ``d(s')`` with a
-discriminator). Episodes are complete: each ends with ``done`` (``terminated``, or
+wrote when they were collected (background: ``0`` for VfO-bin; ``d(s')`` of the collecting
+iteration's discriminator with one, which the next iteration retrains on its own data, so for
+the discriminator algorithms the stored column is a record of the collection, not the reward
+the next iteration trains on). Episodes are complete: each ends with ``done`` (``terminated``, or
 ``truncated`` by gymnasium's time limit, 1000 steps for the v5 tasks).
 """
 from __future__ import annotations

@@ -292,7 +292,12 @@ def plot_self_improvement(
     (dashed) and the expert's (dotted) as reference lines; from the rows of a self-improvement
     table (:class:`~torchrl_vfo.trainers.self_improvement.IterationTable`: ``task``,
     ``algorithm``, ``seed``, ``iteration``, ``policy_return_mean``, ``dataset_return``,
-    ``expert_return``). Saved as a PNG.
+    ``expert_return``; ``seed_data`` and ``init`` where given). Saved as a PNG.
+
+    A curve is one (algorithm, seed data, init) loop over the seeds that reached its furthest
+    iteration (:func:`~torchrl_vfo.evaluation.results.self_improvement_curves`), so that every
+    point averages the same seeds; a seed still under way is drawn thin and dashed beside it and
+    counted apart in the legend.
 
     Examples:
         >>> import tempfile
@@ -305,20 +310,29 @@ def plot_self_improvement(
     """
     import numpy as np
 
+    from torchrl_vfo.evaluation.results import self_improvement_curves
+
     plt = _pyplot()
     tasks = sorted({r["task"] for r in rows})
     path, fig, axes = _task_panels(plt, path, tasks, 4.8)
     for ax, task in zip(axes[0], tasks):
         mine = [r for r in rows if r["task"] == task]
-        for i, algorithm in enumerate(sorted({r["algorithm"] for r in mine})):
-            runs = [r for r in mine if r["algorithm"] == algorithm]
-            iterations = sorted({int(float(r["iteration"])) for r in runs})
-            per = [[float(r["policy_return_mean"]) for r in runs if int(float(r["iteration"])) == k] for k in iterations]
-            mean, std = np.array([np.mean(p) for p in per]), np.array([np.std(p) for p in per])
-            seeds = len({r["seed"] for r in runs})
-            ax.plot(iterations, mean, marker="o", color=f"C{i}",
-                    label=f"{(labels or {}).get(algorithm, algorithm)} ({seeds} seed{'s' * (seeds > 1)})")
-            ax.fill_between(iterations, mean - std, mean + std, color=f"C{i}", alpha=0.2)
+        curves = self_improvement_curves(mine)
+        several = len(curves) > len({c["algorithm"] for c in curves})  # one algorithm from two seed datasets or inits
+        for i, c in enumerate(curves):
+            label = (labels or {}).get(c["algorithm"], c["algorithm"])
+            if several:
+                label += f" [{', '.join(x for x in (c['seed_data'], c['init']) if x)}]"
+            n = len(c["seeds"])
+            label += f" ({n} seed{'s' * (n != 1)}" + (f"; {len(c['running'])} under way)" if c["running"] else ")")
+            if n:
+                mean, std = np.array(c["mean"]), np.array(c["std"])
+                ax.plot(c["iterations"], mean, marker="o", color=f"C{i}", label=label)
+                ax.fill_between(c["iterations"], mean - std, mean + std, color=f"C{i}", alpha=0.2)
+            for j, its in enumerate(c["running"]):  # a seed under way: its own thin line
+                ks = sorted(its)
+                ax.plot(ks, [its[k] for k in ks], color=f"C{i}", lw=0.8, ls="--", marker=".",
+                        label=None if n or j else label)
         seed_data = [float(r["dataset_return"]) for r in mine if int(float(r["iteration"])) == 0]
         experts = [float(r["expert_return"]) for r in mine if r.get("expert_return") not in (None, "")]
         if seed_data:
