@@ -137,7 +137,7 @@ def test_killed_loop_continues_at_its_step(tmp_path, data_root):
 
     step = torch.load(checkpoint, weights_only=True)["step"]
     assert 0 < step < 100000
-    # the re-run shortens the iteration to end soon: other settings, so the record goes first
+    # the re-run shortens the iteration to end soon: other settings, so the record goes first (no row yet)
     (results / "loops" / f"{RUN.format('bc', 0)}.json").unlink()
     out = tiny_loop(data_root, results, "algorithm=bc", f"updates={step + 4}", "checkpoint.every=50")
     assert out.returncode == 0, out.stderr[-4000:]
@@ -183,6 +183,29 @@ def test_defaults_are_valid_and_the_command_refuses_bad_input(tmp_path, data_roo
     out = tiny_loop(data_root, tmp_path / "results", "seed_level=7")  # the real command, before any work
     assert out.returncode != 0 and "missing datasets" in out.stderr, out.stderr[-3000:]
     assert not (tmp_path / "results" / "runs").exists()  # (Hydra's own log directory is there)
+
+
+def test_rows_without_a_settings_record_are_not_mixed_with(tmp_path, data_root):
+    """A loop whose rows are in the table but whose settings are not recorded is refused (what
+    those rows ran with is unknown); the record written, the same settings go on and others are
+    refused, naming them."""
+    import json
+
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import self_improvement
+
+    results = tmp_path / "results"
+    cfg = cfg_with(data_root, results, "algorithm=bc")
+    loop = self_improvement.make_loop(cfg, "bc", 0)
+    loop.table.append({**loop.row_of(0), "dataset_return": 1.0, "policy_return_mean": 2.0})
+    with pytest.raises(ValueError, match=r"has 1 row\(s\) in .*iterations.csv but no record of the settings"):
+        self_improvement.check(cfg)
+    record = results / "loops" / f"{RUN.format('bc', 0)}.json"
+    record.parent.mkdir(parents=True)
+    record.write_text(json.dumps(self_improvement.loop_settings(cfg)))
+    self_improvement.check(cfg)
+    with pytest.raises(ValueError, match=f"updates: {cfg.updates} there, 5 here"):
+        self_improvement.check(cfg_with(data_root, results, "algorithm=bc", "updates=5"))
 
 
 def test_corrupt_iteration_checkpoint_is_refused(tmp_path, data_root):

@@ -176,8 +176,9 @@ class SelfImprovementLoop:
             key (networks, losses, episodes, updates, data, exploration...), JSON-serialisable.
             The first run records them beside the table (``<table dir>/loops/<run_dir name>.json``,
             which travels with the table); a later run of the same loop with other settings is
-            refused, naming them, instead of mixing its iterations with the recorded ones.
-            ``iterations`` is not one of them: a loop can be extended.
+            refused, naming them, instead of mixing its iterations with the recorded ones, and so
+            is a loop whose rows are in the table without a record. ``iterations`` is not one of
+            them: a loop can be extended.
         exploration (str): how each iteration's policy is evaluated; ``collect_exploration``:
             how it collects the next dataset (both ``"random"``, the paper's stochastic policy).
         Everything else: see the attributes.
@@ -267,7 +268,18 @@ class SelfImprovementLoop:
         return self.table.path.parent / "loops" / f"{self.run_dir.name}.json"
 
     def _check_settings(self) -> None:
-        if self.settings is None or not self.settings_path().exists():
+        if self.settings is None:
+            return
+        if not self.settings_path().exists():
+            # rows without a record: nothing says what they were run with, so mixing is refused too
+            loop = self.table.key(self.row_of(0))[:-1]
+            rows = [r for r in self.table.rows() if self.table.key(r)[:-1] == loop]
+            if rows:
+                raise ValueError(
+                    f"The {self.algorithm} seed {self.seed} loop has {len(rows)} row(s) in {self.table.path} but no "
+                    f"record of the settings they were run with ({self.settings_path()}). Write that record (the "
+                    f"JSON of these settings: {json.dumps(self.settings, sort_keys=True)}, changed where the rows' "
+                    "run differed), or remove the loop's rows and run directory to run it again.")
             return
         recorded = load_json(self.settings_path())
         mine = json.loads(json.dumps(self.settings))
@@ -277,8 +289,8 @@ class SelfImprovementLoop:
             raise ValueError(
                 f"The {self.algorithm} seed {self.seed} loop in {self.table.path} was run with other settings "
                 f"({detail}; recorded in {self.settings_path()}). Run these settings into another results "
-                "directory, remove that loop's rows, record and run directory to run it again, or delete the "
-                "record alone to go on with these settings (the finished iterations keep theirs).")
+                "directory, remove that loop's rows, record and run directory to run it again, or write these "
+                "settings into the record to go on with them (the finished iterations keep theirs).")
 
     def _record_settings(self) -> None:
         if self.settings is not None and not self.settings_path().exists():
