@@ -4,7 +4,9 @@ the evaluations during training). Reads the checkpoint only (no lock, the traini
 
 Usage: python results/experts_training/eval_checkpoint.py Walker2d-v5 <output.dir of the run> [--best]
 (a checkpoint file works too, e.g. carry/Walker2d-v5.pt; --best: the actor of the run's best
-training evaluation, the one ``output.policy=best`` exports, instead of its last actor)
+training evaluation, the one ``output.policy=best`` exports, instead of its last actor).
+``shipped`` instead of a run evaluates the expert shipped in the package; ``--sampled`` samples
+the actor instead of taking its mode.
 """
 import json
 import sys
@@ -12,20 +14,26 @@ import sys
 import torch
 
 from torchrl_vfo.checkpoint import load_checkpoint
-from torchrl_vfo.data import evaluate_policy
+from torchrl_vfo.data import evaluate_policy, load_expert
 from torchrl_vfo.trainers.expert import ResumableSAC, SACSettings
 
 task, run_dir, best = sys.argv[1], sys.argv[2], "--best" in sys.argv[3:]
+exploration = "random" if "--sampled" in sys.argv[3:] else "deterministic"
 torch.set_num_threads(1)
-s = SACSettings(task=task, total_frames=10, init_random_frames=0, frames_per_batch=10, checkpoint_every_frames=10)
-t = ResumableSAC(s, "/tmp/eval_unused")
-state = load_checkpoint(run_dir if run_dir.endswith(".pt") else f"{run_dir}/checkpoint.pt")
-t.loss.load_state_dict(state["loss"])
-if best:
-    if state.get("best") is None:
-        sys.exit(f"{run_dir}: no best actor recorded yet (a checkpoint from before best-actor tracking).")
-    t.actor.load_state_dict(state["best"]["actor"])
-res = evaluate_policy(task, t.actor, 20, seed=20_000, exploration="deterministic")
+if run_dir == "shipped":
+    actor, card = load_expert(task)
+    about = {"policy": "shipped", "frames": card.get("frames", card["config"]["collector"]["total_frames"])}
+else:
+    s = SACSettings(task=task, total_frames=10, init_random_frames=0, frames_per_batch=10, checkpoint_every_frames=10)
+    t = ResumableSAC(s, "/tmp/eval_unused")
+    state = load_checkpoint(run_dir if run_dir.endswith(".pt") else f"{run_dir}/checkpoint.pt")
+    t.loss.load_state_dict(state["loss"])
+    if best:
+        if state.get("best") is None:
+            sys.exit(f"{run_dir}: no best actor recorded yet (a checkpoint from before best-actor tracking).")
+        t.actor.load_state_dict(state["best"]["actor"])
+    actor, about = t.actor, {"frames": state["best"]["frames"] if best else state["frames"], "policy": "best" if best else "last"}
+res = evaluate_policy(task, actor, 20, seed=20_000, exploration=exploration)
 r = res.pop("returns")
-print(json.dumps({"frames": state["best"]["frames"] if best else state["frames"], "policy": "best" if best else "last", **{k: v for k, v in res.items() if isinstance(v, (int, float))},
+print(json.dumps({**about, "exploration": exploration, **{k: v for k, v in res.items() if isinstance(v, (int, float))},
                   "min": float(min(r)), "returns": [round(float(x)) for x in r]}))
