@@ -1,4 +1,4 @@
-"""Iterative self-improvement (VfO paper, Section 5.3): the policy of iteration k collects the
+"""Iterative self-improvement (VfO paper, Section 4.6): the policy of iteration k collects the
 data iteration k+1 trains on, starting from a bad SIBench rung; the expert demonstrations
 (observations only) stay the same throughout.
 

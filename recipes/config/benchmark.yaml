@@ -50,7 +50,7 @@ network:
     strides: [4, 2, 1]
     out_features: 64      # features per camera (linear + LayerNorm + tanh after the convolutions)
 loss:
-  alpha: null             # background share; null: the algorithm's default (SQIL 0.9, others 0.5)
+  alpha: null             # background share; null: the algorithm's default (SQIL 0.9, AWR and BC 1.0, others 0.5)
   gamma: 0.99
   temperature: 1.0        # AWR temperature of VfO / AWR / SQIL (paper: 1.0); DILO uses 10
   max_weight: 10.0            # this project's clip of exp(A / lambda): the paper's unclipped weight diverged here (docs/results.md); null: unclipped

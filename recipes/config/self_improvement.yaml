@@ -1,4 +1,4 @@
-# Iterative self-improvement (paper Section 5.3): train on the seed dataset, let the policy collect
+# Iterative self-improvement (paper Section 4.6): train on the seed dataset, let the policy collect
 # the next iteration's dataset, train on that, and so on; one row per iteration in
 # ${table}, one figure of policy return against iteration (recipes/self_improvement.py).
 #   python recipes/self_improvement.py algorithm=vfo_bin seed=0

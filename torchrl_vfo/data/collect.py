@@ -1,6 +1,6 @@
 """Running a policy through a TorchRL env pipeline into a stored dataset (self-improvement).
 
-In the self-improvement loop of the VfO paper (Bloesch et al., 2025, Section 5.3,
+In the self-improvement loop of the VfO paper (Bloesch et al., 2025, Section 4.6,
 https://arxiv.org/abs/2507.06701) the policy of iteration ``k`` collects the background data
 of iteration ``k + 1``. Here it runs in a TorchRL pipeline,
 

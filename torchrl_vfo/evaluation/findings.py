@@ -1,6 +1,6 @@
 """The VfO paper's benchmark findings, checked against a ``runs.csv``.
 
-Bloesch et al. (2025), "Value from Observations", Sections 5.1 and 5.2
+Bloesch et al. (2025), "Value from Observations", Sections 4.3 and 4.4
 (https://arxiv.org/abs/2507.06701), state what the SIBench and bimodal grids show on the D4RL
 tasks. :data:`FINDINGS` holds those statements in the paper's words, each with a check over
 the table's cells at their algorithm's default settings (temperature 1, the default mixing

@@ -1,4 +1,4 @@
-"""Iterative self-improvement (Bloesch et al., 2025, Section 5.3, https://arxiv.org/abs/2507.06701).
+"""Iterative self-improvement (Bloesch et al., 2025, Section 4.6, https://arxiv.org/abs/2507.06701).
 
 "After learning an initial policy from a seed dataset, we collect 1,000 episodes to form a new
 dataset for the next iteration (and then repeat this process in an improvement loop). We
