@@ -295,7 +295,7 @@ def plot_self_improvement(
     ``expert_return``; ``seed_data`` and ``init`` where given). Saved as a PNG.
 
     A curve is one (algorithm, seed data, init) loop over the seeds that reached its furthest
-    iteration (:func:`~torchrl_vfo.evaluation.results.self_improvement_curves`), so that every
+    iteration (:func:`~torchrl_vfo.trainers.self_improvement.self_improvement_curves`), so that every
     point averages the same seeds; a seed still under way is drawn thin and dashed beside it and
     counted apart in the legend.
 
@@ -310,7 +310,7 @@ def plot_self_improvement(
     """
     import numpy as np
 
-    from torchrl_vfo.evaluation.results import self_improvement_curves
+    from torchrl_vfo.trainers.self_improvement import self_improvement_curves
 
     plt = _pyplot()
     tasks = sorted({r["task"] for r in rows})

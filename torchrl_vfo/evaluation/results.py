@@ -282,43 +282,6 @@ def curve_summary(rows: list[dict], column: str = "return_mean") -> list[dict]:
     return out
 
 
-def self_improvement_curves(rows: list[dict]) -> list[dict]:
-    """The curves of a self-improvement table (the rows of
-    :class:`~torchrl_vfo.trainers.self_improvement.IterationTable`), one per loop: ``task``,
-    ``algorithm``, ``seed_data`` and ``init`` (blank where the rows lack them), its ``seeds`` (the
-    seeds that reached its furthest iteration, so that every point averages the same seeds),
-    ``iterations`` (0 to the furthest), the ``mean`` and ``std`` of their policy returns, and
-    ``running``: each other seed's ``{iteration: policy return}`` (a seed still under way).
-
-    Examples:
-        >>> from torchrl_vfo.evaluation.results import self_improvement_curves
-        >>> rows = [{"task": "Hopper-v5", "algorithm": "bc", "seed": s, "iteration": k, "policy_return_mean": 10.0 * k + s}
-        ...         for s, last in ((0, 2), (1, 2), (2, 0)) for k in range(last + 1)]
-        >>> (curve,) = self_improvement_curves(rows)
-        >>> curve["seeds"], curve["iterations"], curve["mean"], curve["running"]
-        ([0, 1], [0, 1, 2], [0.5, 10.5, 20.5], [{0: 2.0}])
-    """
-    loops: dict[tuple, dict] = defaultdict(dict)
-    for r in rows:
-        key = (r["task"], r["algorithm"], r.get("seed_data", ""), r.get("init", ""))
-        loops[key].setdefault(_as_int(r["seed"]), {})[_as_int(r["iteration"])] = float(r["policy_return_mean"])
-    out = []
-    for (task, algorithm, seed_data, init), by_seed in sorted(loops.items()):
-        furthest = max(max(its) for its in by_seed.values())
-        iterations = list(range(furthest + 1))
-        complete = sorted(s for s, its in by_seed.items() if all(k in its for k in iterations))
-        values = np.array([[by_seed[s][k] for k in iterations] for s in complete]).reshape(len(complete), -1)
-        out.append({"task": task, "algorithm": algorithm, "seed_data": seed_data, "init": init, "seeds": complete,
-                    "iterations": iterations, "mean": values.mean(0).tolist() if complete else [],
-                    "std": values.std(0).tolist() if complete else [],
-                    "running": [by_seed[s] for s in sorted(by_seed) if s not in complete]})
-    return out
-
-
-def _as_int(value) -> int:
-    return int(float(value))
-
-
 def plateau_step(steps, mean, se, z: float = 2.0):
     """The first evaluation step from which the curve stops rising: the first step ``s`` that no
     later point exceeds by more than ``z`` standard errors of their difference

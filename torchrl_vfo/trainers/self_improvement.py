@@ -533,6 +533,15 @@ def load_json(path: str | Path) -> dict:
         raise CheckpointError(f"{path} is corrupt ({err}); delete it to evaluate the iteration again.") from err
 
 
+def _by_loop(rows: list[dict]) -> dict[tuple, dict[int, dict[int, dict]]]:
+    """A table's rows as ``{(task, algorithm, seed data, init): {seed: {iteration: row}}}``."""
+    groups: dict[tuple, dict[int, dict[int, dict]]] = {}
+    for r in rows:
+        key = (r["task"], r["algorithm"], r.get("seed_data", ""), r.get("init", ""))
+        groups.setdefault(key, {}).setdefault(int(float(r["seed"])), {})[int(float(r["iteration"]))] = r
+    return groups
+
+
 def summarize_iterations(rows: list[dict]) -> list[dict]:
     """What a self-improvement table says per (task, algorithm, seed data, init): the seed
     data's return, the SIBench improvement at the seed rung (iteration 0's policy return minus
@@ -557,10 +566,7 @@ def summarize_iterations(rows: list[dict]) -> list[dict]:
     """
     import math
 
-    groups: dict[tuple, dict[int, dict[int, dict]]] = {}
-    for r in rows:
-        key = (r["task"], r["algorithm"], r.get("seed_data", ""), r.get("init", ""))
-        groups.setdefault(key, {}).setdefault(int(float(r["seed"])), {})[int(float(r["iteration"]))] = r
+    groups = _by_loop(rows)
 
     def mean_se(values):
         n = len(values)
@@ -595,3 +601,35 @@ def summarize_iterations(rows: list[dict]) -> list[dict]:
 
 
 __all__ = ["INITS", "ITERATION_COLUMNS", "IterationTable", "SelfImprovementLoop", "summarize_iterations"]
+
+
+def self_improvement_curves(rows: list[dict]) -> list[dict]:
+    """The curves of a self-improvement table (the rows of :class:`IterationTable`), one per
+    loop: ``task``, ``algorithm``, ``seed_data`` and ``init`` (blank where the rows lack them),
+    its ``seeds`` (the seeds that reached its furthest iteration, so that every point averages
+    the same seeds), ``iterations`` (0 to the furthest), the ``mean`` and ``std`` of their policy
+    returns, and ``running``: each other seed's ``{iteration: policy return}`` (a seed still
+    under way).
+
+    Examples:
+        >>> from torchrl_vfo.trainers.self_improvement import self_improvement_curves
+        >>> rows = [{"task": "Hopper-v5", "algorithm": "bc", "seed": s, "iteration": k, "policy_return_mean": 10.0 * k + s}
+        ...         for s, last in ((0, 2), (1, 2), (2, 0)) for k in range(last + 1)]
+        >>> (curve,) = self_improvement_curves(rows)
+        >>> curve["seeds"], curve["iterations"], curve["mean"], curve["running"]
+        ([0, 1], [0, 1, 2], [0.5, 10.5, 20.5], [{0: 2.0}])
+    """
+    import math
+
+    out = []
+    for (task, algorithm, seed_data, init), by_seed in sorted(_by_loop(rows).items()):
+        returns = {s: {k: float(r["policy_return_mean"]) for k, r in its.items()} for s, its in by_seed.items()}
+        iterations = list(range(max(max(its) for its in returns.values()) + 1))
+        complete = sorted(s for s, its in returns.items() if all(k in its for k in iterations))
+        columns = [[returns[s][k] for s in complete] for k in iterations] if complete else []
+        mean = [sum(c) / len(c) for c in columns]
+        std = [math.sqrt(sum((v - m) ** 2 for v in c) / len(c)) for c, m in zip(columns, mean)]  # over seeds, ddof 0
+        out.append({"task": task, "algorithm": algorithm, "seed_data": seed_data, "init": init, "seeds": complete,
+                    "iterations": iterations, "mean": mean, "std": std,
+                    "running": [returns[s] for s in sorted(returns) if s not in complete]})
+    return out
