@@ -88,3 +88,35 @@ def test_ablation_runs_are_left_out_and_budgets_are_not_mixed():
         check_findings(rows + longer)
     table = findings_markdown(check_findings(rows))
     assert table.count("\n") == len(FINDINGS) + 1 and "**reversed**" in table and "1: -50 ± 1" in table
+
+
+def test_robomimic_findings():
+    """§4.3's robomimic statement (VfO-bin improves across most tasks, on par with or better than
+    AWR, VfO-disc, SMODICE and DILO worse) and §4.5's (some improvement on Lift's images)."""
+    from torchrl_vfo.envs.robosuite import IMAGE_KEYS, image_tag
+    from torchrl_vfo.evaluation.findings import ROBOMIMIC_IMAGES
+
+    assert ROBOMIMIC_IMAGES == "sibench" + image_tag(IMAGE_KEYS)  # the benchmark's data name of image cells
+    up, flat = {1: 20.0, 5: 15.0, 20: 10.0}, {1: 0.0, 5: 0.5, 20: -0.5}
+    rows = [*rows_of("Lift", "sibench", "vfo_bin", up), *rows_of("PickPlaceCan", "sibench", "vfo_bin", up),
+            *rows_of("NutAssemblySquare", "sibench", "vfo_bin", flat),
+            *rows_of("Lift", "sibench", "awr", {1: 20.5, 5: 14.0, 20: 10.0}),
+            *rows_of("Lift", "sibench", "vfo_disc", flat), *rows_of("Lift", "sibench", "dilo", up)]
+    v = verdicts(rows)
+    assert v["robomimic: vfo_bin improves on most tasks"] == REPRODUCED  # two of three, none reversed
+    assert v["Lift: vfo_bin on par with or better than AWR"] == REPRODUCED
+    assert v["Lift: vfo_disc worse than vfo_bin"] == REPRODUCED
+    assert v["Lift: dilo worse than vfo_bin"] == NOT_REPRODUCED  # level with it
+    assert v["PickPlaceCan: vfo_bin on par with or better than AWR"] == NOT_MEASURED
+    down = rows_of("NutAssemblySquare", "sibench", "vfo_bin", {1: -20.0, 5: -15.0, 20: -10.0})
+    v = verdicts([*rows_of("Lift", "sibench", "vfo_bin", up), *down])
+    assert v["robomimic: vfo_bin improves on most tasks"] == NOT_REPRODUCED  # one of two, one reversed
+    # "some improvement" on the image ladder: one significant rung suffices, one below does not
+    images = [*rows_of("Lift", ROBOMIMIC_IMAGES, "vfo_bin", {1: 0.0, 5: 12.0, 20: 0.5}),
+              *rows_of("Lift", ROBOMIMIC_IMAGES, "awr", {1: 10.0, 5: -12.0, 20: 0.5})]
+    v = verdicts(images)
+    assert v["Lift images: vfo_bin improves somewhere"] == REPRODUCED
+    assert v["Lift images: awr improves somewhere"] == NOT_REPRODUCED
+    below = rows_of("Lift", ROBOMIMIC_IMAGES, "awr", {1: -10.0, 5: -12.0, 20: 0.5})
+    assert verdicts(below)["Lift images: awr improves somewhere"] == REVERSED
+    assert verdicts(below)["Lift images: vfo_bin improves somewhere"] == NOT_MEASURED

@@ -1,8 +1,9 @@
 """The VfO paper's benchmark findings, checked against a ``runs.csv``.
 
-Bloesch et al. (2025), "Value from Observations", Sections 4.3 and 4.4
+Bloesch et al. (2025), "Value from Observations", Sections 4.3 to 4.5
 (https://arxiv.org/abs/2507.06701), state what the SIBench and bimodal grids show on the D4RL
-tasks. :data:`FINDINGS` holds those statements in the paper's words, each with a check over
+tasks, and what SIBench shows on the robomimic tasks, with low-dimensional and image
+observations. :data:`FINDINGS` holds those statements in the paper's words, each with a check over
 the table's cells at their algorithm's default settings (temperature 1, the default mixing
 ratio) and one budget; :func:`check_findings` gives each a verdict and the numbers behind it.
 
@@ -185,6 +186,35 @@ def low_fraction_gain(task: str, a: Sequence[str], b: Sequence[str]) -> Callable
     return check
 
 
+def improves_somewhere(task: str, data: str, algorithm: str) -> Callable[[Cells], tuple[str, str]]:
+    """``algorithm`` improves significantly on at least one rung ("some improvement") and is
+    significantly below the data on none; reversed when it is below on a majority."""
+    def check(cells: Cells):
+        mine = {lv: c for lv, c in cells(task, data, algorithm).items() if _measured(c)}
+        if not mine:
+            return NOT_MEASURED, ""
+        signs = [_sign(c.improvement, c.se) for c in mine.values()]
+        verdict = (REVERSED if signs.count(-1) > len(signs) / 2
+                   else REPRODUCED if 1 in signs and -1 not in signs else NOT_REPRODUCED)
+        return verdict, "; ".join(_fmt(lv, c.improvement, c.se) for lv, c in sorted(mine.items()))
+    return check
+
+
+def most_tasks(checks: dict[str, Callable[[Cells], tuple[str, str]]]) -> Callable[[Cells], tuple[str, str]]:
+    """A claim "across most tasks": each task's check reproduced on a majority of the tasks it
+    measures and reversed on none (``checks``: ``{task: check}``)."""
+    def check(cells: Cells):
+        signs, parts = [], []
+        for task, one in checks.items():
+            verdict, evidence = one(cells)
+            if verdict == NOT_MEASURED or not evidence:
+                continue
+            signs.append(1 if verdict == REPRODUCED else -1 if verdict == REVERSED else 0)
+            parts.append(f"{task}: {verdict}")
+        return _tally(signs), "; ".join(parts)
+    return check
+
+
 @dataclass(frozen=True)
 class Finding:
     """One statement of the paper, in its words, with the check that reads it off the table."""
@@ -198,6 +228,13 @@ LOCOMOTION = ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "Ant-v5")
 SEVEN = ("vfo_bin", "vfo_disc", "awr", "bc", "bco", "smodice", "dilo")
 _SIBENCH_CLAIM = ("Both VfO-bin and VfO-disc perform well on the Ant and HalfCheetah tasks, getting close to "
                   "the oracle AWR performance across the full spectrum of background data.")
+ROBOMIMIC = ("Lift", "PickPlaceCan", "NutAssemblySquare")
+# the benchmark's data name of the image cells (recipes/benchmark.py: "sibench" + the cameras' tag)
+ROBOMIMIC_IMAGES = "sibench_images-agentview-robot0_eye_in_hand"
+_ROBOMIMIC_CLAIM = ("Nevertheless, VfO-bin is able to yield positive improvement across most tasks and performs "
+                    "on par or better than AWR, while VfO-disc, SMODICE, and DILO perform worse.")
+_IMAGES_CLAIM = ("In this difficult setup, with images and human operator based demonstrations, VfO-bin and AWR "
+                 "manage to achieve some improvement on Lift.")
 
 
 def _findings() -> tuple[Finding, ...]:
@@ -229,6 +266,18 @@ def _findings() -> tuple[Finding, ...]:
         out.append(Finding(f"{short} bimodal: BC above VfO-bin and VfO-disc",
                            "VfO-bin and VfO-disc underperform when compared to BC.",
                            compares_all(task, "bimodal", "bc", ("vfo_bin", "vfo_disc"))))
+    # robomimic (success rates: a sparse reward that success ends, so the return is the success)
+    out.append(Finding("robomimic: vfo_bin improves on most tasks", _ROBOMIMIC_CLAIM,
+                       most_tasks({task: improves(task, "sibench", "vfo_bin") for task in ROBOMIMIC})))
+    for task in ROBOMIMIC:
+        out.append(Finding(f"{task}: vfo_bin on par with or better than AWR", _ROBOMIMIC_CLAIM,
+                           compares(task, "sibench", "vfo_bin", "awr", "not_worse")))
+        for algo in ("vfo_disc", "smodice", "dilo"):
+            out.append(Finding(f"{task}: {algo} worse than vfo_bin", _ROBOMIMIC_CLAIM,
+                               compares(task, "sibench", algo, "vfo_bin", "worse")))
+    for algo in ("vfo_bin", "awr"):
+        out.append(Finding(f"Lift images: {algo} improves somewhere", _IMAGES_CLAIM,
+                           improves_somewhere("Lift", ROBOMIMIC_IMAGES, algo)))
     return tuple(out)
 
 
