@@ -2,7 +2,8 @@
 episodes, episode i reset with seed 20,000 + i (train_expert.yaml's eval.final_seed, unseen by
 the evaluations during training). Reads the checkpoint only (no lock, the training may go on).
 
-Usage: python results/experts_training/eval_checkpoint.py Walker2d-v5 <output.dir of the run> [--best]
+Usage: python results/experts_training/eval_checkpoint.py Walker2d-v5 <output.dir of the run> [--best] [--sampled]
+       python results/experts_training/eval_checkpoint.py HalfCheetah-v5 shipped [--sampled]
 (a checkpoint file works too, e.g. carry/Walker2d-v5.pt; --best: the actor of the run's best
 training evaluation, the one ``output.policy=best`` exports, instead of its last actor).
 ``shipped`` instead of a run evaluates the expert shipped in the package; ``--sampled`` samples
@@ -21,8 +22,10 @@ task, run_dir, best = sys.argv[1], sys.argv[2], "--best" in sys.argv[3:]
 exploration = "random" if "--sampled" in sys.argv[3:] else "deterministic"
 torch.set_num_threads(1)
 if run_dir == "shipped":
+    if best:
+        sys.exit("--best reads a training checkpoint; a shipped expert is one actor.")
     actor, card = load_expert(task)
-    about = {"policy": "shipped", "frames": card.get("frames", card["config"]["collector"]["total_frames"])}
+    about = {"policy": "shipped", "frames": card["frames"] if "frames" in card else card["config"]["collector"]["total_frames"]}
 else:
     s = SACSettings(task=task, total_frames=10, init_random_frames=0, frames_per_batch=10, checkpoint_every_frames=10)
     t = ResumableSAC(s, "/tmp/eval_unused")

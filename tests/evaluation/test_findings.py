@@ -111,6 +111,8 @@ def test_robomimic_findings():
     down = rows_of("NutAssemblySquare", "sibench", "vfo_bin", {1: -20.0, 5: -15.0, 20: -10.0})
     v = verdicts([*rows_of("Lift", "sibench", "vfo_bin", up), *down])
     assert v["robomimic: vfo_bin improves on most tasks"] == NOT_REPRODUCED  # one of two, one reversed
+    alone = verdicts(rows_of("Lift", "sibench", "vfo_bin", up))  # one task of three: not "most tasks" yet
+    assert alone["robomimic: vfo_bin improves on most tasks"] == NOT_MEASURED
     # "some improvement" on the image ladder: one significant rung suffices, one below does not
     images = [*rows_of("Lift", ROBOMIMIC_IMAGES, "vfo_bin", {1: 0.0, 5: 12.0, 20: 0.5}),
               *rows_of("Lift", ROBOMIMIC_IMAGES, "awr", {1: 10.0, 5: -12.0, 20: 0.5})]

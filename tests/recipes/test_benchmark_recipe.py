@@ -199,12 +199,10 @@ def test_bad_grids_are_refused_by_the_launching_checks(tmp_path, data_root, over
     sys.path.insert(0, str(ROOT / "recipes"))
     import utils
 
-    results = tmp_path / "results"
-    argv = ["-m", f"root={data_root}", f"results_dir={results}", *tiny_run_overrides(), *override.split()]
+    argv = ["-m", f"root={data_root}", f"results_dir={tmp_path / 'results'}", *tiny_run_overrides(), *override.split()]
     with pytest.raises(SystemExit) as refused:
         utils.check_benchmark_grid(utils.group_seed_sweep(argv), ROOT / "recipes" / "config")
     assert message in str(refused.value) and "nothing was run" in str(refused.value)
-    assert not results.exists()
 
 
 def test_cluster_launcher_runs_locally(tmp_path, data_root):

@@ -31,8 +31,6 @@ def test_seeds_train_stacked_in_one_process_and_each_resumes_alone(tmp_path, tin
     assert "2 seeds: policy return" in proc.stdout
     rows = [r["return_mean"] for r in group["runs"]]
     assert rows[0] != rows[1], "two seeds, two policies"
-    if reward == "env":  # resuming does not depend on the reward (bin and disc resume below)
-        return
     # the job resumes from its own checkpoint ...
     run(tmp_path, tiny_experts, "env.seeds=[3,5]", "optim.steps=15", "eval.every=5", f"loss.reward={reward}")
     res = json.loads((out / "seed_5" / "results.json").read_text())

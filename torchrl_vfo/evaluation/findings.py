@@ -201,8 +201,9 @@ def improves_somewhere(task: str, data: str, algorithm: str) -> Callable[[Cells]
 
 
 def most_tasks(checks: dict[str, Callable[[Cells], tuple[str, str]]]) -> Callable[[Cells], tuple[str, str]]:
-    """A claim "across most tasks": each task's check reproduced on a majority of the tasks it
-    measures and reversed on none (``checks``: ``{task: check}``)."""
+    """A claim "across most tasks": each task's check reproduced on a majority of the tasks and
+    reversed on none (``checks``: ``{task: check}``); not measured while fewer than a majority
+    of the tasks are."""
     def check(cells: Cells):
         signs, parts = [], []
         for task, one in checks.items():
@@ -211,7 +212,12 @@ def most_tasks(checks: dict[str, Callable[[Cells], tuple[str, str]]]) -> Callabl
                 continue
             signs.append(1 if verdict == REPRODUCED else -1 if verdict == REVERSED else 0)
             parts.append(f"{task}: {verdict}")
-        return _tally(signs), "; ".join(parts)
+        if not parts:
+            return NOT_MEASURED, ""
+        evidence = f"{len(parts)} of {len(checks)} tasks measured: " + "; ".join(parts)
+        if len(parts) < len(checks) // 2 + 1:
+            return NOT_MEASURED, evidence
+        return _tally(signs + [0] * (len(checks) - len(parts))), evidence
     return check
 
 

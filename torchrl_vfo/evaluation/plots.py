@@ -288,8 +288,8 @@ def plot_self_improvement(
     title: str = "",
 ) -> Path:
     """The paper's Figures 6 and 7: policy return against self-improvement iteration, one panel
-    per task, one curve per algorithm (mean ± std over seeds), with the seed dataset's return
-    (dashed) and the expert's (dotted) as reference lines; from the rows of a self-improvement
+    per task, one curve per loop (algorithm, seed data, init; mean ± std over seeds), with each
+    seed dataset's return (dashed) and the expert's (dotted) as reference lines; from the rows of a self-improvement
     table (:class:`~torchrl_vfo.trainers.self_improvement.IterationTable`: ``task``,
     ``algorithm``, ``seed``, ``iteration``, ``policy_return_mean``, ``dataset_return``,
     ``expert_return``; ``seed_data`` and ``init`` where given). Saved as a PNG.
@@ -321,8 +321,9 @@ def plot_self_improvement(
         several = len(curves) > len({c["algorithm"] for c in curves})  # one algorithm from two seed datasets or inits
         for i, c in enumerate(curves):
             label = (labels or {}).get(c["algorithm"], c["algorithm"])
-            if several:
-                label += f" [{', '.join(x for x in (c['seed_data'], c['init']) if x)}]"
+            tag = ", ".join(x for x in (c["seed_data"], c["init"]) if x)
+            if several and tag:
+                label += f" [{tag}]"
             n = len(c["seeds"])
             label += f" ({n} seed{'s' * (n != 1)}" + (f"; {len(c['running'])} under way)" if c["running"] else ")")
             if n:
@@ -333,10 +334,14 @@ def plot_self_improvement(
                 ks = sorted(its)
                 ax.plot(ks, [its[k] for k in ks], color=f"C{i}", lw=0.8, ls="--", marker=".",
                         label=None if n or j else label)
-        seed_data = [float(r["dataset_return"]) for r in mine if int(float(r["iteration"])) == 0]
+        seed_data: dict = {}  # one line per seed dataset
+        for r in mine:
+            if int(float(r["iteration"])) == 0:
+                seed_data.setdefault(r.get("seed_data", ""), []).append(float(r["dataset_return"]))
         experts = [float(r["expert_return"]) for r in mine if r.get("expert_return") not in (None, "")]
-        if seed_data:
-            ax.axhline(float(np.mean(seed_data)), color="tab:gray", ls="--", label="seed data")
+        for j, (name, returns) in enumerate(sorted(seed_data.items())):
+            ax.axhline(float(np.mean(returns)), color="tab:gray", ls=("--", "-.", ":")[j % 3],
+                       label="seed data" + (f" [{name}]" if len(seed_data) > 1 and name else ""))
         if experts:
             ax.axhline(float(np.mean(experts)), color="tab:green", ls=":", label="expert")
         _label_panel(ax, task, "self-improvement iteration", "policy return")

@@ -346,6 +346,7 @@ class SelfImprovementLoop:
         self.check()
         with exclusive_lock(self.run_dir, what="self-improvement run directory"):
             remove_temporaries(self.run_dir)
+            self._check_settings()  # again under the lock: another run may have recorded its settings since
             self._record_settings()
             # a loop whose every iteration is in the table is finished, run directory or not (the
             # table travels with the results; the datasets and checkpoints may not)
@@ -600,16 +601,15 @@ def summarize_iterations(rows: list[dict]) -> list[dict]:
     return out
 
 
-__all__ = ["INITS", "ITERATION_COLUMNS", "IterationTable", "SelfImprovementLoop", "summarize_iterations"]
 
 
 def self_improvement_curves(rows: list[dict]) -> list[dict]:
     """The curves of a self-improvement table (the rows of :class:`IterationTable`), one per
     loop: ``task``, ``algorithm``, ``seed_data`` and ``init`` (blank where the rows lack them),
-    its ``seeds`` (the seeds that reached its furthest iteration, so that every point averages
-    the same seeds), ``iterations`` (0 to the furthest), the ``mean`` and ``std`` of their policy
-    returns, and ``running``: each other seed's ``{iteration: policy return}`` (a seed still
-    under way).
+    its ``seeds`` (those holding every iteration from 0 to the loop's furthest, so that every
+    point averages the same seeds), ``iterations`` (0 to the furthest), the ``mean`` and ``std``
+    (over seeds, ``ddof=0``) of their policy returns, and ``running``: each other seed's
+    ``{iteration: policy return}`` (a seed still under way, or one missing an iteration's row).
 
     Examples:
         >>> from torchrl_vfo.trainers.self_improvement import self_improvement_curves
@@ -633,3 +633,6 @@ def self_improvement_curves(rows: list[dict]) -> list[dict]:
                     "iterations": iterations, "mean": mean, "std": std,
                     "running": [returns[s] for s in sorted(returns) if s not in complete]})
     return out
+
+
+__all__ = ["INITS", "ITERATION_COLUMNS", "IterationTable", "SelfImprovementLoop", "self_improvement_curves", "summarize_iterations"]
