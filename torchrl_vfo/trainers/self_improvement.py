@@ -272,8 +272,8 @@ class SelfImprovementLoop:
             return
         if not self.settings_path().exists():
             # rows without a record: nothing says what they were run with, so mixing is refused too
-            loop = self.table.key(self.row_of(0))[:-1]
-            rows = [r for r in self.table.rows() if self.table.key(r)[:-1] == loop]
+            mine = self.table.key(self.row_of(0))
+            rows = [r for r in self.table.rows() if self.table.key({**r, "iteration": 0}) == mine]
             if rows:
                 raise ValueError(
                     f"The {self.algorithm} seed {self.seed} loop has {len(rows)} row(s) in {self.table.path} but no "
