@@ -15,6 +15,28 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     os.environ["OMP_NUM_THREADS"] = "1"
     torch.set_num_threads(1)
 
+# .ci/run installs every optional extra (ray, robosuite, h5py, wandb) and sets this: there, a test
+# skipped because one of them cannot be imported fails instead of passing silently as a skip
+REQUIRE_EXTRAS = os.environ.get("TORCHRL_VFO_REQUIRE_EXTRAS") == "1"
+_MISSING_EXTRA = ("could not import", "is not installed", "is an optional extra")
+
+
+def missing_extra(reason: str) -> bool:
+    """Whether a skip's reason says an optional dependency is missing (the skips above)."""
+    return any(marker in reason for marker in _MISSING_EXTRA)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    report = outcome.get_result()
+    if REQUIRE_EXTRAS and report.skipped and call.excinfo is not None:
+        reason = str(call.excinfo.value)
+        if missing_extra(reason):
+            report.outcome = "failed"
+            report.longrepr = (f"TORCHRL_VFO_REQUIRE_EXTRAS=1 (every extra installed) but the test "
+                               f"was skipped: {reason}")
+
 
 @pytest.fixture(autouse=True)
 def _seed():
