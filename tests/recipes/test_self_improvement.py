@@ -26,13 +26,17 @@ def _seed_bc_steps(overrides):
     return [] if any(o.startswith("seed_bc_steps=") for o in overrides) else ["seed_bc_steps=3"]
 
 
-def tiny_loop(root, results, *overrides, timeout=600):
-    cmd = [sys.executable, str(ROOT / "recipes" / "self_improvement.py"), f"root={root}", f"results_dir={results}",
+def tiny_cmd(root, results, *overrides):
+    return [sys.executable, str(ROOT / "recipes" / "self_improvement.py"), f"root={root}", f"results_dir={results}",
            "task=Hopper-v5", "datasets.demos_episodes=3", "datasets.ladder_episodes=3", "network.num_cells=[8]",
            "updates=4", "optim.batch_size=8", "eval.episodes=2", "eval.num_envs=2", "episodes=3",
            "collect.num_envs=2", "collect.chunk_episodes=2", "discriminator.steps=2", "bco.pretrain_steps=2",
            "checkpoint.every=2", "iterations=2", *_seed_bc_steps(overrides), *overrides]
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+
+
+def tiny_loop(root, results, *overrides, timeout=600):
+    return subprocess.run(tiny_cmd(root, results, *overrides), capture_output=True, text=True, timeout=timeout,
+                          cwd=ROOT)
 
 
 @pytest.fixture(scope="module")
@@ -116,33 +120,32 @@ def test_stopped_loop_resumes_without_redoing_iterations(tmp_path, data_root):
 
 
 def test_killed_loop_continues_at_its_step(tmp_path, data_root):
-    """SIGKILL during iteration 0's training: the re-run resumes from its checkpoint's step."""
+    """SIGKILL during iteration 0's training; the same command run again resumes from the
+    checkpoint's step (not from 0) and finishes the loop."""
     import signal
     import time
 
+    import torch
+
     results = tmp_path / "results"
-    cmd = [sys.executable, str(ROOT / "recipes" / "self_improvement.py"), f"root={data_root}",
-           f"results_dir={results}", "task=Hopper-v5", "datasets.demos_episodes=3", "datasets.ladder_episodes=3",
-           "network.num_cells=[8]", "updates=100000", "optim.batch_size=8", "checkpoint.every=50",
-           "algorithm=bc", "iterations=2", "seed_bc_steps=3"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, cwd=ROOT)
+    updates = 3000  # a few seconds of 8-unit BC: the kill lands long before the iteration ends
+    overrides = ("algorithm=bc", f"updates={updates}", "checkpoint.every=50")
+    proc = subprocess.Popen(tiny_cmd(data_root, results, *overrides), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, cwd=ROOT)
     checkpoint = results / "runs" / RUN.format("bc", 0) / "iter_000" / "checkpoint.pt"
     deadline = time.time() + 120
     while not checkpoint.exists() and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.2)
+        time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     assert checkpoint.exists()
-    import torch
-
     step = torch.load(checkpoint, weights_only=True)["step"]
-    assert 0 < step < 100000
-    # the re-run shortens the iteration to end soon: other settings, so the record goes first (no row yet)
-    (results / "loops" / f"{RUN.format('bc', 0)}.json").unlink()
-    out = tiny_loop(data_root, results, "algorithm=bc", f"updates={step + 4}", "checkpoint.every=50")
+    assert 0 < step < updates
+    assert not (results / "iterations.csv").exists() or not IterationTable(results / "iterations.csv").rows()
+    out = tiny_loop(data_root, results, *overrides)  # the same command
     assert out.returncode == 0, out.stderr[-4000:]
-    assert [r["updates"] for r in IterationTable(results / "iterations.csv").rows()] == [step + 4] * 2
-    assert f"{step}/{step + 4}" in out.stderr  # iteration 0 continued from its step
+    assert [r["updates"] for r in IterationTable(results / "iterations.csv").rows()] == [updates] * 2
+    assert f"{step}/{updates}" in out.stderr  # iteration 0 continued from its step
 
 
 def cfg_with(root, results, *overrides):
