@@ -126,7 +126,11 @@ def commands(args, passthrough: list[str]) -> list[tuple[Stage, list[str]]]:
         a[len("sibench:"):] for a in passthrough if a.startswith("sibench:")]
     out = []
     for stage in chosen:
-        extra = [*shared, *sweeps] if stage.sweep else data
+        # the data stages keep each rung's BC policy in the results (committed with the carries):
+        # another machine rolls the rungs out again instead of training BC for ~20 min a rung
+        carry = [] if any(a.startswith("ladder.policy_carry=") for a in data) else [
+            f"ladder.policy_carry=results/{args.name}/ladder_carry"]
+        extra = [*shared, *sweeps] if stage.sweep else [*carry, *data]
         out.append((stage, [sys.executable, *stage.args, *extra]))
     return out
 

@@ -154,7 +154,7 @@ def main(cfg: DictConfig) -> None:
                 cfg.root, task, demos, levels, cfg.ladder.episodes, seed=seed,
                 head=cfg.ladder.head, num_cells=tuple(cfg.ladder.num_cells),
                 bc_steps=bc_steps, exploration=cfg.ladder.exploration,
-                image_keys=image_keys(cfg), **kw,
+                image_keys=image_keys(cfg), policy_carry=cfg.ladder.policy_carry, **kw,
             )
             ladders[f"{task} (seed {seed})"] = rows
             print(f"\n## {task} ladder, seed {seed} ({cfg.ladder.episodes} episodes per level, "

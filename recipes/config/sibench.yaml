@@ -26,6 +26,9 @@ ladder:
   num_cells: [512, 512]
   bc_steps: null              # BC steps per policy; null: the task's default (50,000; Lift 5,000: docs/sibench.md, docs/robosuite.md)
   exploration: random         # the BC policy is sampled, as a stochastic behaviour policy
+  policy_carry: null          # a directory (e.g. results/budget/ladder_carry) that keeps each rung's trained BC policy
+                              # (~2.3 MB at 512 units): a machine without the root rolls the rungs out again
+                              # without training BC (a carried policy of other settings or demos is not used)
 bimodal:
   enabled: true
   points: 5                   # expert fractions linspace(0, 1, points) (paper: 11)

@@ -278,3 +278,43 @@ def test_data_without_its_card_is_refused_not_rebuilt(tmp_path, demos):
     with pytest.raises(DatasetError, match="holds data but no card.json"):
         build_bc_background(tmp_path, TASK, demos, 1, 2, **BC, **KW)
     assert (rung / "data").exists()
+
+
+def test_carried_rung_policy_is_rolled_out_without_bc_on_another_root(tmp_path, demos, monkeypatch):
+    """``policy_carry``: the trained BC policy is kept outside the root; a build on an empty root
+    with the same settings and demonstrations loads it instead of training BC and yields the same
+    data; other BC settings train afresh (the carry is replaced), a corrupt carry is refused."""
+    from torchrl_vfo.checkpoint import CheckpointError
+    from torchrl_vfo.data.generation import build_bc_background
+
+    carry = tmp_path / "carry"
+    first = build_bc_background(tmp_path / "a", TASK, demos, 2, 3, policy_carry=carry, **BC, **KW)
+    (carried,) = (carry / TASK).glob("*.pt")
+    assert carried.stem == first.name and json.loads(carried.with_suffix(".json").read_text())["bc_steps"] == 3
+    trained = []
+    real_train = generation.train_bc
+    monkeypatch.setattr(generation, "train_bc", lambda *a, **k: trained.append(1) or real_train(*a, **k))
+    second = build_bc_background(tmp_path / "b", TASK, demos, 2, 3, policy_carry=carry, **BC, **KW)
+    assert trained == []  # no BC: the carried policy
+    (a, card_a), (b, card_b) = load_dataset(first), load_dataset(second)
+    assert card_a["episode_returns"] == card_b["episode_returns"]
+    assert torch.equal(a["action"], b["action"])
+    for key, value in torch.load(first / "policy.pt", weights_only=True).items():
+        assert torch.equal(value, torch.load(second / "policy.pt", weights_only=True)[key])
+    # other BC steps: trained afresh, and the carry now holds that policy's settings
+    build_bc_background(tmp_path / "c", TASK, demos, 2, 3, policy_carry=carry, num_cells=(8,), bc_steps=4, **KW)
+    assert trained == [1] and json.loads(carried.with_suffix(".json").read_text())["bc_steps"] == 4
+    carried.write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="corrupt or unreadable"):
+        build_bc_background(tmp_path / "d", TASK, demos, 2, 3, policy_carry=carry, num_cells=(8,), bc_steps=4,
+                            **KW)
+
+
+def test_a_cached_rung_fills_an_empty_carry(tmp_path, demos):
+    from torchrl_vfo.data.generation import build_bc_background
+
+    rung = build_bc_background(tmp_path, TASK, demos, 1, 2, **BC, **KW)
+    assert build_bc_background(tmp_path, TASK, demos, 1, 2, policy_carry=tmp_path / "carry", **BC, **KW) == rung
+    carried = tmp_path / "carry" / TASK / f"{rung.name}.pt"
+    state = torch.load(rung / "policy.pt", weights_only=True)
+    assert all(torch.equal(v, torch.load(carried, weights_only=True)[k]) for k, v in state.items())

@@ -30,6 +30,7 @@ def test_converged_grid_plans_the_headline_first_and_resumes(tmp_path, tiny_expe
                  "optim.steps=300000", "eval.every=37500", "eval.final_episodes=1000", "name=converged",
                  "carry_dir=${results_dir}/carry", "stack=seeds"):
         assert part in headline, part
+    assert "ladder.policy_carry=results/converged/ladder_carry" in plan.stdout.split("data_hopper:")[1].splitlines()[1]
     assert "loss.temperature=0.1,0.3,3,10" in plan.stdout and "level=0,0.25,0.5,0.75" in plan.stdout
     # 7 x 5 x 5 per ladder, 7 x 4 x 5 per bimodal sweep, SQIL 25, 4 x 5 x 5 twice, 2 x 4 x 3 x 5, 3 x 5 x 5 twice
     assert "hc_sibench: HalfCheetah SIBench, seven methods (the headline) (175 runs)" in plan.stdout
@@ -44,6 +45,7 @@ def test_converged_grid_plans_the_headline_first_and_resumes(tmp_path, tiny_expe
             "--ablation-levels", "2", "--stage", "data_hopper", "--stage", "hopper_sibench",
             "--algorithms", "bc", "vfo_bin", "--", f"root={tmp_path / 'data'}", *data,
             f"sibench:expert_dir={tiny_experts}", f"sibench:hydra.run.dir={tmp_path / 'hydra'}",
+            f"sibench:ladder.policy_carry={tmp_path / 'ladder_carry'}",
             f"results_dir={results}", "datasets.demos_episodes=3", "datasets.ladder_episodes=3",
             "network.num_cells=[8]", "optim.batch_size=8", "eval.episodes=2", "eval.final_episodes=2",
             "eval.num_envs=2", "discriminator.steps=2", "bco.pretrain_steps=2"]
@@ -52,5 +54,6 @@ def test_converged_grid_plans_the_headline_first_and_resumes(tmp_path, tiny_expe
     rows = read_runs(results / "runs.csv")
     assert sorted((r["algorithm"], r["level"]) for r in rows) == [("bc", 1.0), ("bc", 2.0), ("vfo_bin", 1.0), ("vfo_bin", 2.0)]
     assert {r["steps"] for r in rows} == {4.0}
+    assert len(list((tmp_path / "ladder_carry" / "Hopper-v5").glob("*.pt"))) == 2  # the two rungs' BC policies
     again = grid(*tiny)
     assert again.returncode == 0 and again.stdout.count("skipped") == 4 and len(read_runs(results / "runs.csv")) == 4

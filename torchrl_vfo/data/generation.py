@@ -9,6 +9,7 @@ https://arxiv.org/abs/2507.06701). Everything is cached on disk with a card.
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import torch
@@ -18,7 +19,7 @@ from torchrl._utils import logger as torchrl_logger
 from torchrl.data import Bounded, LazyTensorStorage, TensorDictReplayBuffer
 
 from torchrl_vfo._torchrl_fixes import SingleForwardBCLoss
-from torchrl_vfo.checkpoint import save_checkpoint
+from torchrl_vfo.checkpoint import load_checkpoint, save_checkpoint, write_json
 from torchrl_vfo.data.experts import load_expert, load_expert_card
 from torchrl_vfo.data.image_rollout import image_rollout, image_settings
 from torchrl_vfo.data.rollout import rollout_episodes
@@ -362,6 +363,47 @@ def demos_fingerprint(demos: dict, num_demos: int) -> dict:
     return out
 
 
+class _RungPolicyCarry:
+    """A rung's trained BC policy kept outside the data root (:func:`build_bc_background`'s
+    ``policy_carry``): ``<dir>/<task>/<rung>.pt`` and ``<rung>.json`` (the settings it was
+    trained with, the demonstrations' fingerprint among them)."""
+
+    def __init__(self, directory, task: str, rung: str, settings: dict):
+        self.settings = settings
+        self.file = None if directory is None else Path(directory) / task / f"{rung}.pt"
+
+    def _recorded(self):
+        try:
+            return json.loads(self.file.with_suffix(".json").read_text())
+        except (OSError, ValueError):  # missing or unreadable: not this rung's
+            return None
+
+    def load(self, actor) -> bool:
+        if self.file is None or not self.file.exists():
+            return False
+        record = self.file.with_suffix(".json")
+        if self._recorded() != self.settings:
+            torchrl_logger.info(f"The carried BC policy {self.file} was trained with other settings "
+                                f"or demonstrations ({record}): training BC afresh.")
+            return False
+        state = load_checkpoint(self.file)  # a corrupt file: CheckpointError naming it
+        try:
+            actor.load_state_dict(state)
+        except RuntimeError as err:
+            raise ValueError(f"The carried BC policy {self.file} does not fit this rung's network "
+                             f"({err}); delete it to train BC afresh.") from err
+        torchrl_logger.info(f"BC policy from the carry {self.file} (no BC training)")
+        return True
+
+    def save(self, state: dict) -> None:
+        if self.file is None:
+            return
+        if self.file.exists() and self._recorded() == self.settings:
+            return
+        save_checkpoint(self.file, state)
+        write_json(self.file.with_suffix(".json"), self.settings)
+
+
 def build_bc_background(
     root: str | Path,
     task: str,
@@ -377,6 +419,7 @@ def build_bc_background(
     num_envs: int = 16,
     chunk_episodes: int = 100,
     image_keys=(),
+    policy_carry: str | Path | None = None,
 ) -> Path:
     """Trains BC on ``num_demos`` expert demonstrations and rolls it out into a background
     dataset of ``num_episodes`` episodes (observations, actions, true rewards, termination):
@@ -391,6 +434,13 @@ def build_bc_background(
     ``bc_steps`` is taken as given (5,000 by default, whatever the task);
     :func:`~torchrl_vfo.data.sibench.build_ladder` uses the task's default
     (:func:`~torchrl_vfo.data.sibench.default_bc_steps`) when it is not given.
+
+    ``policy_carry`` (a directory, e.g. in the repository): the trained BC policy is also kept
+    there (``<task>/<rung>.pt`` with the settings it was trained with beside it, ~2.3 MB at 512
+    units), and a build that finds a carried policy of the same settings and demonstrations
+    rolls it out instead of training BC again, so a machine without the data root rebuilds a
+    50,000-step rung in the minutes of its rollouts. A carried policy of other settings is left
+    alone (BC is trained and the carry replaced).
     """
     root = Path(root)
     path = ladder_path(root, task, num_demos, num_episodes, seed, head, image_keys)
@@ -407,7 +457,11 @@ def build_bc_background(
                          "(recipes/sibench.py).",
              "demonstrations": "The rung's BC was trained on other demonstrations (another expert, seed or "
                                "demonstrator): delete the rung to rebuild it from these."}
+    carry = _RungPolicyCarry(policy_carry, task, path.name, {**settings, "num_cells": list(num_cells),
+                                                            "head": head, "seed": seed})
     if cached(path, settings, hints=hints, since=("demonstrations",)):
+        if policy_carry is not None and (path / "policy.pt").exists():
+            carry.save(load_checkpoint(path / "policy.pt"))  # a rung built before its carry was asked for
         return path
     demos_td = load_demos(demos, num_demos, keys=("observation",))  # BC reads no image
     # (the fingerprint stays out of the build's settings: an interrupted build of the same demos,
@@ -421,9 +475,12 @@ def build_bc_background(
     policy_file = build.work / "policy.pt"
     if policy_file.exists():
         actor.load_state_dict(torch.load(policy_file, weights_only=True))
+    elif carry.load(actor):
+        save_checkpoint(policy_file, actor.state_dict())
     else:
         train_bc(actor, demos_td, steps=bc_steps, desc=f"BC on {num_demos} demos")
         save_checkpoint(policy_file, actor.state_dict())
+    carry.save(actor.state_dict())
     torchrl_logger.info(f"Rolling out the BC({num_demos}) policy for {num_episodes} episodes")
     returns = rollout_into(build, task, actor, num_episodes, seed=seed + 7919, exploration=exploration,
                            num_envs=num_envs, chunk_episodes=chunk_episodes,

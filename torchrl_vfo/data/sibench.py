@@ -200,6 +200,7 @@ def build_ladder(
     num_envs: int = 16,
     chunk_episodes: int = 100,
     image_keys=(),
+    policy_carry: str | Path | None = None,
 ) -> list[dict]:
     """Builds (or reuses) one background dataset per ladder level and writes the ladder index.
 
@@ -215,6 +216,9 @@ def build_ladder(
         image_keys (sequence of str): on a robosuite task, cameras whose ``uint8`` images the
             background datasets record (:func:`~torchrl_vfo.data.generation.build_bc_background`);
             the index is then ``ladder_s{seed}_images-<cameras>.json``. Default: none.
+        policy_carry (path, optional): a directory that keeps every rung's trained BC policy, so
+            that a machine without ``root`` rebuilds the rungs without training BC again
+            (:func:`~torchrl_vfo.data.generation.build_bc_background`). Default: none.
 
     Returns:
         one dict per level: ``level``, ``path``, ``episodes``, and the return statistics.
@@ -236,7 +240,7 @@ def build_ladder(
         path = build_bc_background(
             root, task, demos, d, num_episodes, seed=seed, head=head, num_cells=num_cells,
             bc_steps=bc_steps, exploration=exploration, num_envs=num_envs,
-            chunk_episodes=chunk_episodes, image_keys=image_keys,
+            chunk_episodes=chunk_episodes, image_keys=image_keys, policy_carry=policy_carry,
         )
         _, card = load_dataset(path, check_values=False)
         rows.append(_row(d, path, card))
