@@ -395,10 +395,12 @@ class _RungPolicyCarry:
         torchrl_logger.info(f"BC policy from the carry {self.file} (no BC training)")
         return True
 
+    def current(self) -> bool:
+        """Whether the carry already holds this rung's policy (same settings)."""
+        return self.file is not None and self.file.exists() and self._recorded() == self.settings
+
     def save(self, state: dict) -> None:
-        if self.file is None:
-            return
-        if self.file.exists() and self._recorded() == self.settings:
+        if self.file is None or self.current():
             return
         save_checkpoint(self.file, state)
         write_json(self.file.with_suffix(".json"), self.settings)
@@ -460,8 +462,9 @@ def build_bc_background(
     carry = _RungPolicyCarry(policy_carry, task, path.name, {**settings, "num_cells": list(num_cells),
                                                             "head": head, "seed": seed})
     if cached(path, settings, hints=hints, since=("demonstrations",)):
-        if policy_carry is not None and (path / "policy.pt").exists():
-            carry.save(load_checkpoint(path / "policy.pt"))  # a rung built before its carry was asked for
+        # a rung built before its carry was asked for (read only when the carry lacks it)
+        if policy_carry is not None and not carry.current() and (path / "policy.pt").exists():
+            carry.save(load_checkpoint(path / "policy.pt"))
         return path
     demos_td = load_demos(demos, num_demos, keys=("observation",))  # BC reads no image
     # (the fingerprint stays out of the build's settings: an interrupted build of the same demos,
