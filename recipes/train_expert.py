@@ -13,7 +13,11 @@ continues from it, with a refilled buffer (not bit-exact).
 ``output.policy=best`` (the default) exports the actor of the highest evaluation during
 training (``eval.episodes`` episodes on seeds ``eval.seed + i``), ``last`` the actor at
 ``total_frames``; the card evaluates the exported one on the unseen seeds ``eval.final_seed + i``
-and, with ``best``, the last actor beside it.
+and, with ``best``, the last actor beside it. ``validated`` evaluates the actors of the
+``checkpoint.candidates`` highest training evaluations again on ``eval.validation_episodes``
+episodes of their own (seeds ``eval.validation_seed + i``) and exports the one with the highest
+mean − std there (this project's criterion for an expert that rarely falls); the card keeps
+every candidate's validation.
 The exported checkpoint holds only the actor's weights (``torch.load(..., weights_only=True)``
 loads it) and a JSON card with the settings, the training command, frames, wall time and the
 evaluations.
@@ -67,7 +71,8 @@ def train(cfg: DictConfig, settings: SACSettings) -> None:
     torch.set_flush_denormal(True)  # denormal weights/moments slow CPU training down
     keep_freed_memory()  # freed blocks reused: no page faults per update
     out_dir = Path(cfg.output.dir)
-    trainer = ResumableSAC(settings, out_dir, portable_path=cfg.checkpoint.portable)
+    trainer = ResumableSAC(settings, out_dir, portable_path=cfg.checkpoint.portable,
+                           keep_candidates=int(cfg.checkpoint.candidates))
     resumed = trainer.start(resume=cfg.resume)
     logger = make_logger(cfg, cfg.logger.exp_name, resume_from=trainer.frames if resumed else None,
                          log_dir=out_dir / "logs")
@@ -80,14 +85,19 @@ def train(cfg: DictConfig, settings: SACSettings) -> None:
 
     trainer.train(logger, progress=progress)
     pbar.close()
-    actor = trainer.policy(cfg.output.policy)
+    selection = None
+    if cfg.output.policy == "validated":
+        selection = trainer.select_by_validation(cfg.eval.validation_episodes, cfg.eval.validation_seed)
+        actor = selection["actor"]
+    else:
+        actor = trainer.policy(cfg.output.policy)
     final = trainer.evaluate(cfg.eval.final_episodes, seed=cfg.eval.final_seed, actor=actor)
     # the last actor on the same unseen seeds, beside the chosen one (the card shows what choosing cost)
     last = (trainer.evaluate(cfg.eval.final_episodes, seed=cfg.eval.final_seed)
             if actor is not trainer.actor else None)
     card = trainer.card(final, command=shlex.join(["python", "recipes/train_expert.py", *sys.argv[1:]]),
                         seed=cfg.eval.final_seed, config=OmegaConf.to_container(cfg, resolve=True),
-                        policy=cfg.output.policy, last=last)
+                        policy=cfg.output.policy, last=last, selection=selection)
     save_expert(out_dir, actor, card)
     if cfg.output.export_to:
         save_expert(Path(cfg.output.export_to), actor, card)

@@ -528,13 +528,16 @@ TRAIN_EXPERT = {
     "eval.seed": NON_NEGATIVE,
     "eval.final_episodes": POSITIVE,
     "eval.final_seed": NON_NEGATIVE,
+    "eval.validation_episodes": POSITIVE,
+    "eval.validation_seed": NON_NEGATIVE,
     "eval.exploration": choice(*EXPLORATIONS),
     "checkpoint.every_frames": POSITIVE,
+    "checkpoint.candidates": POSITIVE,
     "checkpoint.portable": OPTIONAL_PATH,
     "resume": boolean(),
     "output.dir": string(),
     "output.export_to": OPTIONAL_PATH,
-    "output.policy": choice("best", "last"),
+    "output.policy": choice("best", "last", "validated"),
     "logger.backend": choice(*LOGGERS, optional=True),
     "threads": NON_NEGATIVE,
 }
@@ -552,14 +555,20 @@ def check_train_expert(cfg: DictConfig) -> None:
         extra.append(f"collector.total_frames={cfg.collector.total_frames}: expected a multiple of "
                      f"checkpoint.every_frames={cfg.checkpoint.every_frames} (equal chunks: a run extended "
                      "to more frames is then the run one command with the larger total gives)")
-    if _valid(cfg, TRAIN_EXPERT, "eval.seed", "eval.episodes", "eval.final_seed", "eval.final_episodes"):
-        # the card's evaluation must be on episodes the best-actor selection never saw
-        train = range(cfg.eval.seed, cfg.eval.seed + cfg.eval.episodes)
-        final = range(cfg.eval.final_seed, cfg.eval.final_seed + cfg.eval.final_episodes)
-        if max(train.start, final.start) < min(train.stop, final.stop):
-            extra.append(f"eval.final_seed={cfg.eval.final_seed}: its {cfg.eval.final_episodes} episodes overlap the "
-                         f"training evaluations' seeds {train.start}..{train.stop - 1} (eval.seed), on which "
-                         "output.policy=best chooses the actor")
+    if _valid(cfg, TRAIN_EXPERT, "eval.seed", "eval.episodes", "eval.final_seed", "eval.final_episodes",
+              "eval.validation_seed", "eval.validation_episodes"):
+        # the card's evaluation must be on episodes the actor's selection never saw, and the
+        # validation (output.policy=validated) on episodes of its own
+        e = cfg.eval
+        train = ("eval.seed", range(e.seed, e.seed + e.episodes), "the training evaluations' seeds",
+                 ", on which output.policy=best chooses the actor")
+        valid = ("eval.validation_seed", range(e.validation_seed, e.validation_seed + e.validation_episodes),
+                 "the validation episodes' seeds", ", on which output.policy=validated chooses the actor")
+        final = ("eval.final_seed", range(e.final_seed, e.final_seed + e.final_episodes), "the card's seeds", "")
+        for (name, mine, _, _), (other, theirs, what, why) in ((final, train), (final, valid), (valid, train)):
+            if max(mine.start, theirs.start) < min(mine.stop, theirs.stop):
+                extra.append(f"{name}={OmegaConf.select(cfg, name)}: its {len(mine)} episodes overlap {what} "
+                             f"{theirs.start}..{theirs.stop - 1} ({other}){why}")
     validate(cfg, TRAIN_EXPERT, extra)
 
 

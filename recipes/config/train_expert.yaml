@@ -25,6 +25,10 @@ eval:
   seed: 10_000          # evaluation episode i is reset with seed + i (never a training seed)
   final_episodes: 20
   final_seed: 20_000    # the card's evaluation: fresh seeds, unseen by the evaluations above
+  # output.policy=validated: each of the checkpoint.candidates actors is evaluated again on
+  # these episodes (seeds validation_seed + i, unseen by both other evaluations)
+  validation_episodes: 20
+  validation_seed: 30_000
   exploration: deterministic   # the policy's mode (what the card reports); "random" samples it
 checkpoint:
   # everything (networks, optimiser, log_alpha, replay buffer, RNG, frames, evaluations) is
@@ -34,13 +38,18 @@ checkpoint:
   # a file that each checkpoint is also copied to without the replay buffer (~3 MB); a run whose
   # output.dir holds no checkpoint continues from it (buffer refilled by the policy: not bit-exact)
   portable: null
+  # the actors of this many highest training evaluations are kept (~0.4 MB each at 256 units), for
+  # output.policy=validated; it does not change the training
+  candidates: 5
 resume: true   # re-running the same command continues a killed run; false: keep it aside, start afresh
 output:
   dir: experts_out/${env.task}
   export_to: null   # e.g. torchrl_vfo/data/experts to install the checkpoint + card
   # the actor the card evaluates and the export holds: best (the weights of the highest eval.episodes
   # evaluation during training, on seeds eval.seed + i; the card's own evaluation is on the unseen
-  # eval.final_seed + i, so the selection does not inflate it) | last (the actor at total_frames)
+  # eval.final_seed + i, so the selection does not inflate it) | last (the actor at total_frames) |
+  # validated (of the checkpoint.candidates best-evaluated actors, the one with the highest
+  # mean - std over eval.validation_episodes fresh episodes: an expert that rarely falls)
   policy: best
 logger:
   backend: csv

@@ -3,11 +3,14 @@ episodes, episode i reset with seed 20,000 + i (train_expert.yaml's eval.final_s
 the evaluations during training). Reads the checkpoint only (no lock, the training may go on).
 
 Usage: python results/experts_training/eval_checkpoint.py Walker2d-v5 <output.dir of the run> [--best] [--sampled]
+       python results/experts_training/eval_checkpoint.py Ant-v5 <run or checkpoint> --candidates
        python results/experts_training/eval_checkpoint.py HalfCheetah-v5 shipped [--sampled]
 (a checkpoint file works too, e.g. carry/Walker2d-v5.pt; --best: the actor of the run's best
 training evaluation, the one ``output.policy=best`` exports, instead of its last actor).
 ``shipped`` instead of a run evaluates the expert shipped in the package; ``--sampled`` samples
-the actor instead of taking its mode.
+the actor instead of taking its mode. ``--candidates`` evaluates every kept candidate actor the way
+``output.policy=validated`` chooses among them (20 episodes on the validation seeds 30,000 + i,
+never the card's), prints one line each and the one it would choose.
 """
 import json
 import sys
@@ -18,7 +21,7 @@ from torchrl_vfo.checkpoint import load_checkpoint
 from torchrl_vfo.data import evaluate_policy, load_expert
 from torchrl_vfo.trainers.expert import ResumableSAC, SACSettings
 
-task, run_dir, best = sys.argv[1], sys.argv[2], "--best" in sys.argv[3:]
+task, run_dir, best, candidates = sys.argv[1], sys.argv[2], "--best" in sys.argv[3:], "--candidates" in sys.argv[3:]
 exploration = "random" if "--sampled" in sys.argv[3:] else "deterministic"
 torch.set_num_threads(1)
 if run_dir == "shipped":
@@ -31,6 +34,12 @@ else:
     t = ResumableSAC(s, "/tmp/eval_unused")
     state = load_checkpoint(run_dir if run_dir.endswith(".pt") else f"{run_dir}/checkpoint.pt")
     t.loss.load_state_dict(state["loss"])
+    if candidates:
+        t.candidates = state.get("candidates") or ([state["best"]] if state.get("best") else [])
+        chosen = t.select_by_validation(20, 30_000)
+        for row in chosen["candidates"]:
+            print(json.dumps(row))
+        sys.exit(print(json.dumps({"chosen_frames": chosen["frames"], "validation": chosen.get("validation")})))
     if best:
         if state.get("best") is None:
             sys.exit(f"{run_dir}: no best actor recorded yet (a checkpoint from before best-actor tracking).")

@@ -221,6 +221,51 @@ def test_the_best_actor_is_kept_with_its_evaluation_and_travels(tmp_path):
             assert torch.equal(value, seen[1][key]), key
 
 
+def test_the_top_evaluations_are_kept_and_validation_chooses_the_steadiest(tmp_path):
+    settings = _tiny(total_frames=150, frames_per_batch=25, eval_every_frames=25)
+    trainer = ResumableSAC(settings, tmp_path / "a", keep_candidates=3)
+    trainer.start()
+    assert trainer.select_by_validation(4, 30_000)["actor"] is trainer.actor  # nothing evaluated yet
+    training = iter([1.0, 5.0, 2.0, 4.0, 3.0])  # at frames 50, 75, ..., 150 (updates start at 50)
+    seen = {}  # frames -> the weights its evaluation saw
+
+    def evaluate(num_episodes, seed, actor=None):
+        if actor is None:  # a training evaluation
+            seen[trainer.frames] = {k: v.clone() for k, v in trainer.actor.state_dict().items()}
+            return {"return_mean": next(training), "return_std": 0.5, "num_episodes": num_episodes}
+        frames = next(f for f, w in seen.items() if all(torch.equal(v, w[k]) for k, v in actor.state_dict().items()))
+        # validation: the best-trained actor (75) is the most spread out, the 125 one the steadiest
+        mean, std = {75: (6.0, 4.0), 125: (5.0, 1.0), 150: (3.0, 0.0)}[frames]
+        assert (num_episodes, seed) == (4, 30_000)
+        return {"return_mean": mean, "return_std": std, "return_min": mean - 2 * std, "num_episodes": num_episodes}
+
+    trainer.evaluate = evaluate
+    trainer.train()
+    assert [(c["frames"], c["return_mean"]) for c in trainer.candidates] == [(75, 5.0), (125, 4.0), (150, 3.0)]
+    assert trainer.best is trainer.candidates[0]
+    chosen = trainer.select_by_validation(4, 30_000)
+    assert chosen["frames"] == 125 and chosen["validation"]["return_std"] == 1.0
+    for key, value in chosen["actor"].state_dict().items():
+        assert torch.equal(value, seen[125][key]), key
+    assert [c["frames"] for c in chosen["candidates"]] == [75, 125, 150]
+    selected = trainer._selected("validated", chosen)
+    assert selected["policy"] == "validated" and selected["frames"] == 125
+    assert selected["training_eval"] == {"return_mean": 4.0, "return_std": 0.5}
+    assert "actor" not in selected and all("actor" not in c for c in selected["candidates"])
+
+    # the candidates travel with the checkpoint; one from before them holds its best actor alone
+    again = ResumableSAC(settings, tmp_path / "a", keep_candidates=3)
+    assert again.start() and [c["frames"] for c in again.candidates] == [75, 125, 150]
+    state = load_checkpoint(tmp_path / "a" / "checkpoint.pt")
+    del state["candidates"]
+    state["buffer"] = None  # as a portable copy: the buffer is not what this checks
+    older = ResumableSAC(settings, tmp_path / "b")
+    older.load_state_dict(state, source=tmp_path / "a" / "checkpoint.pt")
+    assert [c["frames"] for c in older.candidates] == [75] and older.best["frames"] == 75
+    with pytest.raises(ValueError, match="keep_candidates=0"):
+        ResumableSAC(settings, tmp_path / "c", keep_candidates=0)
+
+
 def test_settings_refuse_a_buffer_smaller_than_the_random_frames():
     with pytest.raises(ValueError, match="buffer_size=40: expected at least init_random_frames=50"):
         _tiny(buffer_size=40)

@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 import os
 import random
 import secrets
@@ -229,8 +230,12 @@ class ResumableSAC:
         (True, 200)
     """
 
-    def __init__(self, settings: SACSettings, run_dir: str | Path, portable_path: str | Path | None = None):
+    def __init__(self, settings: SACSettings, run_dir: str | Path, portable_path: str | Path | None = None,
+                 keep_candidates: int = 5):
+        if not (isinstance(keep_candidates, int) and keep_candidates >= 1):
+            raise ValueError(f"keep_candidates={keep_candidates!r}: expected a positive int")
         self.settings = s = settings
+        self.keep_candidates = keep_candidates
         self.run_dir = Path(run_dir)
         self.portable_path = None if portable_path is None else Path(portable_path)
         self.checkpoint_path = self.run_dir / CHECKPOINT_NAME
@@ -266,6 +271,9 @@ class ResumableSAC:
         # "return_std", "actor": state_dict}; SAC's returns swing between evaluations (Hopper's
         # 5-episode evaluations went 2588 -> 1979 in 25k frames), so the last actor is not the best
         self.best: dict | None = None
+        # the actors of the keep_candidates highest evaluations (best first, same entries as
+        # best), among which select_by_validation chooses on episodes of their own
+        self.candidates: list[dict] = []
         self.run_id: str | None = None  # made at a fresh start, kept by every checkpoint of the run
         self._clock = time.time()
         self.last_metrics: dict = {}
@@ -323,7 +331,7 @@ class ResumableSAC:
             "optim": self.optim.state_dict(), "rng": rng_state(), "env_seeds": list(self.env_seeds),
             "buffer": None if portable else self._buffer_state(), "eval_history": list(self.eval_history),
             "train_time_s": self.train_time_s, "starts": list(self.starts), "run_id": self.run_id,
-            "best": self.best,
+            "best": self.best, "candidates": list(self.candidates),
         }
 
     def save(self) -> Path:
@@ -390,6 +398,8 @@ class ResumableSAC:
         self.train_time_s = float(state["train_time_s"])
         self.starts = list(state["starts"] if "starts" in state else state["sessions"])  # older checkpoints
         self.best = state.get("best")  # None in checkpoints from before best-actor tracking
+        # checkpoints from before candidate tracking: the best actor is the only one they kept
+        self.candidates = list(state.get("candidates", [self.best] if self.best is not None else []))
         set_rng_state(state["rng"])
 
     def start(self, resume: bool = True) -> bool:
@@ -481,10 +491,49 @@ class ResumableSAC:
                                        for k in ("loss_actor", "loss_qvalue", "alpha")}
 
     def _keep_if_best(self, evaluation: dict) -> None:
-        """Keeps the actor's weights with ``evaluation`` when it beats every earlier one."""
+        """Keeps the actor's weights with ``evaluation`` when it beats every earlier one (:attr:`best`),
+        and among the :attr:`candidates` when it is one of the ``keep_candidates`` highest."""
+        worst = self.candidates[-1]["return_mean"] if self.candidates else -math.inf
+        if len(self.candidates) < self.keep_candidates or evaluation["return_mean"] > worst:
+            entry = {**evaluation, "actor": {k: v.detach().clone() for k, v in self.actor.state_dict().items()}}
+            # sorted best first; an equal return keeps the earlier actor ahead
+            self.candidates = sorted([*self.candidates, entry], key=lambda c: -c["return_mean"])[:self.keep_candidates]
         if self.best is None or evaluation["return_mean"] > self.best["return_mean"]:
-            actor = {k: v.detach().clone() for k, v in self.actor.state_dict().items()}
-            self.best = {**evaluation, "actor": actor}
+            self.best = self.candidates[0]
+
+    def _actor_with(self, weights: dict):
+        actor = copy.deepcopy(self.actor)
+        actor.load_state_dict(weights)
+        return actor
+
+    def select_by_validation(self, num_episodes: int, seed: int) -> dict:
+        """Evaluates every one of :attr:`candidates` on ``num_episodes`` episodes of seeds
+        ``seed + i`` and chooses the one with the highest ``return_mean - return_std`` there.
+
+        An expert must rarely fall, not only score well on average: the ranking by the training
+        evaluations' few episodes favours a lucky actor, so the choice is made again on episodes
+        of its own, penalising a spread of returns. (This criterion is the project's choice; the
+        paper uses D4RL's experts.) Give seeds that neither the training evaluations nor the
+        card's evaluation use, so that the card's evaluation is not inflated by the choice.
+
+        Returns ``{"actor": the chosen actor (a copy), "frames": its frames, "training_eval":
+        {...}, "validation": {"num_episodes", "seed", "return_mean", "return_std", "min"},
+        "candidates": [{"frames", "training_eval", "validation"} for every candidate]}``; with
+        no candidate yet (no evaluation made), the live actor at :attr:`frames`.
+        """
+        if not self.candidates:
+            return {"actor": self.actor, "frames": self.frames, "candidates": []}
+        rows = []
+        for cand in self.candidates:
+            actor = self._actor_with(cand["actor"])
+            res = self.evaluate(num_episodes, seed, actor=actor)
+            rows.append({"frames": cand["frames"], "actor": actor,
+                         "training_eval": {k: cand[k] for k in ("return_mean", "return_std")},
+                         "validation": {"num_episodes": num_episodes, "seed": seed, "return_mean": res["return_mean"],
+                                        "return_std": res["return_std"], "min": res["return_min"]}})
+        chosen = max(rows, key=lambda r: r["validation"]["return_mean"] - r["validation"]["return_std"])
+        table = [{k: r[k] for k in ("frames", "training_eval", "validation")} for r in rows]
+        return {**chosen, "candidates": table}
 
     def policy(self, which: str = "last"):
         """The actor to export: ``"last"`` (the live actor) or ``"best"`` (a copy holding the
@@ -494,9 +543,7 @@ class ResumableSAC:
             raise ValueError(f"which={which!r}: expected 'last' or 'best'.")
         if which == "last" or self.best is None:
             return self.actor
-        actor = copy.deepcopy(self.actor)
-        actor.load_state_dict(self.best["actor"])
-        return actor
+        return self._actor_with(self.best["actor"])
 
     def run_chunk(self, logger=None) -> None:
         """Collects and trains on one chunk (up to ``checkpoint_every_frames`` frames)."""
@@ -551,19 +598,24 @@ class ResumableSAC:
                 progress(self)
         return self
 
-    def _selected(self, policy: str) -> dict:
+    def _selected(self, policy: str, selection: dict | None = None) -> dict:
+        if policy == "validated" and selection is not None and selection["candidates"]:
+            return {"policy": "validated", "criterion": "validation return_mean - return_std",
+                    **{k: selection[k] for k in ("frames", "training_eval", "validation", "candidates")}}
         if policy == "best" and self.best is not None:
             return {"policy": "best", "frames": self.best["frames"],
                     "training_eval": {k: self.best[k] for k in ("return_mean", "return_std")}}
         return {"policy": "last", "frames": self.frames}
 
     def card(self, final: dict, *, command: str, seed: int, config: dict | None = None,
-             policy: str = "last", last: dict | None = None) -> dict:
+             policy: str = "last", last: dict | None = None, selection: dict | None = None) -> dict:
         """The expert's card: settings, training command, frames, wall time, the evaluation
         history and the final evaluation ``final`` (:meth:`evaluate` of the exported actor over
         seeds ``seed + i``). ``policy``: which actor was exported (:meth:`policy`); the card's
         ``selected`` names it with the frames and the training evaluation it was chosen at, and
-        ``last``, the last actor's evaluation on the same seeds, goes in ``last_actor`` beside it."""
+        ``last``, the last actor's evaluation on the same seeds, goes in ``last_actor`` beside it.
+        With ``policy="validated"``, ``selection`` is :meth:`select_by_validation`'s result, whose
+        validation table of every candidate the card keeps."""
         import torchrl
 
         s = self.settings
@@ -582,7 +634,7 @@ class ResumableSAC:
             "train_time_s": round(self.train_time_s, 1),
             "starts": list(self.starts),
             "eval_history": list(self.eval_history),
-            "selected": self._selected(policy),
+            "selected": self._selected(policy, selection),
             **({"last_actor": {k: last[k] for k in ("return_mean", "return_std")}} if last is not None else {}),
             "versions": {"torch": torch.__version__, "torchrl": torchrl.__version__},
             "command": command,
