@@ -256,6 +256,8 @@ def test_the_top_evaluations_are_kept_and_validation_chooses_the_steadiest(tmp_p
     # the candidates travel with the checkpoint; one from before them holds its best actor alone
     again = ResumableSAC(settings, tmp_path / "a", keep_candidates=3)
     assert again.start() and [c["frames"] for c in again.candidates] == [75, 125, 150]
+    fewer = ResumableSAC(settings, tmp_path / "a", keep_candidates=2)
+    assert fewer.start() and [c["frames"] for c in fewer.candidates] == [75, 125]
     state = load_checkpoint(tmp_path / "a" / "checkpoint.pt")
     del state["candidates"]
     state["buffer"] = None  # as a portable copy: the buffer is not what this checks

@@ -399,7 +399,8 @@ class ResumableSAC:
         self.starts = list(state["starts"] if "starts" in state else state["sessions"])  # older checkpoints
         self.best = state.get("best")  # None in checkpoints from before best-actor tracking
         # checkpoints from before candidate tracking: the best actor is the only one they kept
-        self.candidates = list(state.get("candidates", [self.best] if self.best is not None else []))
+        candidates = state.get("candidates", [self.best] if self.best is not None else [])
+        self.candidates = list(candidates)[:self.keep_candidates]  # best first: a smaller keep_candidates keeps the top
         set_rng_state(state["rng"])
 
     def start(self, resume: bool = True) -> bool:
