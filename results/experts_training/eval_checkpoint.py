@@ -19,7 +19,7 @@ import torch
 
 from torchrl_vfo.checkpoint import load_checkpoint
 from torchrl_vfo.data import evaluate_policy, load_expert
-from torchrl_vfo.trainers.expert import ResumableSAC, SACSettings
+from torchrl_vfo.trainers.expert import ResumableSAC, SACSettings, checkpoint_candidates
 
 task, run_dir, best, candidates = sys.argv[1], sys.argv[2], "--best" in sys.argv[3:], "--candidates" in sys.argv[3:]
 exploration = "random" if "--sampled" in sys.argv[3:] else "deterministic"
@@ -35,7 +35,7 @@ else:
     state = load_checkpoint(run_dir if run_dir.endswith(".pt") else f"{run_dir}/checkpoint.pt")
     t.loss.load_state_dict(state["loss"])
     if candidates:
-        t.candidates = state.get("candidates") or ([state["best"]] if state.get("best") else [])
+        t.candidates = checkpoint_candidates(state)
         chosen = t.select_by_validation(20, 30_000)
         for row in chosen["candidates"]:
             print(json.dumps(row))

@@ -132,6 +132,14 @@ class SACSettings:
         return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
 
 
+def checkpoint_candidates(state: dict) -> list[dict]:
+    """A checkpoint's candidate actors, best first; one from before candidate tracking holds its
+    best actor alone (none before best-actor tracking)."""
+    if "candidates" in state:
+        return list(state["candidates"])
+    return [state["best"]] if state.get("best") is not None else []
+
+
 def chunk_seed(seed: int, chunk: int) -> int:
     """The seed of the environment that collects chunk ``chunk`` of a run seeded ``seed``.
 
@@ -267,12 +275,9 @@ class ResumableSAC:
         self.eval_history: list[dict] = []
         self.starts: list[dict] = []  # each start of the command: the frames it began at, and when
         self.train_time_s = 0.0
-        # the actor at the highest-scoring evaluation so far: {"frames", "return_mean",
-        # "return_std", "actor": state_dict}; SAC's returns swing between evaluations (Hopper's
-        # 5-episode evaluations went 2588 -> 1979 in 25k frames), so the last actor is not the best
-        self.best: dict | None = None
-        # the actors of the keep_candidates highest evaluations (best first, same entries as
-        # best), among which select_by_validation chooses on episodes of their own
+        # the actors of the keep_candidates highest evaluations so far, best first, each
+        # {"frames", "return_mean", "return_std", "actor": state_dict}: :attr:`best` is the first,
+        # and select_by_validation chooses among them on episodes of their own
         self.candidates: list[dict] = []
         self.run_id: str | None = None  # made at a fresh start, kept by every checkpoint of the run
         self._clock = time.time()
@@ -397,10 +402,8 @@ class ResumableSAC:
         self.env_seeds, self.eval_history = list(state["env_seeds"]), list(state["eval_history"])
         self.train_time_s = float(state["train_time_s"])
         self.starts = list(state["starts"] if "starts" in state else state["sessions"])  # older checkpoints
-        self.best = state.get("best")  # None in checkpoints from before best-actor tracking
-        # checkpoints from before candidate tracking: the best actor is the only one they kept
-        candidates = state.get("candidates", [self.best] if self.best is not None else [])
-        self.candidates = list(candidates)[:self.keep_candidates]  # best first: a smaller keep_candidates keeps the top
+        # best first: a smaller keep_candidates keeps the top ones
+        self.candidates = checkpoint_candidates(state)[:self.keep_candidates]
         set_rng_state(state["rng"])
 
     def start(self, resume: bool = True) -> bool:
@@ -499,8 +502,14 @@ class ResumableSAC:
             entry = {**evaluation, "actor": {k: v.detach().clone() for k, v in self.actor.state_dict().items()}}
             # sorted best first; an equal return keeps the earlier actor ahead
             self.candidates = sorted([*self.candidates, entry], key=lambda c: -c["return_mean"])[:self.keep_candidates]
-        if self.best is None or evaluation["return_mean"] > self.best["return_mean"]:
-            self.best = self.candidates[0]
+
+    @property
+    def best(self) -> dict | None:
+        """The actor at the highest-scoring evaluation so far (``{"frames", "return_mean",
+        "return_std", "actor": state_dict}``, the first of :attr:`candidates`; ``None`` before any
+        evaluation). SAC's returns swing between evaluations (Hopper's 5-episode evaluations went
+        2588 -> 1979 in 25k frames), so the last actor is not the best."""
+        return self.candidates[0] if self.candidates else None
 
     def _actor_with(self, weights: dict):
         actor = copy.deepcopy(self.actor)
