@@ -10,7 +10,9 @@ training evaluation, the one ``output.policy=best`` exports, instead of its last
 ``shipped`` instead of a run evaluates the expert shipped in the package; ``--sampled`` samples
 the actor instead of taking its mode. ``--candidates`` evaluates every kept candidate actor the way
 ``output.policy=validated`` chooses among them (20 episodes on the validation seeds 30,000 + i,
-never the card's), prints one line each and the one it would choose.
+never the card's), prints one line each and the one it would choose. ``--episodes=N --seed=S``
+evaluate N episodes on the seeds S + i instead of the card's 20 on 20,000 + i (e.g. a larger
+evaluation, after the choice, on seeds no choice has seen: ``--episodes=100 --seed=40000``).
 """
 import json
 import sys
@@ -23,6 +25,10 @@ from torchrl_vfo.trainers.expert import ResumableSAC, SACSettings, checkpoint_ca
 
 task, run_dir, best, candidates = sys.argv[1], sys.argv[2], "--best" in sys.argv[3:], "--candidates" in sys.argv[3:]
 exploration = "random" if "--sampled" in sys.argv[3:] else "deterministic"
+options = dict(arg[2:].split("=", 1) for arg in sys.argv[3:] if "=" in arg)
+episodes, seed = int(options.pop("episodes", 20)), int(options.pop("seed", 20_000))
+if options:
+    sys.exit(f"unknown options {sorted(options)}: --episodes=N and --seed=S are the ones with a value")
 torch.set_num_threads(1)
 if run_dir == "shipped":
     if best:
@@ -45,7 +51,7 @@ else:
             sys.exit(f"{run_dir}: no best actor recorded yet (a checkpoint from before best-actor tracking).")
         t.actor.load_state_dict(state["best"]["actor"])
     actor, about = t.actor, {"frames": state["best"]["frames"] if best else state["frames"], "policy": "best" if best else "last"}
-res = evaluate_policy(task, actor, 20, seed=20_000, exploration=exploration)
+res = evaluate_policy(task, actor, episodes, seed=seed, exploration=exploration)
 r = res.pop("returns")
-print(json.dumps({**about, "exploration": exploration, **{k: v for k, v in res.items() if isinstance(v, (int, float))},
+print(json.dumps({**about, "exploration": exploration, "episodes": episodes, "seed": seed, **{k: v for k, v in res.items() if isinstance(v, (int, float))},
                   "min": float(min(r)), "returns": [round(float(x)) for x in r]}))
