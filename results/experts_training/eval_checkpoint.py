@@ -11,7 +11,8 @@ training evaluation, the one ``output.policy=best`` exports, instead of its last
 the actor instead of taking its mode. ``--candidates`` evaluates every kept candidate actor the way
 ``output.policy=validated`` chooses among them (20 episodes on the validation seeds 30,000 + i,
 never the card's), prints one line each and the one it would choose. ``--episodes=N --seed=S``
-evaluate N episodes on the seeds S + i instead of the card's 20 on 20,000 + i (e.g. a larger
+evaluate N episodes on the seeds S + i instead of the card's 20 on 20,000 + i (not with
+``--candidates``, whose validation is the recipe's own; e.g. a larger
 evaluation, after the choice, on seeds no choice has seen: ``--episodes=100 --seed=40000``).
 """
 import json
@@ -29,6 +30,9 @@ options = dict(arg[2:].split("=", 1) for arg in sys.argv[3:] if "=" in arg)
 episodes, seed = int(options.pop("episodes", 20)), int(options.pop("seed", 20_000))
 if options:
     sys.exit(f"unknown options {sorted(options)}: --episodes=N and --seed=S are the ones with a value")
+if candidates and any("=" in arg for arg in sys.argv[3:]):
+    sys.exit("--candidates runs output.policy=validated's own validation (20 episodes on seeds 30,000 + i); "
+             "--episodes/--seed apply to the card-style evaluation only")
 torch.set_num_threads(1)
 if run_dir == "shipped":
     if best:
