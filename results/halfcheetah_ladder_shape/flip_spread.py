@@ -12,16 +12,11 @@ import sys
 
 import numpy as np
 import torch
+from flip_test import flip_summary, flipped
 
 from torchrl_vfo.data import rollout_episodes
 from torchrl_vfo.data.generation import action_spec_for
 from torchrl_vfo.modules import make_actor
-
-
-def flipped(data, episodes):
-    ep, pitch = data["episode"].numpy(), data["observation"][:, 1].numpy()
-    return np.array([(np.abs(pitch[ep == e]) > np.pi / 2).mean() > 0.5 for e in range(episodes)])
-
 
 root, episodes, seeds, out_file = sys.argv[1], int(sys.argv[2]), [int(s) for s in sys.argv[3].split(",")], sys.argv[4]
 actor = make_actor("discrete", 17, action_spec_for("HalfCheetah-v5"), (512, 512))
@@ -31,10 +26,8 @@ for torch_seed in [*seeds, "mode"]:
     torch.manual_seed(0 if torch_seed == "mode" else torch_seed)
     data, returns = rollout_episodes("HalfCheetah-v5", actor, episodes, num_envs=16, seed=7919,
                                      exploration="deterministic" if torch_seed == "mode" else "random")
-    f = flipped(data, episodes)
-    rows.append({"torch_seed": torch_seed, "flipped": int(f.sum()), "return_mean": float(returns.mean()),
-                 "return_flipped": float(returns[f].mean()) if f.any() else None,
-                 "return_upright": float(returns[~f].mean()) if (~f).any() else None})
+    flips = flip_summary(returns, flipped(data, episodes))
+    rows.append({"torch_seed": torch_seed, "flipped": flips.pop("flipped"), "return_mean": float(returns.mean()), **flips})
     print(json.dumps(rows[-1]), flush=True)
 counts = np.array([r["flipped"] for r in rows if r["torch_seed"] != "mode"])
 summary = {"episodes": episodes, "rows": rows, "flipped_mean": float(counts.mean()), "flipped_std": float(counts.std(ddof=1))}

@@ -10,6 +10,7 @@ import sys
 
 import numpy as np
 import torch
+from flip_test import flip_summary, flipped
 
 from torchrl_vfo.data import rollout_episodes
 from torchrl_vfo.data.generation import action_spec_for
@@ -23,12 +24,8 @@ out = {}
 for mode in ("random", "deterministic"):
     torch.manual_seed(1)
     data, returns = rollout_episodes("HalfCheetah-v5", actor, episodes, num_envs=16, seed=7919, exploration=mode)
-    ep, pitch = data["episode"].numpy(), data["observation"][:, 1].numpy()
-    flipped = np.array([(np.abs(pitch[ep == e]) > np.pi / 2).mean() > 0.5 for e in range(episodes)])
     out[mode] = {"episodes": episodes, "return_mean": float(returns.mean()), "return_std": float(returns.std()),
-                 "flipped": int(flipped.sum()),
-                 "return_flipped": float(returns[flipped].mean()) if flipped.any() else None,
-                 "return_upright": float(returns[~flipped].mean()) if (~flipped).any() else None,
+                 **flip_summary(returns, flipped(data, episodes)),
                  "histogram": np.histogram(returns, bins=8)[0].tolist()}
     print(mode, json.dumps(out[mode]))
 json.dump(out, open(sys.argv[3], "w"), indent=1)
