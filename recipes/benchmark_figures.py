@@ -18,7 +18,7 @@ from pathlib import Path
 
 from torchrl_vfo.evaluation import plot_benchmark
 from torchrl_vfo.evaluation.findings import check_findings, findings_markdown, is_default_run
-from torchrl_vfo.evaluation.results import aggregate, read_runs
+from torchrl_vfo.evaluation.results import aggregate, read_runs, success_scored
 from torchrl_vfo.trainers import ALGORITHMS
 
 LABELS = {name: spec.label for name, spec in ALGORITHMS.items()}
@@ -32,19 +32,25 @@ def markdown(rows: list[dict]) -> str:
     """One line per (task, data, level, algorithm, temperature, alpha, steps, settings), mean ±
     std over seeds (numpy's, ``ddof=0``), so that ablation runs, other budgets and other settings
     never merge with the main runs; the mode's improvement beside it where the rows have it
-    (λ "—": an algorithm that has no temperature)."""
+    (λ "—": an algorithm that has no temperature). A task scored by success
+    (:func:`~torchrl_vfo.evaluation.results.success_scored`) reads in percent and percentage
+    points ("pts")."""
     lines = ["| task | data | level | algorithm | λ | α | steps | seeds | background | return | improvement | "
              "mode improvement |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     by = ("task", "data", "algorithm", "level", "temperature", "alpha", "steps", "settings")
+    # a task scored by success (its return is the success rate): percent and percentage points
+    success = {t for t in {r["task"] for r in rows} if success_scored([r for r in rows if r["task"] == t])}
     for s in aggregate([{"settings": "", **r} for r in rows], by=by):
-        mode = (f"{s['mode_improvement_mean']:+.0f} ± {s['mode_improvement_std']:.0f}"
+        k, pct, pts = (100.0, "%", " pts") if s["task"] in success else (1.0, "", "")
+        mode = (f"{k * s['mode_improvement_mean']:+.0f} ± {k * s['mode_improvement_std']:.0f}{pts}"
                 if "mode_improvement_mean" in s else "—")
         lines.append(
             f"| {s['task']} | {s['data']} | {s['level']:g} | {LABELS.get(s['algorithm'], s['algorithm'])} | "
             f"{_g(s['temperature'])} | {s['alpha']:g} | {s['steps']:g} | {s['seeds']} | "
-            f"{s['background_return_mean']:.0f} | {s['return_mean_mean']:.0f} ± {s['return_mean_std']:.0f} | "
-            f"{s['improvement_mean']:+.0f} ± {s['improvement_std']:.0f} | {mode} |"
+            f"{k * s['background_return_mean']:.0f}{pct} | "
+            f"{k * s['return_mean_mean']:.0f} ± {k * s['return_mean_std']:.0f}{pct} | "
+            f"{k * s['improvement_mean']:+.0f} ± {k * s['improvement_std']:.0f}{pts} | {mode} |"
         )
     return "\n".join(lines)
 
@@ -62,7 +68,8 @@ def main() -> None:
     written = []
     for data in sorted({r["data"] for r in rows}):
         subset = [r for r in rows if r["data"] == data]
-        # the main figures compare algorithms at their default temperature / mixing ratio
+        # the main figures compare algorithms at their default temperature (the paper's on the
+        # task) and mixing ratio
         main_rows = [r for r in subset if is_default_run(r)] or subset
         # one figure per training budget: two budgets' seeds never merge into one point
         budgets = sorted({float(r["steps"]) for r in main_rows})

@@ -10,8 +10,11 @@ from torchrl_vfo.evaluation.findings import (
     NOT_REPRODUCED,
     REPRODUCED,
     REVERSED,
+    Cells,
     check_findings,
     findings_markdown,
+    is_default_run,
+    paper_temperature,
 )
 
 DEFAULT_ALPHA = {"vfo_bin": 0.5, "vfo_disc": 0.5, "smodice": 0.5, "dilo": 0.5, "bco": 1.0, "bc": 1.0, "awr": 1.0}
@@ -21,7 +24,8 @@ def rows_of(task, data, algorithm, gains, seeds=3, spread=1.0, steps=1000.0):
     """Rows whose improvement at level lv is gains[lv] + spread * (seed - 1): mean gains[lv],
     standard error spread / sqrt(3) over 3 seeds."""
     return [{"task": task, "data": data, "algorithm": algorithm, "level": float(lv), "seed": s,
-             "temperature": "" if algorithm in ("bc", "bco") else 1.0, "alpha": DEFAULT_ALPHA[algorithm],
+             "temperature": "" if algorithm in ("bc", "bco") else paper_temperature(task),
+             "alpha": DEFAULT_ALPHA[algorithm],
              "steps": steps, "background_return": 100.0, "return_mean": 100.0 + g + spread * (s - 1),
              "improvement": g + spread * (s - 1)}
             for lv, g in gains.items() for s in range(seeds)]
@@ -122,3 +126,25 @@ def test_robomimic_findings():
     below = rows_of("Lift", ROBOMIMIC_IMAGES, "awr", {1: -10.0, 5: -12.0, 20: 0.5})
     assert verdicts(below)["Lift images: awr improves somewhere"] == REVERSED
     assert verdicts(below)["Lift images: vfo_bin improves somewhere"] == NOT_MEASURED
+
+
+def test_robomimic_cells_count_at_the_papers_temperature_and_read_in_points():
+    """The paper's λ is 0.1 on robomimic and 1 on D4RL (Appendix B): a Lift run at λ = 0.1 is a
+    main run, one at λ = 1 an ablation; a success-scored task's evidence is in percentage points."""
+    lift = {"task": "Lift", "algorithm": "vfo_bin", "alpha": 0.5}
+    assert is_default_run({**lift, "temperature": 0.1}) and not is_default_run({**lift, "temperature": 1.0})
+    cheetah = {**lift, "task": "HalfCheetah-v5"}
+    assert is_default_run({**cheetah, "temperature": 1.0}) and not is_default_run({**cheetah, "temperature": 0.1})
+    # success rates 0.10 (data) -> 0.30 +- 0.01 per seed: +20 points
+    rows = [{**r, "background_return": 0.1, "return_mean": 0.3 + 0.01 * (r["seed"] - 1),
+             "improvement": 0.2 + 0.01 * (r["seed"] - 1), "success_rate": 0.3 + 0.01 * (r["seed"] - 1)}
+            for r in rows_of("Lift", "sibench", "vfo_bin", {1: 0.0, 5: 0.0, 20: 0.0})]
+    evidence = {f["finding"]: f["evidence"] for f in check_findings(
+        rows + [{**r, "task": "PickPlaceCan"} for r in rows])}
+    assert "Lift: reproduced" in evidence["robomimic: vfo_bin improves on most tasks"]
+    assert evidence["Lift: vfo_disc worse than vfo_bin"] == ""  # not measured
+    cell = Cells(rows)("Lift", "sibench", "vfo_bin")[1.0]
+    assert cell.improvement == pytest.approx(20.0) and cell.background == pytest.approx(10.0)
+    assert cell.se == pytest.approx(100 * 0.01 / 3 ** 0.5)
+    # the same rows at λ = 1 are an ablation on Lift: no main cell
+    assert not Cells([{**r, "temperature": 1.0} for r in rows])("Lift", "sibench", "vfo_bin")

@@ -77,3 +77,12 @@ def test_a_partial_last_line_is_cut_before_the_next_row(tmp_path):
         assert append_run(path, _row(1, 2.0))
     rows = read_runs(path)
     assert [(r["seed"], r["return_mean"]) for r in rows] == [(0.0, 1.0), (1.0, 2.0)]
+
+
+def test_success_scored_tables_are_those_whose_return_is_the_success():
+    from torchrl_vfo.evaluation.results import success_scored
+
+    lift = [{"return_mean": 0.3, "success_rate": 0.3}, {"return_mean": "", "success_rate": "", "failed": "nan loss"}]
+    assert success_scored(lift)  # the failed row is left out
+    assert not success_scored([{"return_mean": 0.3, "success_rate": 0.2}])  # a return that is not the success
+    assert not success_scored([{"return_mean": 310.0, "success_rate": ""}]) and not success_scored([])

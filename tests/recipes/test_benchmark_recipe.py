@@ -387,3 +387,24 @@ def test_an_unset_demos_source_leaves_the_cells_digests_as_before(data_root):
     assert benchmark.cell_settings(cfg, spec, paths) == benchmark.cell_settings(before, spec, paths)
     other = OmegaConf.merge(cfg, {"datasets": {"demos_source": "robomimic:lift.hdf5"}})
     assert benchmark.cell_settings(other, spec, paths)[0] != benchmark.cell_settings(cfg, spec, paths)[0]
+
+
+def test_figures_of_a_success_scored_task_read_in_percent_at_the_papers_temperature(tmp_path):
+    """robosuite cells (return = success, λ = 0.1, the paper's robomimic temperature): the table
+    reads in % and points, and the findings count them as main runs (not as an ablation)."""
+    runs = tmp_path / "runs.csv"
+    for seed in (0, 1, 2):
+        for algorithm, temperature, success in (("vfo_bin", 0.1, 0.30), ("awr", 0.1, 0.20), ("bc", "", 0.10)):
+            rate = success + 0.01 * seed
+            append_run(runs, {"task": "Lift", "data": "sibench", "level": 1, "algorithm": algorithm, "seed": seed,
+                              "return_mean": rate, "return_std": 0.4, "background_return": 0.1,
+                              "expert_return": 1.0, "improvement": rate - 0.1, "success_rate": rate,
+                              "temperature": temperature, "alpha": 0.5 if algorithm == "vfo_bin" else 1.0,
+                              "steps": 10})
+    out = subprocess.run([sys.executable, str(ROOT / "recipes" / "benchmark_figures.py"), str(runs)],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert "| Lift | sibench | 1 | VfO-bin | 0.1 | 0.5 | 10 | 3 | 10% | 31 ± 1% | +21 ± 1 pts | — |" in out.stdout
+    findings = (tmp_path / "findings.md").read_text()
+    assert "| Lift: vfo_bin on par with or better than AWR | **reproduced** | vfo_bin − awr: 1: +10 ± 1 |" in findings
+    assert (tmp_path / "sibench_improvement.png").stat().st_size > 0

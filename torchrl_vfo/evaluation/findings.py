@@ -4,8 +4,10 @@ Bloesch et al. (2025), "Value from Observations", Sections 4.3 to 4.5
 (https://arxiv.org/abs/2507.06701), state what the SIBench and bimodal grids show on the D4RL
 tasks, and what SIBench shows on the robomimic tasks, with low-dimensional and image
 observations. :data:`FINDINGS` holds those statements in the paper's words, each with a check over
-the table's cells at their algorithm's default settings (temperature 1, the default mixing
-ratio) and one budget; :func:`check_findings` gives each a verdict and the numbers behind it.
+the table's cells at their algorithm's default settings (the paper's temperature, the default
+mixing ratio) and one budget; :func:`check_findings` gives each a verdict and the numbers behind
+it. On tasks scored by success (:func:`~torchrl_vfo.evaluation.results.success_scored`: the
+robosuite tasks, whose return is the success), improvements read in percentage points.
 
 How a statement becomes a verdict is this project's reading, not the paper's (which states
 them from its figures): per cell (task, data, level, algorithm), the improvement over the
@@ -23,15 +25,24 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from torchrl_vfo.evaluation.results import aggregate
+from torchrl_vfo.evaluation.results import aggregate, success_scored
 
 REPRODUCED, NOT_REPRODUCED, REVERSED, NOT_MEASURED = "reproduced", "not reproduced", "reversed", "not measured"
 Z = 2.0  # standard errors for a significant difference
+ROBOMIMIC = ("Lift", "PickPlaceCan", "NutAssemblySquare")
+
+
+def paper_temperature(task: str) -> float:
+    """The paper's temperature λ on ``task``: 0.1 on the robomimic tasks, 1 on the others (its
+    Appendix B: "we set the temperature parameter λ to 1 on the D4RL tasks and to 0.1 on the
+    Robomimic tasks")."""
+    return 0.1 if task in ROBOMIMIC else 1.0
 
 
 def is_default_run(row: dict, ignore: str | None = None) -> bool:
-    """Whether a run used its algorithm's default mixing ratio and temperature 1 (``ignore``:
-    the one of the two that an ablation varies); an unknown algorithm counts as default."""
+    """Whether a run used its algorithm's default mixing ratio and the paper's temperature on
+    its task (:func:`paper_temperature`; ``ignore``: the one of the two that an ablation
+    varies); an unknown algorithm counts as default."""
     from torchrl_vfo.trainers import ALGORITHMS
 
     spec = ALGORITHMS.get(row["algorithm"])
@@ -41,7 +52,7 @@ def is_default_run(row: dict, ignore: str | None = None) -> bool:
     ok_alpha = ignore == "alpha" or abs(float(row["alpha"]) - alpha) < 1e-9
     # a blank temperature: an algorithm that has none (runs.csv since the settings column)
     ok_temperature = (ignore == "temperature" or row["temperature"] in ("", None)
-                      or abs(float(row["temperature"]) - 1.0) < 1e-9)
+                      or abs(float(row["temperature"]) - paper_temperature(row["task"])) < 1e-9)
     return ok_alpha and ok_temperature
 
 
@@ -59,13 +70,17 @@ class Cell:
 
 
 class Cells:
-    """The table's default-setting cells, ``cells(task, data, algorithm)`` -> by level."""
+    """The table's default-setting cells, ``cells(task, data, algorithm)`` -> by level (on a
+    success-scored task, in percent and percentage points)."""
 
     def __init__(self, rows: Sequence[dict]):
         self._by: dict[tuple, dict[float, Cell]] = {}
-        for s in aggregate([r for r in rows if is_default_run(r)], by=("task", "data", "algorithm", "level")):
-            cell = Cell(float(s["level"]), s["improvement_mean"], s["improvement_se"], s["seeds"],
-                        s["return_mean_mean"], s["background_return_mean"])
+        rows = [r for r in rows if is_default_run(r)]
+        scale = {t: 100.0 if success_scored([r for r in rows if r["task"] == t]) else 1.0 for t in {r["task"] for r in rows}}
+        for s in aggregate(rows, by=("task", "data", "algorithm", "level")):
+            k = scale[s["task"]]
+            cell = Cell(float(s["level"]), k * s["improvement_mean"], k * s["improvement_se"], s["seeds"],
+                        k * s["return_mean_mean"], k * s["background_return_mean"])
             self._by.setdefault((s["task"], s["data"], s["algorithm"]), {})[cell.level] = cell
 
     def __call__(self, task: str, data: str, algorithm: str) -> dict[float, Cell]:
@@ -234,7 +249,6 @@ LOCOMOTION = ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "Ant-v5")
 SEVEN = ("vfo_bin", "vfo_disc", "awr", "bc", "bco", "smodice", "dilo")
 _SIBENCH_CLAIM = ("Both VfO-bin and VfO-disc perform well on the Ant and HalfCheetah tasks, getting close to "
                   "the oracle AWR performance across the full spectrum of background data.")
-ROBOMIMIC = ("Lift", "PickPlaceCan", "NutAssemblySquare")
 # the benchmark's data name of the image cells (recipes/benchmark.py: "sibench" + the cameras' tag)
 ROBOMIMIC_IMAGES = "sibench_images-agentview-robot0_eye_in_hand"
 _ROBOMIMIC_CLAIM = ("Nevertheless, VfO-bin is able to yield positive improvement across most tasks and performs "
@@ -332,7 +346,8 @@ def check_findings(rows: Sequence[dict], findings: Sequence[Finding] = FINDINGS)
 
 def findings_markdown(results: Sequence[dict]) -> str:
     """The findings as a markdown table (the paper's words once per statement)."""
-    lines = ["| finding | verdict | improvement ± s.e. by level (or the difference) | the paper |", "|---|---|---|---|"]
+    lines = ["| finding | verdict | improvement ± s.e. by level (or the difference; in percentage points on the "
+             "success-scored tasks) | the paper |", "|---|---|---|---|"]
     seen = set()
     for r in results:
         paper = "〃" if r["paper"] in seen else r["paper"]

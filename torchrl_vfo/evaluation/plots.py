@@ -242,7 +242,9 @@ def plot_benchmark(
     """The paper's Figures 2 and 4 (``relative=True``: improvement over the background return)
     or their absolute versions (Appendix E), from benchmark rows (:mod:`~torchrl_vfo.evaluation.results`):
     one panel per task, x = the background data's return, one curve per ``group`` value (an
-    algorithm, or a temperature / mixing ratio for the ablations), mean ± std over seeds.
+    algorithm, or a temperature / mixing ratio for the ablations), mean ± std over seeds. A task
+    scored by success (:func:`~torchrl_vfo.evaluation.results.success_scored`) is drawn in
+    percent and percentage points.
 
     Examples:
         >>> import tempfile
@@ -252,14 +254,19 @@ def plot_benchmark(
         >>> plot_benchmark(rows, tempfile.mkdtemp() + "/b.png").suffix
         '.png'
     """
-    from torchrl_vfo.evaluation.results import aggregate
+    from torchrl_vfo.evaluation.results import aggregate, success_scored
 
     plt = _pyplot()
     tasks = sorted({r["task"] for r in rows})
     path, fig, axes = _task_panels(plt, path, tasks, 4.5)
     metric = "improvement" if relative else "return_mean"
     for ax, task in zip(axes[0], tasks):
-        stats = aggregate([r for r in rows if r["task"] == task], by=(group, "level"))
+        mine = [r for r in rows if r["task"] == task]
+        # a task scored by success (its return is the success rate) reads in % and points
+        success = success_scored(mine)
+        k = 100.0 if success else 1.0
+        stats = [{**s, **{c: k * s[c] for c in s if c.startswith(("return_mean_", "improvement_", "background_"))}}
+                 for s in aggregate(mine, by=(group, "level"))]
         # numbers (temperatures, mixing ratios) in numeric order, names alphabetically
         for value in sorted({s[group] for s in stats}, key=lambda v: (isinstance(v, str), v)):
             line = sorted((s for s in stats if s[group] == value), key=lambda s: s["background_return_mean"])
@@ -276,7 +283,11 @@ def plot_benchmark(
             lo = min(s["background_return_mean"] for s in stats) if stats else 0
             hi = max(s["background_return_mean"] for s in stats) if stats else 1
             ax.plot([lo, hi], [lo, hi], color="k", lw=0.8, ls="--", label="background data")
-        _label_panel(ax, task, "background data return", "improvement over the data" if relative else "return")
+        if success:
+            _label_panel(ax, task, "background data success (%)",
+                         "success improvement over the data (points)" if relative else "success (%)")
+        else:
+            _label_panel(ax, task, "background data return", "improvement over the data" if relative else "return")
     return _finish_panels(plt, fig, path, title)
 
 

@@ -188,6 +188,23 @@ def append_curve(path: str | Path, row: dict, history: list[dict]) -> bool:
     return _locked_append(path, CURVE_COLUMNS, row, lines)
 
 
+def success_scored(rows: list[dict]) -> bool:
+    """Whether the rows' return *is* their success rate: every row that did not fail reports a
+    ``success_rate`` equal to its ``return_mean`` (a sparse reward of 1 that success ends, as on
+    the robosuite tasks). Their tables and figures then read in percent (returns) and percentage
+    points (improvements) instead of return units.
+
+    Examples:
+        >>> from torchrl_vfo.evaluation.results import success_scored
+        >>> success_scored([{"return_mean": 0.3, "success_rate": 0.3}]), success_scored([{"return_mean": 310.0}])
+        (True, False)
+    """
+    rows = [r for r in rows if r.get("failed") in (None, "")]
+    return bool(rows) and all(
+        r.get("success_rate") not in (None, "") and abs(float(r["success_rate"]) - float(r["return_mean"])) < 1e-6
+        for r in rows)
+
+
 def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> list[dict]:
     """Mean over seeds of ``return_mean``, ``improvement`` and ``background_return`` (and of the
     mode's ``mode_return_mean`` and ``mode_improvement`` where every member has them), with their
