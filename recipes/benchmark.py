@@ -150,6 +150,9 @@ def cell_settings(cfg: DictConfig, spec, paths: dict) -> tuple[str, str]:
     if not image_keys(cfg):
         c.pop("images", None)
         c.get("network", {}).pop("conv", None)
+    if spec.terminal_bootstrap and task_spec(cfg.task).success_terminates:
+        # success terminations bootstrapped (make_sampler): other targets than the cells before it
+        c["success_terminations"] = "truncations"
     cards = {name: read_card(paths[name]) for name in ("background", "observations")}
     c["data"] = {name: {k: card.get(k) for k in ("return_mean", "episodes", "num_transitions")}
                  for name, card in cards.items()}
@@ -374,7 +377,8 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
     kwargs = {"alpha": row["alpha"], "batch_size": cfg.optim.batch_size, "expert_actions": actions}
     discriminator = cell_discriminator(cfg, spec, data, run_dir)
     write_carry(cfg, run_dir)  # the discriminator, before the first checkpoint
-    rb = make_sampler(spec, expert, background, discriminator=discriminator, **kwargs)
+    rb = make_sampler(spec, expert, background, discriminator=discriminator,
+                      success_terminations=task_spec(cfg.task).success_terminates, **kwargs)
     settings = eval_settings(cfg, data)
     sampler = None
     if not image_keys(cfg):  # the batches this cell's run draws in a stacked job (image cells do not stack)
@@ -514,7 +518,8 @@ def stacked_sampler(cfg: DictConfig, spec, rows: list[dict], datas: dict, discs:
     def buffer(level, disc):
         data = datas[level]
         return make_sampler(spec, data["expert"], data["background"], discriminator=disc,
-                            alpha=rows[0]["alpha"], batch_size=cfg.optim.batch_size, expert_actions=data["actions"])
+                            alpha=rows[0]["alpha"], batch_size=cfg.optim.batch_size, expert_actions=data["actions"],
+                            success_terminations=task_spec(cfg.task).success_terminates)
 
     if len(levels) == 1:
         buffers = buffer(levels[0], discriminator)

@@ -14,7 +14,7 @@ from torchrl.record.loggers import get_logger
 
 from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.checkpoint import atomic_write, keep_aside, load_checkpoint
-from torchrl_vfo.data import MixtureReplayBuffer
+from torchrl_vfo.data import MixtureReplayBuffer, terminations_as_truncations
 from torchrl_vfo.data.generation import action_spec_for, build_bc_background, build_expert_demos
 from torchrl_vfo.data.interop import expert_demos_from_source
 from torchrl_vfo.data.store import load_dataset
@@ -82,9 +82,14 @@ def make_datasets(cfg: DictConfig) -> dict:
 
 def make_replay_buffer(cfg: DictConfig, data: dict, transform=None, *, alpha=None) -> MixtureReplayBuffer:
     alpha = cfg.loss.alpha if alpha is None else alpha
+    expert, background = data["expert"], data["background"]
+    if terminal_bootstrap(cfg) and task_spec(cfg.env.task).success_terminates:
+        # a success (robosuite) bootstraps from v(s') instead of r / (1 - gamma): see
+        # torchrl_vfo.data.terminations_as_truncations
+        expert, background = terminations_as_truncations(expert), terminations_as_truncations(background)
     return MixtureReplayBuffer(
-        data["expert"] if alpha < 1 else None,
-        data["background"],
+        expert if alpha < 1 else None,
+        background,
         alpha=alpha,
         batch_size=cfg.optim.batch_size,
         storage=cfg.data.storage,

@@ -389,6 +389,34 @@ def test_an_unset_demos_source_leaves_the_cells_digests_as_before(data_root):
     assert benchmark.cell_settings(other, spec, paths)[0] != benchmark.cell_settings(cfg, spec, paths)[0]
 
 
+def test_success_terminations_make_other_cells_for_the_terminal_bootstrap_only(data_root, monkeypatch):
+    """On a task whose terminations are successes (robosuite) VfO's targets bootstrap through them
+    (make_sampler): its cells get another digest, so cells trained with the terminal rule are not
+    resumed or skipped for them; the AWR oracle's and BC's cells, whose targets do not change, keep theirs."""
+    import dataclasses
+
+    from hydra import compose, initialize_config_dir
+
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import benchmark
+    import utils
+
+    from torchrl_vfo.envs import task_spec
+    from torchrl_vfo.trainers import algorithm_spec
+
+    overrides = [f"root={data_root}", "task=Hopper-v5", "datasets.demos_episodes=3", "datasets.ladder_episodes=3",
+                 "level=1"]
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        cfg = compose("benchmark", overrides=overrides)
+    paths = utils.benchmark_paths(cfg)[1]
+    before = {name: benchmark.cell_settings(cfg, algorithm_spec(name), paths) for name in ("vfo_bin", "awr", "bc")}
+    success = dataclasses.replace(task_spec("Hopper-v5"), success_terminates=True)
+    monkeypatch.setattr(benchmark, "task_spec", lambda task: success)
+    after = {name: benchmark.cell_settings(cfg, algorithm_spec(name), paths) for name in ("vfo_bin", "awr", "bc")}
+    assert after["vfo_bin"][0] != before["vfo_bin"][0] and after["vfo_bin"][1] == before["vfo_bin"][1]
+    assert after["awr"] == before["awr"] and after["bc"] == before["bc"]
+
+
 def test_figures_of_a_success_scored_task_read_in_percent_at_the_papers_temperature(tmp_path):
     """robosuite cells (return = success, λ = 0.1, the paper's robomimic temperature): the table
     reads in % and points, and the findings count them as main runs (not as an ablation)."""

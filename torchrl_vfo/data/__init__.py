@@ -4,6 +4,7 @@ from torchrl_vfo.data.experts import load_expert, save_expert
 from torchrl_vfo.data.image_rollout import rollout_image_episodes
 from torchrl_vfo.data.mixture import MixtureReplayBuffer
 from torchrl_vfo.data.rollout import rollout_episodes, summarize_returns
+from torchrl_vfo.data.terminations import terminations_as_truncations
 
 __all__ = [
     "MixtureReplayBuffer",
@@ -14,4 +15,5 @@ __all__ = [
     "rollout_image_episodes",
     "save_expert",
     "summarize_returns",
+    "terminations_as_truncations",
 ]

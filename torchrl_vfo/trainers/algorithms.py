@@ -316,6 +316,7 @@ def make_sampler(
     expert_actions: TensorDictBase | None = None,
     discriminator=None,
     storage: str = "tensor",
+    success_terminations: bool = False,
 ):
     """The :class:`~torchrl_vfo.data.MixtureReplayBuffer` an algorithm trains on, with its
     reward and input transforms (see :class:`AlgorithmSpec`).
@@ -324,6 +325,12 @@ def make_sampler(
     algorithms with ``expert_actions``; ``discriminator`` (frozen) by ``disc``/``log_ratio``
     rewards. Without ``discriminator`` such an algorithm gets a buffer with no reward transform,
     which is what pre-training the discriminator needs.
+
+    ``success_terminations``: the data's terminations are successes (the robosuite tasks,
+    :attr:`~torchrl_vfo.envs.gym.TaskSpec.success_terminates`). For the algorithms with the terminal
+    bootstrap ``r / (1 - gamma)`` they are then truncations in both datasets
+    (:func:`~torchrl_vfo.data.terminations_as_truncations`, which says why); the AWR oracle keeps
+    them, its true reward of 1 being the success.
     """
     from torchrl.envs import Compose
 
@@ -332,6 +339,10 @@ def make_sampler(
     from torchrl_vfo.transforms import InitialObservationSampler, ObservationRewardTransform
 
     alpha = 1.0 if spec.background_only else (spec.default_alpha if alpha is None else float(alpha))
+    if success_terminations and spec.terminal_bootstrap:
+        from torchrl_vfo.data import terminations_as_truncations
+
+        expert, background = terminations_as_truncations(expert), terminations_as_truncations(background)
     if spec.expert_actions:
         if expert_actions is None:
             raise ValueError(f"{spec.label} needs the expert actions (privileged): pass expert_actions.")
