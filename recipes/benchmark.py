@@ -143,6 +143,7 @@ def cell_settings(cfg: DictConfig, spec, paths: dict) -> tuple[str, str]:
     final = c.pop("eval")
     evaluation = {k: final.get(k) for k in ("final_episodes", "exploration", "max_episode_steps")}
     evaluation["mode_episodes"] = mode_episodes(cfg)
+    evaluation["episode_seeds"] = "per training seed"  # final_seed: not the one set of episodes of before
     if spec.reward not in ("disc", "log_ratio"):
         c.pop("discriminator", None)
     if spec.name != "bco":
@@ -335,6 +336,20 @@ def mode_episodes(cfg: DictConfig) -> int:
     return cfg.eval.final_episodes if cfg.eval.get("mode_episodes") is None else int(cfg.eval.mode_episodes)
 
 
+def background_se(card: dict) -> float | str:
+    """The standard error of a background's return (its episodes' std, ddof 1, over
+    sqrt(episodes)), from its card's ``episode_returns`` (or ``return_std`` and ``episodes``); blank
+    for a card with one episode."""
+    import numpy as np
+
+    returns = card.get("episode_returns")
+    if returns:
+        returns = np.asarray(returns, dtype=float)
+        return float(returns.std(ddof=1) / np.sqrt(len(returns))) if len(returns) > 1 else ""
+    n = int(card.get("episodes") or 0)
+    return float(card["return_std"]) / np.sqrt(n - 1) if n > 1 and "return_std" in card else ""
+
+
 def record(cfg: DictConfig, spec, data: dict, row: dict, final: dict, run_dir: Path, history: list,
            updates_per_s, t0: float, *, mode: dict | None = None, failed: str | None = None, **extra) -> dict:
     """Writes a finished cell's ``result.json`` and appends its row to ``runs.csv`` (``mode``: the
@@ -344,7 +359,7 @@ def record(cfg: DictConfig, spec, data: dict, row: dict, final: dict, run_dir: P
     background = data["background_card"]["return_mean"]
     row.update({
         "return_mean": final["return_mean"], "return_std": final["return_std"],
-        "background_return": background,
+        "background_return": background, "background_se": background_se(data["background_card"]),
         "expert_return": data["expert_card"]["return_mean"],
         "improvement": final["return_mean"] - background,
         "eval_episodes": final["num_episodes"], "wall_time_s": round(time.time() - t0, 1),
@@ -404,17 +419,27 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
                  **diagnostics_logging(cfg, diagnostics),
                  desc=f"{spec.label} {cfg.task} {cfg.data}={row['level']} s{row['seed']}")
     poll_threads()
-    final = evaluate_policy(cfg.task, actor, cfg.eval.final_episodes, seed=FINAL_SEED, **settings)
+    final = evaluate_policy(cfg.task, actor, cfg.eval.final_episodes, seed=final_seed(row["seed"]), **settings)
     mode = None
     if mode_episodes(cfg):
-        mode = evaluate_policy(cfg.task, actor, mode_episodes(cfg), seed=FINAL_SEED,
+        mode = evaluate_policy(cfg.task, actor, mode_episodes(cfg), seed=final_seed(row["seed"]),
                                **{**settings, "exploration": "deterministic"})
     out = record(cfg, spec, data, row, final, run_dir, result["history"], result["updates_per_s"], t0, mode=mode)
     drop_carry(cfg, run_dir)
     return out
 
 
-FINAL_SEED = 2_000_000  # the final evaluation's episode seeds, the same for every cell
+FINAL_SEED = 2_000_000
+
+
+def final_seed(seed: int) -> int:
+    """The first episode seed of a run's final evaluation (episode ``i``: ``final_seed + i``).
+
+    One set of episodes per training seed, the same for every cell and algorithm of that seed
+    (paired comparisons) and apart from the other seeds', so that the spread over seeds holds
+    the variance of the start states too: the improvement's standard error over seeds then
+    covers the evaluation's sampling, not only the training's."""
+    return FINAL_SEED + 100_000 * int(seed)
 
 
 def policy_sample_seed(seed: int) -> int:
@@ -456,7 +481,7 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
              for row in rows]
     job = StackedRuns(engine, stacked_sampler(cfg, spec, rows, datas, discs), names=names)
 
-    def evaluate_all(episodes: int, seed: int, exploration: str | None = None) -> list[dict]:
+    def evaluate_all(episodes: int, seed, exploration: str | None = None) -> list[dict]:
         poll_threads()
         return job.evaluate(cfg.task, episodes, seed=seed, num_envs=cfg.eval.num_envs,
                             exploration=exploration or cfg.eval.exploration, max_episode_steps=cfg.eval.max_episode_steps)
@@ -478,8 +503,9 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
                  checkpoint_every=cfg.checkpoint.every, eval_every=cfg.eval.every, evaluate=evaluate,
                  on_checkpoint=lambda _: write_carry(cfg, job_dir), **diagnostics_logging(cfg, diagnostics),
                  desc=f"{spec.label} x{k} {cfg.task} {cfg.data}={'/'.join(map(str, levels))}")
-    finals = evaluate_all(cfg.eval.final_episodes, FINAL_SEED)
-    modes = evaluate_all(mode_episodes(cfg), FINAL_SEED, "deterministic") if mode_episodes(cfg) else [None] * k
+    finals = evaluate_all(cfg.eval.final_episodes, [final_seed(row["seed"]) for row in rows])
+    modes = (evaluate_all(mode_episodes(cfg), [final_seed(row["seed"]) for row in rows], "deterministic")
+             if mode_episodes(cfg) else [None] * k)
     histories = run_histories(result["history"], k)
     out = []
     for run, (row, run_dir) in enumerate(zip(rows, run_dirs)):

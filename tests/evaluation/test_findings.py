@@ -148,3 +148,19 @@ def test_robomimic_cells_count_at_the_papers_temperature_and_read_in_points():
     assert cell.se == pytest.approx(100 * 0.01 / 3 ** 0.5)
     # the same rows at λ = 1 are an ablation on Lift: no main cell
     assert not Cells([{**r, "temperature": 1.0} for r in rows])("Lift", "sibench", "vfo_bin")
+
+
+def test_a_claim_against_the_data_counts_the_backgrounds_own_standard_error():
+    """+10 over the data with a seed s.e. of 0.6 is significant, but not when the data's return
+    is itself known to ±6 (its 50 episodes): the background_se column widens the claims against
+    the data only; two algorithms on the same rung still compare on their seeds' s.e."""
+    gains = {1: 10.0, 5: 10.0, 20: 10.0}
+    rows = rows_of("HalfCheetah-v5", "sibench", "vfo_bin", gains) + rows_of("HalfCheetah-v5", "sibench", "awr",
+                                                                             {1: 0.0, 5: 0.0, 20: 0.0})
+    assert verdicts(rows)["HalfCheetah: vfo_bin improves"] == REPRODUCED
+    noisy = [{**r, "background_se": 6.0} for r in rows]
+    v = verdicts(noisy)
+    assert v["HalfCheetah: vfo_bin improves"] == NOT_REPRODUCED
+    assert v["HalfCheetah: vfo_bin close to AWR"] == REPRODUCED  # +10 over AWR: the background cancels
+    (evidence,) = [f["evidence"] for f in check_findings(noisy) if f["finding"] == "HalfCheetah: vfo_bin improves"]
+    assert evidence.startswith("1: +10 ± 6")

@@ -308,6 +308,16 @@ def test_stacked_and_unstacked_seed_sweeps_give_the_same_cells(tmp_path, data_ro
         for column in ("train_value", "train_advantage", "train_weight_mean", "train_log_prob", "train_policy_entropy"):
             assert stacked[column] == pytest.approx(curves["b"][point][column], rel=1e-4, abs=1e-5), (point, column)
     assert not list((b / "runs").glob("*seed=0-1*")) and list((a / "runs").glob("*seed=0-1*"))
+    # each seed's final episodes are its own (benchmark.final_seed), stacked or not: the policy's
+    # mode, deterministic, returns the same on them either way; the two seeds' episodes differ
+    modes = {name: {r["seed"]: r["mode_return_mean"] for r in read_runs(d / "runs.csv")} for name, d in (("a", a), ("b", b))}
+    assert modes["a"] == pytest.approx(modes["b"], rel=1e-3)
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import benchmark
+
+    assert benchmark.final_seed(1) - benchmark.final_seed(0) >= 100_000  # more than any final evaluation's episodes
+    # the data's standard error beside its return, from the background card's episodes
+    assert all(r["background_se"] > 0 for r in read_runs(a / "runs.csv"))
 
 
 def test_a_level_and_seed_sweep_becomes_one_stacked_job_per_algorithm(tmp_path, data_root):

@@ -85,7 +85,7 @@ def evaluate_policies(
     num_policies: int,
     num_episodes: int,
     *,
-    seed: int = 1_000_000,
+    seed: int | Sequence[int] = 1_000_000,
     num_envs: int = 16,
     exploration: str = "random",
     max_episode_steps: int | None = None,
@@ -96,8 +96,9 @@ def evaluate_policies(
     ``policy`` maps ``[num_policies, num_envs, O]`` observations to ``[num_policies, num_envs, A]``
     actions, e.g. a stacked engine's ``policy_action``
     (:class:`~torchrl_vfo.trainers.StackedVfOUpdater`): policy ``k`` runs on its own
-    ``num_envs`` environments, and its episode ``i`` is reset with seed ``seed + i``, the
-    episodes :func:`evaluate_policy` gives it. A deterministic policy therefore gets the returns
+    ``num_envs`` environments, and its episode ``i`` is reset with seed ``seed + i`` (``seed``:
+    one base for every policy, or a sequence of one per policy), the episodes
+    :func:`evaluate_policy` gives it. A deterministic policy therefore gets the returns
     of its own evaluation (up to the rounding of a batched product); a stochastic one draws its actions from the shared torch generator in
     another order (the same distribution, other samples).
 
@@ -108,6 +109,9 @@ def evaluate_policies(
         >>> res = evaluate_policies("HalfCheetah-v5", zero, 3, 2, num_envs=2)
         >>> len(res), res[0]["num_episodes"], res[0]["return_mean"] == res[2]["return_mean"]
         (3, 2, True)
+        >>> res = evaluate_policies("HalfCheetah-v5", zero, 3, 2, num_envs=2, seed=[0, 0, 7])
+        >>> res[0]["return_mean"] == res[1]["return_mean"] != res[2]["return_mean"]
+        True
     """
     if num_episodes <= 0:
         raise ValueError(f"num_episodes must be positive, got {num_episodes}.")

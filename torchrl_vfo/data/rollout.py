@@ -103,7 +103,7 @@ def _run_episodes(task, act_fn, num_policies, num_episodes, *, num_envs, seed, e
                   extras=None):
     """The stepping loop of :func:`rollout_episodes` (one policy),
     :func:`~torchrl_vfo.data.evaluate.evaluate_policies` (``num_policies`` of them, each with its own ``num_envs``
-    environments and its own episodes ``seed + i``) and
+    environments and its own episodes ``seed + i``, ``seed`` one int or one per policy) and
     :func:`~torchrl_vfo.data.image_rollout.rollout_image_episodes`.
 
     With one policy, ``act_fn`` gets the ``[n_active, O]`` observations of the environments
@@ -118,6 +118,11 @@ def _run_episodes(task, act_fn, num_policies, num_episodes, *, num_envs, seed, e
     """
     if extras is not None and num_policies != 1:
         raise ValueError("Extra observation entries are only rolled out for one policy.")
+    # one base seed for every policy, or one per policy (policy k's episode i: seeds[k] + i)
+    seeds = [int(seed)] * num_policies if isinstance(seed, (int, np.integer)) else [int(s) for s in seed]
+    if len(seeds) != num_policies:
+        raise ValueError(f"{len(seeds)} episode seeds for {num_policies} policies: give one, or one per policy.")
+    seed = seeds[0]
     num_envs = max(1, min(num_envs, num_episodes))
     factory = make_gym_factory(task, **(env_kwargs or {}))
     total = num_policies * num_envs
@@ -138,7 +143,7 @@ def _run_episodes(task, act_fn, num_policies, num_episodes, *, num_envs, seed, e
             ep_of_env[k] = -1
             return
         ep_of_env[k] = next_episode[group]
-        o, info = envs[k].reset(seed=seed + next_episode[group])
+        o, info = envs[k].reset(seed=seeds[group] + next_episode[group])
         obs[k] = o
         buffers[k] = {n: [] for n in ("obs", "act", "rew", "nobs", "term", "trunc")}
         if extras is not None:

@@ -12,9 +12,11 @@ robosuite tasks, whose return is the success), improvements read in percentage p
 How a statement becomes a verdict is this project's reading, not the paper's (which states
 them from its figures): per cell (task, data, level, algorithm), the improvement over the
 background's return, mean over seeds with its standard error (the sample std over
-sqrt(seeds)). A difference is *significant* when it exceeds two standard errors (of the
-improvement, or of the difference of two algorithms' improvements, their s.e. combined in
-quadrature). A claim about a task's rungs is **reproduced** when it holds significantly on a
+sqrt(seeds); for a claim against the data, combined in quadrature with the background return's
+own standard error, ``runs.csv``'s ``background_se``, where the table records it). A difference
+is *significant* when it exceeds two standard errors (of the improvement, or of the difference
+of two algorithms' improvements on a rung, their s.e. over seeds combined in quadrature: the
+background is the same for both). A claim about a task's rungs is **reproduced** when it holds significantly on a
 majority of the rungs and is significantly contradicted on none, **reversed** when it is
 significantly contradicted on a majority, **not reproduced** otherwise, and **not measured**
 when the table lacks the cells (or has one seed, which gives no standard error).
@@ -59,7 +61,8 @@ def is_default_run(row: dict, ignore: str | None = None) -> bool:
 @dataclass(frozen=True)
 class Cell:
     """One (task, data, level, algorithm) of the table: the improvement's mean and s.e. over
-    seeds, and the policy's and background's returns."""
+    seeds, the policy's and background's returns, and the background's own s.e. (``0`` where
+    the table does not record it)."""
 
     level: float
     improvement: float
@@ -67,6 +70,14 @@ class Cell:
     seeds: int
     ret: float
     background: float
+    background_se: float = 0.0
+
+    @property
+    def se_vs_data(self) -> float:
+        """The s.e. of the improvement as a claim about the data: the seeds' and the background
+        estimate's (one for every seed and algorithm of the rung) in quadrature. Comparisons of
+        two algorithms on a rung use :attr:`se`, the background cancelling out."""
+        return math.hypot(self.se, self.background_se)
 
 
 class Cells:
@@ -80,7 +91,8 @@ class Cells:
         for s in aggregate(rows, by=("task", "data", "algorithm", "level")):
             k = scale[s["task"]]
             cell = Cell(float(s["level"]), k * s["improvement_mean"], k * s["improvement_se"], s["seeds"],
-                        k * s["return_mean_mean"], k * s["background_return_mean"])
+                        k * s["return_mean_mean"], k * s["background_return_mean"],
+                        k * s.get("background_se_mean", 0.0))
             self._by.setdefault((s["task"], s["data"], s["algorithm"]), {})[cell.level] = cell
 
     def __call__(self, task: str, data: str, algorithm: str) -> dict[float, Cell]:
@@ -122,8 +134,8 @@ def improves(task: str, data: str, algorithm: str) -> Callable[[Cells], tuple[st
     """``algorithm`` improves significantly on its background on the task's rungs."""
     def check(cells: Cells):
         mine = {lv: c for lv, c in cells(task, data, algorithm).items() if _measured(c)}
-        signs = [_sign(c.improvement, c.se) for c in mine.values()]
-        return _tally(signs), "; ".join(_fmt(lv, c.improvement, c.se) for lv, c in sorted(mine.items()))
+        signs = [_sign(c.improvement, c.se_vs_data) for c in mine.values()]
+        return _tally(signs), "; ".join(_fmt(lv, c.improvement, c.se_vs_data) for lv, c in sorted(mine.items()))
     return check
 
 
@@ -152,10 +164,10 @@ def at_most_scattered(task: str, data: str, algorithm: str) -> Callable[[Cells],
         mine = {lv: c for lv, c in cells(task, data, algorithm).items() if _measured(c)}
         if not mine:
             return NOT_MEASURED, ""
-        ups = sum(_sign(c.improvement, c.se) > 0 for c in mine.values())
+        ups = sum(_sign(c.improvement, c.se_vs_data) > 0 for c in mine.values())
         verdict = (REPRODUCED if ups <= len(mine) / 3 else REVERSED if ups > len(mine) / 2 else NOT_REPRODUCED)
         return verdict, f"{ups} of {len(mine)} rungs significantly above the data: " + "; ".join(
-            _fmt(lv, c.improvement, c.se) for lv, c in sorted(mine.items()))
+            _fmt(lv, c.improvement, c.se_vs_data) for lv, c in sorted(mine.items()))
     return check
 
 
@@ -189,8 +201,8 @@ def low_fraction_gain(task: str, a: Sequence[str], b: Sequence[str]) -> Callable
                 if not _measured(ca):
                     continue
                 if not b:
-                    signs.append(_sign(ca.improvement, ca.se))
-                    parts.append(f"{alg} {_fmt(lv, ca.improvement, ca.se)}")
+                    signs.append(_sign(ca.improvement, ca.se_vs_data))
+                    parts.append(f"{alg} {_fmt(lv, ca.improvement, ca.se_vs_data)}")
                 for other in b:
                     cb = cells(task, "bimodal", other).get(lv)
                     if _measured(cb):
@@ -208,10 +220,10 @@ def improves_somewhere(task: str, data: str, algorithm: str) -> Callable[[Cells]
         mine = {lv: c for lv, c in cells(task, data, algorithm).items() if _measured(c)}
         if not mine:
             return NOT_MEASURED, ""
-        signs = [_sign(c.improvement, c.se) for c in mine.values()]
+        signs = [_sign(c.improvement, c.se_vs_data) for c in mine.values()]
         verdict = (REVERSED if signs.count(-1) > len(signs) / 2
                    else REPRODUCED if 1 in signs and -1 not in signs else NOT_REPRODUCED)
-        return verdict, "; ".join(_fmt(lv, c.improvement, c.se) for lv, c in sorted(mine.items()))
+        return verdict, "; ".join(_fmt(lv, c.improvement, c.se_vs_data) for lv, c in sorted(mine.items()))
     return check
 
 

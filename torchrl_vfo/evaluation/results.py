@@ -26,6 +26,9 @@ COLUMNS = (
     # digests of every other setting that shapes the trained policy, and of its data; and of
     # how it is finally evaluated (recipes/benchmark.py's cell_settings)
     "settings", "eval_settings",
+    # the standard error of background_return (the data card's episodes: their std, ddof 1, over
+    # sqrt(episodes)), one estimate shared by every run of the rung
+    "background_se",
 )
 # what identifies a run: a second run with the same values is skipped
 KEY_COLUMNS = ("task", "data", "level", "algorithm", "seed", "temperature", "alpha", "steps", "settings",
@@ -207,7 +210,8 @@ def success_scored(rows: list[dict]) -> bool:
 
 def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> list[dict]:
     """Mean over seeds of ``return_mean``, ``improvement`` and ``background_return`` (and of the
-    mode's ``mode_return_mean`` and ``mode_improvement`` where every member has them), with their
+    mode's ``mode_return_mean`` and ``mode_improvement``, and of ``background_se``, where every
+    member has them), with their
     std over seeds (``_std``: numpy's population std, ``ddof=0``, what the tables print) and
     standard error (``_se``: the sample std over ``sqrt(seeds)``; NaN for one seed), one entry
     per ``by`` group, sorted by it. Rows of runs that ``failed`` (a stacked member stopped by a
@@ -235,9 +239,10 @@ def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> li
             continue
         entry = dict(zip(by, key))
         entry["seeds"], entry["failed"] = len(members), len(failed)
-        for col in ("return_mean", "improvement", "background_return", "mode_return_mean", "mode_improvement"):
+        for col in ("return_mean", "improvement", "background_return", "mode_return_mean", "mode_improvement",
+                    "background_se"):
             raw = [m.get(col) for m in members]
-            if col.startswith("mode_") and any(v in (None, "") for v in raw):
+            if col not in ("return_mean", "improvement", "background_return") and any(v in (None, "") for v in raw):
                 continue
             values = np.array([float(v) for v in raw])
             entry[f"{col}_mean"] = float(values.mean())

@@ -93,12 +93,12 @@ class StackedRuns:
 
         return act
 
-    def evaluate(self, task: str, num_episodes: int, *, seed: int, num_envs: int, exploration: str,
+    def evaluate(self, task: str, num_episodes: int, *, seed, num_envs: int, exploration: str,
                  max_episode_steps: int | None = None) -> list[dict]:
         """Every run's :func:`~torchrl_vfo.data.evaluate_policy` summary, from one batched
         evaluation (:func:`~torchrl_vfo.data.evaluate_policies`; run ``k`` on its own
-        ``num_envs`` environments, episode ``i`` seeded ``seed + i``; ``max_episode_steps``: a
-        horizon other than the task's)."""
+        ``num_envs`` environments, episode ``i`` seeded ``seed + i``, ``seed`` one int or one per
+        run; ``max_episode_steps``: a horizon other than the task's)."""
         from torchrl_vfo.data import evaluate_policies
 
         return evaluate_policies(task, self.policy_action(exploration), self.num_runs, num_episodes, seed=seed,
