@@ -136,6 +136,16 @@ def test_robomimic_hdf5(tmp_path):
         read_robomimic(tmp_path / "demo.hdf5", obs_keys=["gripper"])
     with pytest.raises(DatasetError, match="does not exist"):
         read_robomimic(tmp_path / "none.hdf5")
+    # without next_obs the last transition's next state is unknown: dropped, the demo truncated
+    with h5py.File(tmp_path / "demo.hdf5", "a") as f:
+        for name in f["data"]:
+            del f["data"][name]["next_obs"]
+    with pytest.warns(UserWarning, match="no 'next_obs': its last transition"):
+        short = read_robomimic(tmp_path / "demo.hdf5")
+    assert short.batch_size[0] == 6 and not bool(short["next", "terminated"].any())
+    assert short["next", "truncated"].squeeze(-1).tolist() == [0, 0, 0, 1, 0, 1]
+    np.testing.assert_allclose(short["next", "observation"][:4].numpy(), np.c_[eps[0][1][1:-1], eps[0][0][1:-1]],
+                               rtol=1e-6)
 
 
 def test_import_cache_split_and_errors(tmp_path, hopper_data):

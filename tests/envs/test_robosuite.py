@@ -183,6 +183,20 @@ def test_bad_arguments_are_named(robosuite):
         RobosuiteEnv("Lift", env_kwargs={"robots": "Sawyer"})
     with pytest.raises(TypeError, match=r"\['reward_shaping'\].*env_kwargs"):
         RobosuiteEnv("Lift", reward_shaping=True)
+    # the cameras are the image keys: the message names the keyword that exists
+    with pytest.raises(ValueError, match=r"\['cameras'\].*RobosuiteEnv\(\.\.\., image_keys="):
+        RobosuiteEnv("Lift", env_kwargs={"cameras": ["agentview"]})
+    from torchrl_vfo.envs.robosuite import RobosuiteWrapper
+
+    with pytest.raises(TypeError, match="wraps a robosuite environment.*got str 'Lift'.*RobosuiteEnv"):
+        RobosuiteWrapper("Lift")
+    for bad in ((), "robot0_eef_pos"):
+        with pytest.raises(ValueError, match="low_dim_keys must be a non-empty sequence"):
+            RobosuiteEnv("Lift", low_dim_keys=bad)
+        with pytest.raises(ValueError, match="low_dim_keys must be a non-empty sequence"):
+            RobosuiteGymEnv("Lift", low_dim_keys=bad)
+    with pytest.raises(ValueError, match="max_episode_steps must be a positive integer, got 0"):
+        RobosuiteGymEnv("Lift", max_episode_steps=0)
 
 
 def test_gym_adapter_passes_gymnasium_checks(robosuite):

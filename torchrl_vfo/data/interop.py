@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 import os
 import re
+import warnings
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -292,7 +293,8 @@ def read_robomimic(path: str | Path, *, obs_keys=None) -> TensorDict:
     """Reads a robomimic-layout HDF5 file (``data/demo_<i>/obs/<key>``, ``actions``, ``rewards``,
     ``dones``, optional ``next_obs/<key>``); the low-dimensional ``obs_keys`` (default: every
     1-D key, sorted) are concatenated into ``observation``. A demo ends terminated when its last
-    ``dones`` is 1, else truncated.
+    ``dones`` is 1, else truncated. A demo without ``next_obs`` loses its last transition, whose
+    next state is unknown (with a warning), and ends truncated.
 
     A file that is not HDF5, has no demos, demos not named ``demo_<i>``, a demo without
     ``actions``, ``obs`` or transitions, or arrays whose lengths differ from its ``actions``
@@ -353,14 +355,22 @@ def _robomimic_demo(path: Path, name: str, demo, keys) -> tuple:
         if missing:
             raise DatasetError(f"robomimic {path}:{name} lacks next_obs keys {missing}.")
         nobs = np.concatenate([rows(f"next_obs/{k}").reshape(t, -1) for k in keys], -1)
-    else:
-        nobs = np.concatenate([obs[1:], obs[-1:]])
     dones = rows("dones").astype(bool).reshape(-1) if "dones" in demo else np.zeros(t, bool)
     rewards = rows("rewards").reshape(-1) if "rewards" in demo else np.zeros(t)
+    actions = actions.reshape(t, -1)
+    if "next_obs" not in demo:
+        # the last action's next observation is unknown: that transition is dropped (a made-up
+        # s' = s would be a fake transition for (s, s') targets) and the demo ends truncated
+        if t < 2:
+            raise DatasetError(f"{where} has one step and no 'next_obs': no transition with a known next state.")
+        warnings.warn(f"{where} has no 'next_obs': its last transition (next state unknown) is dropped and the "
+                      "demo ends truncated.", stacklevel=3)
+        obs, nobs, actions, rewards = obs[:-1], obs[1:], actions[:-1], rewards[:-1]
+        t, dones = t - 1, np.zeros(t - 1, bool)
     term = np.zeros(t, bool)
     trunc = np.zeros(t, bool)
     term[-1], trunc[-1] = dones[-1], not dones[-1]
-    return obs, actions.reshape(t, -1), rewards, term, trunc, nobs
+    return obs, actions, rewards, term, trunc, nobs
 
 
 # robomimic's environment types (robomimic/envs/env_base.py, EnvType)

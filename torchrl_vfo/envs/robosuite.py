@@ -403,6 +403,9 @@ class RobosuiteWrapper(_EnvWrapper):
             raise ValueError("from_pixels=True needs at least one image key.")
         if max_episode_steps is None or int(max_episode_steps) < 1:
             raise ValueError(f"max_episode_steps must be a positive integer, got {max_episode_steps!r}.")
+        if isinstance(low_dim_keys, str) or not tuple(low_dim_keys):
+            raise ValueError(f"low_dim_keys must be a non-empty sequence of robosuite observable names, got "
+                             f"{low_dim_keys!r}.")
         _cameras(image_keys)
         self.low_dim_keys = tuple(low_dim_keys)
         self.image_keys = tuple(image_keys)
@@ -417,6 +420,13 @@ class RobosuiteWrapper(_EnvWrapper):
     def _check_kwargs(self, kwargs: dict):
         if "env" not in kwargs:
             raise TypeError("Could not find environment key 'env' in kwargs.")
+        env = kwargs["env"]
+        if not all(hasattr(env, name) for name in ("reset", "step", "action_spec", "_get_observations")):
+            raise TypeError(
+                f"RobosuiteWrapper wraps a robosuite environment (robosuite.make(...)), got "
+                f"{type(env).__name__}{' ' + repr(env) if isinstance(env, str) else ''}; "
+                "RobosuiteEnv(env_name) builds one from its name."
+            )
 
     def _build_env(self, env):
         return env
@@ -581,9 +591,11 @@ class RobosuiteEnv(RobosuiteWrapper):
             max_episode_steps = _TASKS[env_name].horizon if env_name in _TASKS else 400
         clash = sorted(set(env_kwargs or {}) & set(_OWN_KEYWORDS))
         if clash:
+            # the cameras are named by the image keys (robomimic's "<camera>_image")
+            own = "image_keys" if clash[0] == "cameras" else clash[0]
             raise ValueError(
                 f"env_kwargs holds {clash}, which are RobosuiteEnv's own keyword arguments: pass "
-                f"them as RobosuiteEnv(..., {clash[0]}=...)."
+                f"them as RobosuiteEnv(..., {own}=...)."
             )
         kwargs.update(env_name=env_name, robots=robots, control_freq=control_freq,
                       camera_size=camera_size, hard_reset=hard_reset, env_kwargs=dict(env_kwargs or {}))
@@ -662,6 +674,11 @@ class RobosuiteGymEnv(gym.Env):
         image_keys: Sequence[str] = (),
         **env_kwargs,
     ):
+        if max_episode_steps is not None and int(max_episode_steps) < 1:
+            raise ValueError(f"max_episode_steps must be a positive integer, got {max_episode_steps!r}.")
+        if isinstance(low_dim_keys, str) or not tuple(low_dim_keys):
+            raise ValueError(f"low_dim_keys must be a non-empty sequence of robosuite observable names, got "
+                             f"{low_dim_keys!r}.")
         self.image_keys = tuple(image_keys)
         if self.image_keys:
             if "cameras" in env_kwargs:
