@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from torchrl_vfo.envs import task_spec
 from torchrl_vfo.evaluation import plot_benchmark_curves
 from torchrl_vfo.evaluation.results import DIAGNOSTIC_COLUMNS, curve_summary, read_runs
 from torchrl_vfo.trainers import ALGORITHMS
@@ -31,7 +32,16 @@ def _g(value) -> str:
     return "—" if value in ("", None) else f"{float(value):g}"
 
 
+def in_percent(curves: list[dict]) -> list[dict]:
+    """The curves of a task whose return is its success (a sparse reward that success ends: the
+    robosuite tasks, :attr:`~torchrl_vfo.envs.gym.TaskSpec.success_terminates`) in percent."""
+    return [{**c, "mean": [100 * m for m in c["mean"]], "se": [100 * e for e in c["se"]], "percent": True}
+            if task_spec(c["task"]).success_terminates else c for c in curves]
+
+
 def markdown(curves: list[dict]) -> str:
+    """One line per curve (returns; success rates in % on the success-scored tasks)."""
+    curves = in_percent(curves)
     lines = ["| task | data | level | algorithm | λ | α | seeds | evaluations (first–last step) | "
              "last: mean ± s.e. | best: mean (step) | plateau step |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -41,10 +51,12 @@ def markdown(curves: list[dict]) -> str:
             continue
         best = max(range(len(mean)), key=mean.__getitem__)
         plateau = "not reached" if c["plateau_step"] is None else f"{c['plateau_step']:,}"
+        pct = "%" if c.get("percent") else ""
         lines.append(
             f"| {c['task']} | {c['data']} | {float(c['level']):g} | {LABELS.get(c['algorithm'], c['algorithm'])} | "
             f"{_g(c['temperature'])} | {float(c['alpha']):g} | {c['seeds']} | {len(steps)} ({steps[0]:,}–{steps[-1]:,}) | "
-            f"{mean[-1]:.0f}{'' if c['seeds'] < 2 else f' ± {se[-1]:.0f}'} | {mean[best]:.0f} ({steps[best]:,}) | {plateau} |")
+            f"{mean[-1]:.0f}{pct}{'' if c['seeds'] < 2 else f' ± {se[-1]:.0f}{pct}'} | {mean[best]:.0f}{pct} "
+            f"({steps[best]:,}) | {plateau} |")
     return "\n".join(lines)
 
 
@@ -62,8 +74,11 @@ def main() -> None:
     curves = curve_summary(rows)
     print(markdown(curves))
     for task, data in sorted({(c["task"], c["data"]) for c in curves}):
-        mine = [c for c in curves if (c["task"], c["data"]) == (task, data)]
-        path = plot_benchmark_curves(mine, out / f"curves_{task}_{data}.png", labels=LABELS, title=f"{task}, {data}")
+        mine = in_percent([c for c in curves if (c["task"], c["data"]) == (task, data)])
+        ylabel = ("success rate, % (mean ± s.e. over seeds)" if task_spec(task).success_terminates
+                  else "return (mean ± s.e. over seeds)")
+        path = plot_benchmark_curves(mine, out / f"curves_{task}_{data}.png", labels=LABELS, title=f"{task}, {data}",
+                                     ylabel=ylabel)
         print(f"figure: {path}")
     if args.diagnostics is not None:
         for column in diagnostic_columns(rows, args.diagnostics):

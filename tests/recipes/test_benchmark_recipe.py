@@ -446,3 +446,19 @@ def test_figures_of_a_success_scored_task_read_in_percent_at_the_papers_temperat
     findings = (tmp_path / "findings.md").read_text()
     assert "| Lift: vfo_bin on par with or better than AWR | **reproduced** | vfo_bin − awr: 1: +10 ± 1 |" in findings
     assert (tmp_path / "sibench_improvement.png").stat().st_size > 0
+
+
+def test_curves_of_a_success_task_read_in_percent(tmp_path):
+    """A robosuite task's curves (return = success) print and draw in %, a locomotion one's in return."""
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import benchmark_curves
+
+    from torchrl_vfo.evaluation.results import curve_summary
+
+    rows = [{"task": task, "data": "sibench", "level": 1.0, "algorithm": "vfo_bin", "seed": s, "temperature": 0.1,
+             "alpha": 0.5, "steps": 10.0, "step": float(step), "return_mean": base * (0.1 + 0.1 * step + 0.02 * s),
+             "settings": "x", "eval_settings": "y"}
+            for task, base in (("Lift", 1.0), ("Hopper-v5", 1000.0)) for s in (0, 1) for step in (1, 2)]
+    table = benchmark_curves.markdown(curve_summary(rows))
+    assert "| Lift | sibench | 1 | VfO-bin | 0.1 | 0.5 | 2 | 2 (1–2) | 31% ± 1% | 31% (2) |" in table
+    assert "| Hopper-v5 | sibench | 1 | VfO-bin | 0.1 | 0.5 | 2 | 2 (1–2) | 310 ± 10 | 310 (2) |" in table
