@@ -262,6 +262,25 @@ def test_images(robosuite):
     assert td["agentview_image"].float().std() > 1  # something was rendered
     with pytest.raises(ValueError, match="_image"):
         RobosuiteEnv("Lift", image_keys=["agentview"])
+    # upright: robosuite's default (OpenGL) frames are bottom-up and are flipped; flip_images=False
+    # gives them as rendered, and under robosuite's "opencv" convention nothing is flipped
+    env.set_seed(0)
+    upright = env.reset()["agentview_image"]
+    raw_env = RobosuiteEnv("Lift", image_keys=IMAGE_KEYS[:1], flip_images=False)
+    raw_env.set_seed(0)
+    assert env.flip_images and torch.equal(raw_env.reset()["agentview_image"].flip(0), upright)
+    from robosuite import macros
+
+    from torchrl_vfo.envs.robosuite import _flip_images
+
+    convention = macros.IMAGE_CONVENTION
+    try:
+        macros.IMAGE_CONVENTION = "opencv"
+        assert _flip_images(None) is False and _flip_images(True) is True
+    finally:
+        macros.IMAGE_CONVENTION = convention
+    raw_env.close()
+    env.close()
 
 
 def test_transforms_parallel_env_and_collector(robosuite):

@@ -318,6 +318,16 @@ def _image(obs: dict, key: str, flip: bool) -> np.ndarray:
     return np.ascontiguousarray(image[::-1] if flip else image)
 
 
+def _flip_images(flip_images: bool | None) -> bool:
+    """``None``: flip iff robosuite renders bottom-up (``robosuite.macros.IMAGE_CONVENTION`` is
+    ``"opengl"``, its default; ``"opencv"`` renders upright already)."""
+    if flip_images is not None:
+        return bool(flip_images)
+    from robosuite import macros
+
+    return macros.IMAGE_CONVENTION == "opengl"
+
+
 class RobosuiteWrapper(_EnvWrapper):
     """A robosuite environment as a TorchRL environment.
 
@@ -348,8 +358,9 @@ class RobosuiteWrapper(_EnvWrapper):
             ``from_pixels=True``.
         from_pixels (bool): also expose the first image as the root ``"pixels"`` entry (HWC
             ``uint8``, TorchRL's pixel convention). Defaults to ``False``.
-        flip_images (bool): flip images upright (MuJoCo renders them bottom-up), as robomimic
-            does. Defaults to ``True``.
+        flip_images (bool, optional): flip images upright, as robomimic does. Defaults to
+            ``None``: flip when robosuite renders them bottom-up (its default
+            ``macros.IMAGE_CONVENTION = "opengl"``), not under ``"opencv"``.
         max_episode_steps (int): the horizon, a truncation. Defaults to 400.
         terminate_on_success (bool): end the episode (``terminated``) at the first success.
             Defaults to ``True`` (robomimic's convention).
@@ -390,7 +401,7 @@ class RobosuiteWrapper(_EnvWrapper):
         low_dim_keys: Sequence[str] = LOW_DIM_KEYS,
         image_keys: Sequence[str] | None = None,
         from_pixels: bool = False,
-        flip_images: bool = True,
+        flip_images: bool | None = None,
         max_episode_steps: int = 400,
         terminate_on_success: bool = True,
         **kwargs,
@@ -410,7 +421,7 @@ class RobosuiteWrapper(_EnvWrapper):
         self.low_dim_keys = tuple(low_dim_keys)
         self.image_keys = tuple(image_keys)
         self.from_pixels = bool(from_pixels)
-        self.flip_images = bool(flip_images)
+        self.flip_images = _flip_images(flip_images)
         self.max_episode_steps = int(max_episode_steps)
         self.terminate_on_success = bool(terminate_on_success)
         self._np_rng = np.random.RandomState()
@@ -730,7 +741,7 @@ class RobosuiteGymEnv(gym.Env):
     def _info(self, obs: dict, success: bool) -> dict:
         info = {"success": success, "obs": obs}
         if self.image_keys:
-            info["images"] = {key: _image(obs, key, True) for key in self.image_keys}
+            info["images"] = {key: _image(obs, key, _flip_images(None)) for key in self.image_keys}
         return info
 
     def close(self):
