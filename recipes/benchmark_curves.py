@@ -20,7 +20,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from torchrl_vfo.envs import task_spec
+from torchrl_vfo.data.sibench import is_success_task
 from torchrl_vfo.evaluation import plot_benchmark_curves
 from torchrl_vfo.evaluation.results import DIAGNOSTIC_COLUMNS, curve_summary, read_runs
 from torchrl_vfo.trainers import ALGORITHMS
@@ -34,9 +34,9 @@ def _g(value) -> str:
 
 def in_percent(curves: list[dict]) -> list[dict]:
     """The curves of a task whose return is its success (a sparse reward that success ends: the
-    robosuite tasks, :attr:`~torchrl_vfo.envs.gym.TaskSpec.success_terminates`) in percent."""
+    robosuite tasks, :func:`~torchrl_vfo.data.sibench.is_success_task`) in percent."""
     return [{**c, "mean": [100 * m for m in c["mean"]], "se": [100 * e for e in c["se"]], "percent": True}
-            if task_spec(c["task"]).success_terminates else c for c in curves]
+            if is_success_task(c["task"]) else c for c in curves]
 
 
 def markdown(curves: list[dict]) -> str:
@@ -75,7 +75,7 @@ def main() -> None:
     print(markdown(curves))
     for task, data in sorted({(c["task"], c["data"]) for c in curves}):
         mine = in_percent([c for c in curves if (c["task"], c["data"]) == (task, data)])
-        ylabel = ("success rate, % (mean ± s.e. over seeds)" if task_spec(task).success_terminates
+        ylabel = ("success rate, % (mean ± s.e. over seeds)" if is_success_task(task)
                   else "return (mean ± s.e. over seeds)")
         path = plot_benchmark_curves(mine, out / f"curves_{task}_{data}.png", labels=LABELS, title=f"{task}, {data}",
                                      ylabel=ylabel)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 from torchrl_vfo.evaluation import plot_benchmark
 from torchrl_vfo.evaluation.findings import check_findings, findings_markdown, is_default_run
-from torchrl_vfo.evaluation.results import aggregate, read_runs, success_scored
+from torchrl_vfo.evaluation.results import aggregate, latest_evaluations, read_runs, success_scored
 from torchrl_vfo.trainers import ALGORITHMS
 
 LABELS = {name: spec.label for name, spec in ALGORITHMS.items()}
@@ -61,7 +61,7 @@ def main() -> None:
     parser.add_argument("--out", default=None, help="figure directory (default: beside the table)")
     parser.add_argument("--findings", action="store_true", help="also print the findings tables")
     args = parser.parse_args()
-    rows = read_runs(args.runs_csv)
+    rows = latest_evaluations(read_runs(args.runs_csv))  # a run evaluated again counts once
     if not rows:
         raise SystemExit(f"{args.runs_csv} holds no runs.")
     out = Path(args.out) if args.out else Path(args.runs_csv).parent

@@ -164,3 +164,20 @@ def test_a_claim_against_the_data_counts_the_backgrounds_own_standard_error():
     assert v["HalfCheetah: vfo_bin close to AWR"] == REPRODUCED  # +10 over AWR: the background cancels
     (evidence,) = [f["evidence"] for f in check_findings(noisy) if f["finding"] == "HalfCheetah: vfo_bin improves"]
     assert evidence.startswith("1: +10 ± 6")
+
+
+def test_a_run_evaluated_twice_counts_once_and_older_rows_keep_the_rungs_background_se():
+    """A grid re-run under another evaluation protocol appends a second row per run: the
+    findings count each run once, at its latest evaluation; a background_se recorded by some
+    rows of a rung only is the rung's."""
+    old = [{**r, "eval_settings": "old", "improvement": -50.0} for r in
+           rows_of("HalfCheetah-v5", "sibench", "vfo_bin", {1: 0.0, 5: 0.0, 20: 0.0})]
+    new = [{**r, "eval_settings": "new", "background_se": 0.1} for r in
+           rows_of("HalfCheetah-v5", "sibench", "vfo_bin", {1: 10.0, 5: 10.0, 20: 10.0})]
+    with pytest.warns(UserWarning, match="9 row.* earlier evaluations"):
+        cell = Cells(old + new)("HalfCheetah-v5", "sibench", "vfo_bin")[1.0]
+    assert cell.seeds == 3 and cell.improvement == pytest.approx(10.0) and cell.background_se == pytest.approx(0.1)
+    from torchrl_vfo.evaluation.results import aggregate
+
+    mixed = [{**r, "background_se": ""} for r in old[:3]] + new[:3]
+    assert aggregate(mixed)[0]["background_se_mean"] == pytest.approx(0.1)

@@ -406,6 +406,7 @@ def test_success_terminations_make_other_cells_for_the_terminal_bootstrap_only(d
     import dataclasses
 
     from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
 
     sys.path.insert(0, str(ROOT / "recipes"))
     import benchmark
@@ -425,6 +426,21 @@ def test_success_terminations_make_other_cells_for_the_terminal_bootstrap_only(d
     after = {name: benchmark.cell_settings(cfg, algorithm_spec(name), paths) for name in ("vfo_bin", "awr", "bc")}
     assert after["vfo_bin"][0] != before["vfo_bin"][0] and after["vfo_bin"][1] == before["vfo_bin"][1]
     assert after["awr"] == before["awr"] and after["bc"] == before["bc"]
+    # and a stacked job's batches (the grid's path) carry the truncations for VfO, not for the oracle
+    data = benchmark.load_cell_data(cfg, paths)
+    assert bool(data["background"]["next", "terminated"].any()), "tiny Hopper falls: terminations to convert"
+    for name, kept in (("vfo_bin", False), ("awr", True)):
+        rows = [{"level": 1, "seed": 0, "alpha": 0.5 if name == "vfo_bin" else 1.0}]
+        sampler = benchmark.stacked_sampler(OmegaConf.merge(cfg, {"optim": {"batch_size": 512}}),
+                                            algorithm_spec(name), rows, {1: data}, [None])
+        batch = sampler.sample()
+        assert bool(batch["next", "terminated"].any()) is kept, name
+    monkeypatch.setattr(utils, "task_spec", lambda task: success)
+    vfo_cfg = OmegaConf.create({"loss": {"reward": "bin", "terminal_bootstrap": "auto", "alpha": 0.5},
+                                "env": {"task": "Hopper-v5"}, "optim": {"batch_size": 512},
+                                "data": {"storage": "tensor"}, "output_dir": str(data_root)})
+    rb = utils.make_replay_buffer(vfo_cfg, data)
+    assert not bool(rb.sample()["next", "terminated"].any())
 
 
 def test_figures_of_a_success_scored_task_read_in_percent_at_the_papers_temperature(tmp_path):

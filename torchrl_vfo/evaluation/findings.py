@@ -27,7 +27,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from torchrl_vfo.evaluation.results import aggregate, success_scored
+from torchrl_vfo.evaluation.results import aggregate, latest_evaluations, success_scored
 
 REPRODUCED, NOT_REPRODUCED, REVERSED, NOT_MEASURED = "reproduced", "not reproduced", "reversed", "not measured"
 Z = 2.0  # standard errors for a significant difference
@@ -82,11 +82,12 @@ class Cell:
 
 class Cells:
     """The table's default-setting cells, ``cells(task, data, algorithm)`` -> by level (on a
-    success-scored task, in percent and percentage points)."""
+    success-scored task, in percent and percentage points; each run at its latest evaluation,
+    :func:`~torchrl_vfo.evaluation.results.latest_evaluations`)."""
 
     def __init__(self, rows: Sequence[dict]):
         self._by: dict[tuple, dict[float, Cell]] = {}
-        rows = [r for r in rows if is_default_run(r)]
+        rows = latest_evaluations([r for r in rows if is_default_run(r)])
         scale = {t: 100.0 if success_scored([r for r in rows if r["task"] == t]) else 1.0 for t in {r["task"] for r in rows}}
         for s in aggregate(rows, by=("task", "data", "algorithm", "level")):
             k = scale[s["task"]]

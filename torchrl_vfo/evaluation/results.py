@@ -47,6 +47,34 @@ def run_key(row: dict) -> tuple:
     return tuple(norm(row.get(k)) for k in KEY_COLUMNS)
 
 
+def latest_evaluations(rows: list[dict]) -> list[dict]:
+    """One row per trained run (its key columns but ``eval_settings``): the last the table holds,
+    i.e. the latest evaluation of that run, with a warning naming how many earlier ones are left
+    out. A grid re-run under another evaluation protocol appends a second row per run; tables
+    and findings must not count its seeds twice.
+
+    Examples:
+        >>> import warnings
+        >>> from torchrl_vfo.evaluation.results import latest_evaluations
+        >>> row = {"task": "T", "data": "sibench", "level": 1.0, "algorithm": "bc", "seed": 0.0,
+        ...        "temperature": "", "alpha": 1.0, "steps": 10.0, "settings": "a"}
+        >>> with warnings.catch_warnings(record=True):
+        ...     kept = latest_evaluations([{**row, "eval_settings": "old", "return_mean": 1.0},
+        ...                                {**row, "eval_settings": "new", "return_mean": 2.0}])
+        >>> [r["return_mean"] for r in kept]
+        [2.0]
+    """
+    training = tuple(k for k in KEY_COLUMNS if k != "eval_settings")
+    last = {}
+    for i, row in enumerate(rows):
+        last[run_key({k: row.get(k) for k in training})] = i
+    kept = sorted(last.values())
+    if len(kept) < len(rows):
+        warnings.warn(f"{len(rows) - len(kept)} row(s) are earlier evaluations of runs the table evaluated "
+                      "again (another eval_settings): only each run's latest is counted.", stacklevel=2)
+    return [rows[i] for i in kept]
+
+
 def _append_block(path: Path, text: str) -> None:
     """Appends ``text`` (whole lines) in one ``write`` and syncs it to the disk."""
     data = text.encode()
@@ -210,8 +238,8 @@ def success_scored(rows: list[dict]) -> bool:
 
 def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> list[dict]:
     """Mean over seeds of ``return_mean``, ``improvement`` and ``background_return`` (and of the
-    mode's ``mode_return_mean`` and ``mode_improvement``, and of ``background_se``, where every
-    member has them), with their
+    mode's ``mode_return_mean`` and ``mode_improvement`` where every member has them, and of
+    ``background_se`` over the members that record it), with their
     std over seeds (``_std``: numpy's population std, ``ddof=0``, what the tables print) and
     standard error (``_se``: the sample std over ``sqrt(seeds)``; NaN for one seed), one entry
     per ``by`` group, sorted by it. Rows of runs that ``failed`` (a stacked member stopped by a
@@ -242,7 +270,11 @@ def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> li
         for col in ("return_mean", "improvement", "background_return", "mode_return_mean", "mode_improvement",
                     "background_se"):
             raw = [m.get(col) for m in members]
-            if col not in ("return_mean", "improvement", "background_return") and any(v in (None, "") for v in raw):
+            if col == "background_se":  # one estimate per rung: from the rows that record it (older ones do not)
+                raw = [v for v in raw if v not in (None, "")]
+                if not raw:
+                    continue
+            elif col.startswith("mode_") and any(v in (None, "") for v in raw):
                 continue
             values = np.array([float(v) for v in raw])
             entry[f"{col}_mean"] = float(values.mean())
