@@ -301,6 +301,10 @@ def test_transforms_parallel_env_and_collector(robosuite):
         assert td.shape == (2, 5)
         assert td["next", "truncated"][:, 3].all() and not td["next", "terminated"].any()
         assert not torch.equal(td[0]["observation"], td[1]["observation"])  # workers seeded apart
+        penv.set_seed(3)
+        first = penv.reset()["observation"]
+        penv.set_seed(3)
+        assert torch.equal(penv.reset()["observation"], first)  # the same seed, the same start states
     finally:
         penv.close()
     collector = Collector(make(), policy=None, frames_per_batch=6, total_frames=12)
