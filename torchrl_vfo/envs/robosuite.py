@@ -524,7 +524,7 @@ class RobosuiteWrapper(_EnvWrapper):
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
+        action = tensordict.get(self.action_key).detach().cpu().numpy().astype(np.float64)
         with _private_numpy_rng(self._np_rng):
             obs, reward, env_done, _ = self._env.step(action)
         self._elapsed += 1
