@@ -42,15 +42,16 @@ def markdown(rows: list[dict]) -> str:
     # a task scored by success (its return is the success rate): percent and percentage points
     success = {t for t in {r["task"] for r in rows} if success_scored([r for r in rows if r["task"] == t])}
     for s in aggregate([{"settings": "", **r} for r in rows], by=by):
-        k, pct, pts = (100.0, "%", " pts") if s["task"] in success else (1.0, "", "")
-        mode = (f"{k * s['mode_improvement_mean']:+.0f} ± {k * s['mode_improvement_std']:.0f}{pts}"
+        # success rates to a tenth of a point (a 100-episode rate moves in steps of 1)
+        k, pct, pts, f = (100.0, "%", " pts", ".1f") if s["task"] in success else (1.0, "", "", ".0f")
+        mode = (f"{k * s['mode_improvement_mean']:+{f}} ± {k * s['mode_improvement_std']:{f}}{pts}"
                 if "mode_improvement_mean" in s else "—")
         lines.append(
             f"| {s['task']} | {s['data']} | {s['level']:g} | {LABELS.get(s['algorithm'], s['algorithm'])} | "
             f"{_g(s['temperature'])} | {s['alpha']:g} | {s['steps']:g} | {s['seeds']} | "
-            f"{k * s['background_return_mean']:.0f}{pct} | "
-            f"{k * s['return_mean_mean']:.0f} ± {k * s['return_mean_std']:.0f}{pct} | "
-            f"{k * s['improvement_mean']:+.0f} ± {k * s['improvement_std']:.0f}{pts} | {mode} |"
+            f"{k * s['background_return_mean']:{f}}{pct} | "
+            f"{k * s['return_mean_mean']:{f}} ± {k * s['return_mean_std']:{f}}{pct} | "
+            f"{k * s['improvement_mean']:+{f}} ± {k * s['improvement_std']:{f}}{pts} | {mode} |"
         )
     return "\n".join(lines)
 

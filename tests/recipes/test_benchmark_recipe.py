@@ -458,7 +458,7 @@ def test_figures_of_a_success_scored_task_read_in_percent_at_the_papers_temperat
     out = subprocess.run([sys.executable, str(ROOT / "recipes" / "benchmark_figures.py"), str(runs)],
                          capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-3000:]
-    assert "| Lift | sibench | 1 | VfO-bin | 0.1 | 0.5 | 10 | 3 | 10% | 31 ± 1% | +21 ± 1 pts | — |" in out.stdout
+    assert "| Lift | sibench | 1 | VfO-bin | 0.1 | 0.5 | 10 | 3 | 10.0% | 31.0 ± 0.8% | +21.0 ± 0.8 pts | — |" in out.stdout
     findings = (tmp_path / "findings.md").read_text()
     assert "| Lift: vfo_bin on par with or better than AWR | **reproduced** | vfo_bin − awr: 1: +10 ± 1 |" in findings
     assert (tmp_path / "sibench_improvement.png").stat().st_size > 0
