@@ -151,7 +151,7 @@ def cell_settings(cfg: DictConfig, spec, paths: dict) -> tuple[str, str]:
     if not image_keys(cfg):
         c.pop("images", None)
         c.get("network", {}).pop("conv", None)
-    if spec.terminal_bootstrap and task_spec(cfg.task).success_terminates:
+    if spec.terminal_bootstrap and is_success_task(cfg.task):
         # success terminations bootstrapped (make_sampler): other targets than the cells before it
         c["success_terminations"] = "truncations"
     cards = {name: read_card(paths[name]) for name in ("background", "observations")}
@@ -393,7 +393,7 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
     discriminator = cell_discriminator(cfg, spec, data, run_dir)
     write_carry(cfg, run_dir)  # the discriminator, before the first checkpoint
     rb = make_sampler(spec, expert, background, discriminator=discriminator,
-                      success_terminations=task_spec(cfg.task).success_terminates, **kwargs)
+                      success_terminations=is_success_task(cfg.task), **kwargs)
     settings = eval_settings(cfg, data)
     sampler = None
     if not image_keys(cfg):  # the batches this cell's run draws in a stacked job (image cells do not stack)
@@ -503,9 +503,9 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
                  checkpoint_every=cfg.checkpoint.every, eval_every=cfg.eval.every, evaluate=evaluate,
                  on_checkpoint=lambda _: write_carry(cfg, job_dir), **diagnostics_logging(cfg, diagnostics),
                  desc=f"{spec.label} x{k} {cfg.task} {cfg.data}={'/'.join(map(str, levels))}")
-    finals = evaluate_all(cfg.eval.final_episodes, [final_seed(row["seed"]) for row in rows])
-    modes = (evaluate_all(mode_episodes(cfg), [final_seed(row["seed"]) for row in rows], "deterministic")
-             if mode_episodes(cfg) else [None] * k)
+    seeds = [final_seed(row["seed"]) for row in rows]
+    finals = evaluate_all(cfg.eval.final_episodes, seeds)
+    modes = evaluate_all(mode_episodes(cfg), seeds, "deterministic") if mode_episodes(cfg) else [None] * k
     histories = run_histories(result["history"], k)
     out = []
     for run, (row, run_dir) in enumerate(zip(rows, run_dirs)):
@@ -545,7 +545,7 @@ def stacked_sampler(cfg: DictConfig, spec, rows: list[dict], datas: dict, discs:
         data = datas[level]
         return make_sampler(spec, data["expert"], data["background"], discriminator=disc,
                             alpha=rows[0]["alpha"], batch_size=cfg.optim.batch_size, expert_actions=data["actions"],
-                            success_terminations=task_spec(cfg.task).success_terminates)
+                            success_terminations=is_success_task(cfg.task))
 
     if len(levels) == 1:
         buffers = buffer(levels[0], discriminator)

@@ -20,8 +20,8 @@ from omegaconf import OmegaConf
 
 from torchrl_vfo.checkpoint import load_checkpoint
 from torchrl_vfo.data import terminations_as_truncations
+from torchrl_vfo.data.sibench import is_success_task
 from torchrl_vfo.data.store import load_dataset
-from torchrl_vfo.envs import task_spec
 from torchrl_vfo.objectives import advantage_weights
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -40,7 +40,7 @@ def advantages(run_dir: Path, background) -> tuple[np.ndarray, object]:
     updater = utils.make_updater(cfg, actor, value)
     updater.load_state_dict(load_checkpoint(run_dir / "checkpoint.pt")["updater"])
     data = background.to_tensordict()
-    if utils.terminal_bootstrap(cfg) and task_spec(cfg.env.task).success_terminates:
+    if utils.terminal_bootstrap(cfg) and is_success_task(cfg.env.task):
         data = terminations_as_truncations(data)  # the targets the run trained on (utils.make_replay_buffer)
     if cfg.loss.reward == "bin":
         data["next", "reward"] = torch.zeros_like(data["next", "reward"])

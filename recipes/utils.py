@@ -17,6 +17,7 @@ from torchrl_vfo.checkpoint import atomic_write, keep_aside, load_checkpoint
 from torchrl_vfo.data import MixtureReplayBuffer, terminations_as_truncations
 from torchrl_vfo.data.generation import action_spec_for, build_bc_background, build_expert_demos
 from torchrl_vfo.data.interop import expert_demos_from_source
+from torchrl_vfo.data.sibench import is_success_task
 from torchrl_vfo.data.store import load_dataset
 from torchrl_vfo.envs import task_spec
 from torchrl_vfo.modules import make_actor, make_discriminator, make_value_network
@@ -83,7 +84,7 @@ def make_datasets(cfg: DictConfig) -> dict:
 def make_replay_buffer(cfg: DictConfig, data: dict, transform=None, *, alpha=None) -> MixtureReplayBuffer:
     alpha = cfg.loss.alpha if alpha is None else alpha
     expert, background = data["expert"], data["background"]
-    if terminal_bootstrap(cfg) and task_spec(cfg.env.task).success_terminates:
+    if terminal_bootstrap(cfg) and is_success_task(cfg.env.task):
         # a success (robosuite) bootstraps from v(s') instead of r / (1 - gamma): see
         # torchrl_vfo.data.terminations_as_truncations
         expert, background = terminations_as_truncations(expert), terminations_as_truncations(background)

@@ -403,8 +403,6 @@ def test_success_terminations_make_other_cells_for_the_terminal_bootstrap_only(d
     """On a task whose terminations are successes (robosuite) VfO's targets bootstrap through them
     (make_sampler): its cells get another digest, so cells trained with the terminal rule are not
     resumed or skipped for them; the AWR oracle's and BC's cells, whose targets do not change, keep theirs."""
-    import dataclasses
-
     from hydra import compose, initialize_config_dir
     from omegaconf import OmegaConf
 
@@ -412,7 +410,6 @@ def test_success_terminations_make_other_cells_for_the_terminal_bootstrap_only(d
     import benchmark
     import utils
 
-    from torchrl_vfo.envs import task_spec
     from torchrl_vfo.trainers import algorithm_spec
 
     overrides = [f"root={data_root}", "task=Hopper-v5", "datasets.demos_episodes=3", "datasets.ladder_episodes=3",
@@ -421,8 +418,7 @@ def test_success_terminations_make_other_cells_for_the_terminal_bootstrap_only(d
         cfg = compose("benchmark", overrides=overrides)
     paths = utils.benchmark_paths(cfg)[1]
     before = {name: benchmark.cell_settings(cfg, algorithm_spec(name), paths) for name in ("vfo_bin", "awr", "bc")}
-    success = dataclasses.replace(task_spec("Hopper-v5"), success_terminates=True)
-    monkeypatch.setattr(benchmark, "task_spec", lambda task: success)
+    monkeypatch.setattr(benchmark, "is_success_task", lambda task: True)
     after = {name: benchmark.cell_settings(cfg, algorithm_spec(name), paths) for name in ("vfo_bin", "awr", "bc")}
     assert after["vfo_bin"][0] != before["vfo_bin"][0] and after["vfo_bin"][1] == before["vfo_bin"][1]
     assert after["awr"] == before["awr"] and after["bc"] == before["bc"]
@@ -435,7 +431,7 @@ def test_success_terminations_make_other_cells_for_the_terminal_bootstrap_only(d
                                             algorithm_spec(name), rows, {1: data}, [None])
         batch = sampler.sample()
         assert bool(batch["next", "terminated"].any()) is kept, name
-    monkeypatch.setattr(utils, "task_spec", lambda task: success)
+    monkeypatch.setattr(utils, "is_success_task", lambda task: True)
     vfo_cfg = OmegaConf.create({"loss": {"reward": "bin", "terminal_bootstrap": "auto", "alpha": 0.5},
                                 "env": {"task": "Hopper-v5"}, "optim": {"batch_size": 512},
                                 "data": {"storage": "tensor"}, "output_dir": str(data_root)})

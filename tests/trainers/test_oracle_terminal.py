@@ -68,10 +68,10 @@ def test_success_terminations_bootstrap_for_vfo_and_stay_terminal_for_the_oracle
     VfO-bin's background reward 0 forever; make_sampler makes it a truncation for the algorithms
     with the terminal bootstrap, and leaves the AWR oracle's (reward 1 at the success) alone."""
     from torchrl_vfo.data import terminations_as_truncations
-    from torchrl_vfo.envs import task_spec
+    from torchrl_vfo.data.sibench import is_success_task
     from torchrl_vfo.trainers.algorithms import algorithm_spec, make_sampler
 
-    assert task_spec("Lift").success_terminates and not task_spec("Hopper-v5").success_terminates
+    assert is_success_task("Lift") and not is_success_task("Hopper-v5")
     background, expert = success_terminated(), success_terminated().exclude("action", ("next", "reward"))
     for name, kept in (("vfo_bin", False), ("sqil", False), ("awr", True), ("bc", True)):
         actions = background.select("action") if name == "sqil" else None

@@ -25,15 +25,13 @@ LOCOMOTION_TASKS = ("HalfCheetah-v5", "Hopper-v5", "Walker2d-v5", "Ant-v5")
 
 @dataclass(frozen=True)
 class TaskSpec:
-    """Static facts about a task: dimensions, horizon, whether it terminates, and whether its
-    terminations are successes (the robosuite tasks) rather than failures (a locomotion fall)."""
+    """Static facts about a task: dimensions, horizon and whether it terminates."""
 
     name: str
     obs_dim: int
     action_dim: int
     max_episode_steps: int
     terminates: bool
-    success_terminates: bool = False
 
 
 def _check_task(task: str) -> None:
@@ -60,7 +58,7 @@ def task_spec(task: str) -> TaskSpec:
     if task in ROBOSUITE_TASKS:
         spec = robosuite_task(task)
         return TaskSpec(name=task, obs_dim=spec.obs_dim, action_dim=spec.action_dim,
-                        max_episode_steps=spec.horizon, terminates=True, success_terminates=True)
+                        max_episode_steps=spec.horizon, terminates=True)
     env = gym.make(task)
     try:
         return TaskSpec(

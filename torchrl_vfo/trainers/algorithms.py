@@ -327,7 +327,7 @@ def make_sampler(
     which is what pre-training the discriminator needs.
 
     ``success_terminations``: the data's terminations are successes (the robosuite tasks,
-    :attr:`~torchrl_vfo.envs.gym.TaskSpec.success_terminates`). For the algorithms with the terminal
+    :func:`~torchrl_vfo.data.sibench.is_success_task`). For the algorithms with the terminal
     bootstrap ``r / (1 - gamma)`` they are then truncations in both datasets
     (:func:`~torchrl_vfo.data.terminations_as_truncations`, which says why); the AWR oracle keeps
     them, its true reward of 1 being the success.

@@ -53,8 +53,8 @@ from torchrl_vfo.checkpoint import (
 from torchrl_vfo.data.collect import COLLECTORS, collect_dataset
 from torchrl_vfo.data.evaluate import evaluate_policy
 from torchrl_vfo.data.rollout import _EXPLORATION
+from torchrl_vfo.data.sibench import is_success_task
 from torchrl_vfo.data.store import DatasetError, dataset_exists, load_dataset
-from torchrl_vfo.envs.gym import task_spec
 from torchrl_vfo.trainers.algorithms import algorithm_spec, make_sampler
 from torchrl_vfo.trainers.vfo import fit, pretrained_discriminator
 
@@ -464,7 +464,7 @@ class SelfImprovementLoop:
             torch.manual_seed(self.seed + 7919 * k + 1)
         rb = make_sampler(spec, expert, background, alpha=self.alpha, batch_size=self.batch_size,
                           expert_actions=actions, discriminator=discriminator,
-                          success_terminations=task_spec(self.task).success_terminates)
+                          success_terminations=is_success_task(self.task))
         result = fit(updater, rb.sample, self.updates, checkpoint_path=checkpoint,
                      checkpoint_every=self.checkpoint_every, eval_every=self.updates,
                      desc=f"{spec.label} {self.task} s{self.seed} iteration {k}")
