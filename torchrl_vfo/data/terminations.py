@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-TERMINATED, TRUNCATED, DONE = ("next", "terminated"), ("next", "truncated"), ("next", "done")
+TERMINATED, TRUNCATED = ("next", "terminated"), ("next", "truncated")
 
 
 def terminations_as_truncations(data: TensorDictBase) -> TensorDictBase:

@@ -318,6 +318,17 @@ def _image(obs: dict, key: str, flip: bool) -> np.ndarray:
     return np.ascontiguousarray(image[::-1] if flip else image)
 
 
+def _checked_settings(max_episode_steps, low_dim_keys) -> tuple[int, tuple[str, ...]]:
+    """The horizon and low-dimensional keys of :class:`RobosuiteWrapper` and
+    :class:`RobosuiteGymEnv`, refused by name when they cannot give an episode or an observation."""
+    if max_episode_steps is None or int(max_episode_steps) < 1:
+        raise ValueError(f"max_episode_steps must be a positive integer, got {max_episode_steps!r}.")
+    if isinstance(low_dim_keys, str) or not tuple(low_dim_keys):
+        raise ValueError(f"low_dim_keys must be a non-empty sequence of robosuite observable names, got "
+                         f"{low_dim_keys!r}.")
+    return int(max_episode_steps), tuple(low_dim_keys)
+
+
 def _flip_images(flip_images: bool | None) -> bool:
     """``None``: flip iff robosuite renders bottom-up (``robosuite.macros.IMAGE_CONVENTION`` is
     ``"opengl"``, its default; ``"opencv"`` renders upright already)."""
@@ -412,17 +423,11 @@ class RobosuiteWrapper(_EnvWrapper):
             image_keys = (IMAGE_KEYS[0],) if from_pixels else ()
         if from_pixels and not image_keys:
             raise ValueError("from_pixels=True needs at least one image key.")
-        if max_episode_steps is None or int(max_episode_steps) < 1:
-            raise ValueError(f"max_episode_steps must be a positive integer, got {max_episode_steps!r}.")
-        if isinstance(low_dim_keys, str) or not tuple(low_dim_keys):
-            raise ValueError(f"low_dim_keys must be a non-empty sequence of robosuite observable names, got "
-                             f"{low_dim_keys!r}.")
+        self.max_episode_steps, self.low_dim_keys = _checked_settings(max_episode_steps, low_dim_keys)
         _cameras(image_keys)
-        self.low_dim_keys = tuple(low_dim_keys)
         self.image_keys = tuple(image_keys)
         self.from_pixels = bool(from_pixels)
         self.flip_images = _flip_images(flip_images)
-        self.max_episode_steps = int(max_episode_steps)
         self.terminate_on_success = bool(terminate_on_success)
         self._np_rng = np.random.RandomState()
         self._elapsed = 0
@@ -685,22 +690,17 @@ class RobosuiteGymEnv(gym.Env):
         image_keys: Sequence[str] = (),
         **env_kwargs,
     ):
-        if max_episode_steps is not None and int(max_episode_steps) < 1:
-            raise ValueError(f"max_episode_steps must be a positive integer, got {max_episode_steps!r}.")
-        if isinstance(low_dim_keys, str) or not tuple(low_dim_keys):
-            raise ValueError(f"low_dim_keys must be a non-empty sequence of robosuite observable names, got "
-                             f"{low_dim_keys!r}.")
+        if max_episode_steps is None:
+            max_episode_steps = _TASKS[env_name].horizon if env_name in _TASKS else 400
+        self.max_episode_steps, self.low_dim_keys = _checked_settings(max_episode_steps, low_dim_keys)
         self.image_keys = tuple(image_keys)
+        self._flip = _flip_images(None)  # resolved once: robosuite's convention does not change per step
         if self.image_keys:
             if "cameras" in env_kwargs:
                 raise ValueError("Pass the cameras either as image_keys or as cameras, not both.")
             env_kwargs["cameras"] = _cameras(self.image_keys)
         self.env = _make_robosuite(env_name, **env_kwargs)
         self.env_name = env_name
-        self.low_dim_keys = tuple(low_dim_keys)
-        if max_episode_steps is None:
-            max_episode_steps = _TASKS[env_name].horizon if env_name in _TASKS else 400
-        self.max_episode_steps = int(max_episode_steps)
         self.terminate_on_success = bool(terminate_on_success)
         self._np_rng = np.random.RandomState()
         self._elapsed = 0
@@ -741,7 +741,7 @@ class RobosuiteGymEnv(gym.Env):
     def _info(self, obs: dict, success: bool) -> dict:
         info = {"success": success, "obs": obs}
         if self.image_keys:
-            info["images"] = {key: _image(obs, key, _flip_images(None)) for key in self.image_keys}
+            info["images"] = {key: _image(obs, key, self._flip) for key in self.image_keys}
         return info
 
     def close(self):
