@@ -18,7 +18,12 @@ from pathlib import Path
 
 from torchrl_vfo.evaluation import plot_benchmark
 from torchrl_vfo.evaluation.findings import check_findings, findings_markdown, is_default_run
-from torchrl_vfo.evaluation.results import aggregate, latest_evaluations, read_runs, success_scored
+from torchrl_vfo.evaluation.results import (
+    aggregate,
+    latest_evaluations,
+    read_runs,
+    success_scored_tasks,
+)
 from torchrl_vfo.trainers import ALGORITHMS
 
 LABELS = {name: spec.label for name, spec in ALGORITHMS.items()}
@@ -39,8 +44,7 @@ def markdown(rows: list[dict]) -> str:
              "mode improvement |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     by = ("task", "data", "algorithm", "level", "temperature", "alpha", "steps", "settings")
-    # a task scored by success (its return is the success rate): percent and percentage points
-    success = {t for t in {r["task"] for r in rows} if success_scored([r for r in rows if r["task"] == t])}
+    success = success_scored_tasks(rows)  # their return is the success rate: percent and percentage points
     for s in aggregate([{"settings": "", **r} for r in rows], by=by):
         # success rates to a tenth of a point (a 100-episode rate moves in steps of 1)
         k, pct, pts, f = (100.0, "%", " pts", ".1f") if s["task"] in success else (1.0, "", "", ".0f")

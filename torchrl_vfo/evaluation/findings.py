@@ -27,7 +27,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from torchrl_vfo.evaluation.results import aggregate, latest_evaluations, success_scored
+from torchrl_vfo.evaluation.results import aggregate, latest_evaluations, success_scored_tasks
 
 REPRODUCED, NOT_REPRODUCED, REVERSED, NOT_MEASURED = "reproduced", "not reproduced", "reversed", "not measured"
 Z = 2.0  # standard errors for a significant difference
@@ -88,9 +88,9 @@ class Cells:
     def __init__(self, rows: Sequence[dict]):
         self._by: dict[tuple, dict[float, Cell]] = {}
         rows = latest_evaluations([r for r in rows if is_default_run(r)])
-        scale = {t: 100.0 if success_scored([r for r in rows if r["task"] == t]) else 1.0 for t in {r["task"] for r in rows}}
+        success = success_scored_tasks(rows)
         for s in aggregate(rows, by=("task", "data", "algorithm", "level")):
-            k = scale[s["task"]]
+            k = 100.0 if s["task"] in success else 1.0
             cell = Cell(float(s["level"]), k * s["improvement_mean"], k * s["improvement_se"], s["seeds"],
                         k * s["return_mean_mean"], k * s["background_return_mean"],
                         k * s.get("background_se_mean", 0.0))

@@ -254,16 +254,16 @@ def plot_benchmark(
         >>> plot_benchmark(rows, tempfile.mkdtemp() + "/b.png").suffix
         '.png'
     """
-    from torchrl_vfo.evaluation.results import aggregate, success_scored
+    from torchrl_vfo.evaluation.results import aggregate, success_scored_tasks
 
     plt = _pyplot()
     tasks = sorted({r["task"] for r in rows})
+    scored = success_scored_tasks(rows)
     path, fig, axes = _task_panels(plt, path, tasks, 4.5)
     metric = "improvement" if relative else "return_mean"
     for ax, task in zip(axes[0], tasks):
         mine = [r for r in rows if r["task"] == task]
-        # a task scored by success (its return is the success rate) reads in % and points
-        success = success_scored(mine)
+        success = task in scored  # its return is the success rate: read in % and points
         k = 100.0 if success else 1.0
         stats = [{**s, **{c: k * s[c] for c in s if c.startswith(("return_mean_", "improvement_", "background_"))}}
                  for s in aggregate(mine, by=(group, "level"))]

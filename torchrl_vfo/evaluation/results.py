@@ -236,6 +236,19 @@ def success_scored(rows: list[dict]) -> bool:
         for r in rows)
 
 
+def success_scored_tasks(rows: list[dict]) -> set[str]:
+    """The tasks of ``rows`` whose rows are :func:`success_scored` (their tables and figures read
+    in percent and points).
+
+    Examples:
+        >>> from torchrl_vfo.evaluation.results import success_scored_tasks
+        >>> success_scored_tasks([{"task": "Lift", "return_mean": 0.3, "success_rate": 0.3},
+        ...                       {"task": "Hopper-v5", "return_mean": 310.0, "success_rate": ""}])
+        {'Lift'}
+    """
+    return {t for t in {r["task"] for r in rows} if success_scored([r for r in rows if r["task"] == t])}
+
+
 def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> list[dict]:
     """Mean over seeds of ``return_mean``, ``improvement`` and ``background_return`` (and of the
     mode's ``mode_return_mean`` and ``mode_improvement`` where every member has them, and of
