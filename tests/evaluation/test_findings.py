@@ -91,7 +91,9 @@ def test_ablation_runs_are_left_out_and_budgets_are_not_mixed():
     with pytest.raises(ValueError, match=r"runs of \[1000.0, 2000.0\] updates"):
         check_findings(rows + longer)
     table = findings_markdown(check_findings(rows))
-    assert table.count("\n") == len(FINDINGS) + 1 and "**reversed**" in table and "1: -50 ± 1" in table
+    head, _, tail = table.partition("\n\nNot measured (the table has no cells for them): ")
+    assert head.count("\n") == 2 and "**reversed**" in head and "1: -50 ± 1" in head  # the one measured finding
+    assert tail.count("; ") == len(FINDINGS) - 2 and "HalfCheetah: vfo_bin close to AWR" in tail
 
 
 def test_robomimic_findings():
@@ -141,7 +143,7 @@ def test_robomimic_cells_count_at_the_papers_temperature_and_read_in_points():
             for r in rows_of("Lift", "sibench", "vfo_bin", {1: 0.0, 5: 0.0, 20: 0.0})]
     evidence = {f["finding"]: f["evidence"] for f in check_findings(
         rows + [{**r, "task": "PickPlaceCan"} for r in rows])}
-    assert "Lift: reproduced" in evidence["robomimic: vfo_bin improves on most tasks"]
+    assert "Lift: reproduced (1: +20 ± 1; 5: +20 ± 1; 20: +20 ± 1)" in evidence["robomimic: vfo_bin improves on most tasks"]
     assert evidence["Lift: vfo_disc worse than vfo_bin"] == ""  # not measured
     cell = Cells(rows)("Lift", "sibench", "vfo_bin")[1.0]
     assert cell.improvement == pytest.approx(20.0) and cell.background == pytest.approx(10.0)

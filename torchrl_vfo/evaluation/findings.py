@@ -239,7 +239,7 @@ def most_tasks(checks: dict[str, Callable[[Cells], tuple[str, str]]]) -> Callabl
             if verdict == NOT_MEASURED or not evidence:
                 continue
             signs.append(1 if verdict == REPRODUCED else -1 if verdict == REVERSED else 0)
-            parts.append(f"{task}: {verdict}")
+            parts.append(f"{task}: {verdict} ({evidence})")
         if not parts:
             return NOT_MEASURED, ""
         evidence = f"{len(parts)} of {len(checks)} tasks measured: " + "; ".join(parts)
@@ -358,12 +358,19 @@ def check_findings(rows: Sequence[dict], findings: Sequence[Finding] = FINDINGS)
 
 
 def findings_markdown(results: Sequence[dict]) -> str:
-    """The findings as a markdown table (the paper's words once per statement)."""
+    """The findings as a markdown table (the paper's words once per statement), the measured
+    ones only; the findings the table has no cells for follow it in one line, so that a grid of
+    one benchmark does not list the other benchmark's statements one by one."""
     lines = ["| finding | verdict | improvement ± s.e. by level (or the difference; in percentage points on the "
              "success-scored tasks) | the paper |", "|---|---|---|---|"]
-    seen = set()
+    seen, unmeasured = set(), []
     for r in results:
+        if r["verdict"] == NOT_MEASURED and not r["evidence"]:
+            unmeasured.append(r["finding"])
+            continue
         paper = "〃" if r["paper"] in seen else r["paper"]
         seen.add(r["paper"])
         lines.append(f"| {r['finding']} | **{r['verdict']}** | {r['evidence'] or '—'} | {paper} |")
+    if unmeasured:
+        lines.append(f"\nNot measured (the table has no cells for them): {'; '.join(unmeasured)}.")
     return "\n".join(lines)
