@@ -101,7 +101,9 @@ def time_evaluation(cfg, job) -> tuple[float, float]:
         job.evaluate(cfg.task, episodes, seed=10_000, num_envs=cfg.eval.num_envs, exploration="random",
                      max_episode_steps=cfg.eval.max_episode_steps)
         times.append(time.perf_counter() - t)
-    per_episode = max(times[1] - times[0], 0.0) / cfg.eval.num_envs
+    if times[1] <= times[0]:  # noise on a busy machine: no per-call share measurable, all of it per episode
+        return times[1] / (2 * cfg.eval.num_envs), 0.0
+    per_episode = (times[1] - times[0]) / cfg.eval.num_envs
     return per_episode, max(times[0] - per_episode * cfg.eval.num_envs, 0.0)
 
 

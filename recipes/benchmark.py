@@ -350,6 +350,13 @@ def background_se(card: dict) -> float | str:
     return float(card["return_std"]) / np.sqrt(n - 1) if n > 1 and "return_std" in card else ""
 
 
+def background_episodes(card: dict) -> int | str:
+    """How many episodes a background's card holds (``episode_returns`` or ``episodes``); blank
+    where it says neither."""
+    returns = card.get("episode_returns")
+    return len(returns) if returns else int(card.get("episodes") or 0) or ""
+
+
 def record(cfg: DictConfig, spec, data: dict, row: dict, final: dict, run_dir: Path, history: list,
            updates_per_s, t0: float, *, mode: dict | None = None, failed: str | None = None, **extra) -> dict:
     """Writes a finished cell's ``result.json`` and appends its row to ``runs.csv`` (``mode``: the
@@ -360,6 +367,7 @@ def record(cfg: DictConfig, spec, data: dict, row: dict, final: dict, run_dir: P
     row.update({
         "return_mean": final["return_mean"], "return_std": final["return_std"],
         "background_return": background, "background_se": background_se(data["background_card"]),
+        "background_episodes": background_episodes(data["background_card"]),
         "expert_return": data["expert_card"]["return_mean"],
         "improvement": final["return_mean"] - background,
         "eval_episodes": final["num_episodes"], "wall_time_s": round(time.time() - t0, 1),

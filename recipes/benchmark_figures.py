@@ -40,8 +40,8 @@ def markdown(rows: list[dict]) -> str:
     (λ "—": an algorithm that has no temperature). A task scored by success
     (:func:`~torchrl_vfo.evaluation.results.success_scored`) reads in percent and percentage
     points ("pts")."""
-    lines = ["| task | data | level | algorithm | λ | α | steps | seeds | background | return | improvement | "
-             "mode improvement |",
+    lines = ["| task | data | level | algorithm | λ | α | steps | seeds | background | return (mean ± std over seeds, "
+             "ddof 0) | improvement | mode improvement |",
              "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     by = ("task", "data", "algorithm", "level", "temperature", "alpha", "steps", "settings")
     success = success_scored_tasks(rows)  # their return is the success rate: percent and percentage points
@@ -75,7 +75,9 @@ def main() -> None:
         subset = [r for r in rows if r["data"] == data]
         # the main figures compare algorithms at their default temperature (the paper's on the
         # task) and mixing ratio
-        main_rows = [r for r in subset if is_default_run(r)] or subset
+        main_rows = [r for r in subset if is_default_run(r)]
+        if not main_rows:
+            print(f"{data}: no run at its algorithm's default temperature and mixing ratio: no main figure.")
         # one figure per training budget: two budgets' seeds never merge into one point
         budgets = sorted({float(r["steps"]) for r in main_rows})
         for steps in budgets:
@@ -87,9 +89,15 @@ def main() -> None:
         for param in ("temperature", "alpha"):
             for algo in sorted({r["algorithm"] for r in subset}):
                 runs = ablation_runs(subset, algo, param)
-                if len({r[param] for r in runs}) > 1:
-                    written.append(plot_benchmark(runs, out / f"ablation_{param}_{algo}_{data}.png", group=param,
-                                                  title=f"{LABELS.get(algo, algo)}: {param} ({data})"))
+                # one figure per training budget, as the main figures
+                budgets = sorted({float(r["steps"]) for r in runs})
+                for steps in budgets:
+                    same = [r for r in runs if float(r["steps"]) == steps]
+                    suffix = "" if len(budgets) == 1 else f"_steps{steps:g}"
+                    if len({r[param] for r in same}) > 1:
+                        written.append(plot_benchmark(
+                            same, out / f"ablation_{param}_{algo}_{data}{suffix}.png", group=param,
+                            title=f"{LABELS.get(algo, algo)}: {param} ({data}, {steps:g} updates)"))
     print(markdown(rows))
     for path in written:
         print(f"figure: {path}")

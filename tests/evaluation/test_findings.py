@@ -91,7 +91,7 @@ def test_ablation_runs_are_left_out_and_budgets_are_not_mixed():
     with pytest.raises(ValueError, match=r"runs of \[1000.0, 2000.0\] updates"):
         check_findings(rows + longer)
     table = findings_markdown(check_findings(rows))
-    head, _, tail = table.partition("\n\nNot measured (the table has no cells for them): ")
+    head, _, tail = table.partition("\n\nNot measured (no cells, or one seed each): ")
     assert head.count("\n") == 2 and "**reversed**" in head and "1: -50 ± 1" in head  # the one measured finding
     assert tail.count("; ") == len(FINDINGS) - 2 and "HalfCheetah: vfo_bin close to AWR" in tail
 
@@ -183,3 +183,62 @@ def test_a_run_evaluated_twice_counts_once_and_older_rows_keep_the_rungs_backgro
 
     mixed = [{**r, "background_se": ""} for r in old[:3]] + new[:3]
     assert aggregate(mixed)[0]["background_se_mean"] == pytest.approx(0.1)
+
+
+def test_significance_uses_the_t_critical_value_of_the_seeds():
+    """+3 over the data with a seed s.e. of 0.58 (3 seeds, 2 degrees of freedom) is 5.2 s.e.:
+    above the t critical value 4.53; +2 (3.5 s.e.) is not, though it is above 2 normal s.e.; with
+    2 seeds (1 degree of freedom) a 10 s.e. gain is still below 13.97."""
+    from torchrl_vfo.evaluation.findings import critical_value, welch_df
+
+    assert critical_value(float("inf")) == 2.0 and critical_value(2) == pytest.approx(4.53, abs=0.01)
+    assert welch_df([(1.0, 2.0), (1.0, float("inf"))]) == pytest.approx(8.0)  # (1 + 1)^2 / (1 / 2)
+    task = "HalfCheetah-v5"
+    assert verdicts(rows_of(task, "sibench", "vfo_bin", {1: 3.0, 5: 3.0, 20: 3.0}))[
+        "HalfCheetah: vfo_bin improves"] == REPRODUCED
+    assert verdicts(rows_of(task, "sibench", "vfo_bin", {1: 2.0, 5: 2.0, 20: 2.0}))[
+        "HalfCheetah: vfo_bin improves"] == NOT_REPRODUCED
+    two = [r for r in rows_of(task, "sibench", "vfo_bin", {1: 5.0, 5: 5.0, 20: 5.0}) if r["seed"] < 2]
+    assert Cells(two)(task, "sibench", "vfo_bin")[1.0].se == pytest.approx(0.5)  # +5 = 10 s.e.
+    assert verdicts(two)["HalfCheetah: vfo_bin improves"] == NOT_REPRODUCED
+
+
+def test_no_method_improves_is_reversed_by_a_majority_of_rungs_even_with_one_below():
+    """+301, +301 and -299 (s.e. 0.6): VfO-bin improves on two of three rungs, so "all methods
+    underperform" is reversed; one rung of three above the data makes it not reproduced."""
+    v = verdicts(rows_of("Hopper-v5", "sibench", "vfo_bin", {1: 301.0, 5: 301.0, 20: -299.0}))
+    assert v["Hopper: no method improves"] == REVERSED
+    v = verdicts(rows_of("Hopper-v5", "sibench", "vfo_bin", {1: 301.0, 5: -299.0, 20: -299.0}))
+    assert v["Hopper: no method improves"] == NOT_REPRODUCED
+    v = verdicts(rows_of("Hopper-v5", "sibench", "vfo_bin", {1: -30.0, 5: 0.0, 20: -299.0}))
+    assert v["Hopper: no method improves"] == REPRODUCED
+
+
+def test_a_success_rate_is_never_an_exact_number():
+    """Three seeds at exactly 1% (100 episodes each) against a 0% rung of 50 episodes: the seeds'
+    s.e. and the rung's Wald s.e. are both 0, but 3 successes in 300 episodes against 0 in 50 is
+    no evidence of an improvement; 30% against 0% is."""
+    def success_rows(rate):
+        return [{**r, "background_return": 0.0, "return_mean": rate, "success_rate": rate, "improvement": rate,
+                 "background_se": 0.0, "background_episodes": 50.0, "eval_episodes": 100.0}
+                for r in rows_of("Lift", "sibench", "vfo_bin", {1: 0.0, 5: 0.0, 20: 0.0})]
+
+    cell = Cells(success_rows(0.01))("Lift", "sibench", "vfo_bin")[1.0]
+    assert cell.se == 0.0 and cell.policy_part[0] > 0.5 and cell.background_part[0] > 2.5  # points
+    assert verdicts(success_rows(0.01))["robomimic: vfo_bin improves on most tasks"] == NOT_MEASURED  # 1 task
+    evidence = {f["finding"]: f for f in check_findings(success_rows(0.01) + [
+        {**r, "task": "PickPlaceCan"} for r in success_rows(0.01)])}
+    assert evidence["robomimic: vfo_bin improves on most tasks"]["verdict"] == NOT_REPRODUCED
+    evidence = {f["finding"]: f for f in check_findings(success_rows(0.3) + [
+        {**r, "task": "PickPlaceCan"} for r in success_rows(0.3)])}
+    assert evidence["robomimic: vfo_bin improves on most tasks"]["verdict"] == REPRODUCED
+
+
+def test_a_cell_of_two_experiments_is_refused_and_one_of_two_protocols_is_warned_about():
+    rows = rows_of("HalfCheetah-v5", "sibench", "vfo_bin", {1: 50.0})
+    mixed = [{**r, "settings": "a" if r["seed"] else "b"} for r in rows]
+    with pytest.raises(ValueError, match=r"HalfCheetah-v5 sibench vfo_bin level 1: .* 2 settings digests"):
+        Cells(mixed)
+    protocols = [{**r, "settings": "a", "eval_settings": "x" if r["seed"] else "y"} for r in rows]
+    with pytest.warns(UserWarning, match="evaluated under 2 protocols"):
+        Cells(protocols)

@@ -86,3 +86,32 @@ def test_success_scored_tables_are_those_whose_return_is_the_success():
     assert success_scored(lift)  # the failed row is left out
     assert not success_scored([{"return_mean": 0.3, "success_rate": 0.2}])  # a return that is not the success
     assert not success_scored([{"return_mean": 310.0, "success_rate": ""}]) and not success_scored([])
+
+
+def test_a_damaged_table_is_refused_by_line_and_digests_stay_text(tmp_path):
+    """A row with more (or fewer) fields than the header is named by its line; a half-written
+    last line is left out with a warning; a digest that looks like a number stays the text it is,
+    so "1e5" and "100000" are two runs."""
+    from torchrl_vfo.evaluation.results import read_runs, run_key
+
+    path = tmp_path / "runs.csv"
+    path.write_text("task,level,settings\nLift,1,1e5\nLift,5,100000\nLift,20,7,extra\n")
+    with pytest.raises(ValueError, match=r"line 4: 4 fields where the header has 3"):
+        read_runs(path)
+    path.write_text("task,level,settings\nLift,1,1e5\nLift,5,100000\nLift,2")
+    with pytest.warns(UserWarning, match="partial last line"):
+        rows = read_runs(path)
+    assert [r["settings"] for r in rows] == ["1e5", "100000"] and rows[0]["level"] == 1.0
+    assert run_key({**rows[0], "level": 5.0}) != run_key(rows[1])
+
+
+def test_aggregate_sorts_levels_as_numbers_and_refuses_a_non_finite_run():
+    from torchrl_vfo.evaluation.results import aggregate
+
+    rows = [{"task": "T", "data": "sibench", "algorithm": "bc", "level": lv, "return_mean": 1.0,
+             "improvement": 0.0, "background_return": 1.0} for lv in (100.0, 20.0, 5.0, 1.0)]
+    assert [s["level"] for s in aggregate(rows)] == [1.0, 5.0, 20.0, 100.0]
+    with pytest.raises(ValueError, match="non-finite improvement"):
+        aggregate(rows + [{**rows[0], "improvement": float("nan")}])
+    with pytest.warns(UserWarning, match="1 failed run"):  # a failed run's NaN is why it failed
+        assert len(aggregate(rows + [{**rows[0], "improvement": float("nan"), "failed": "loss nan"}])) == 4

@@ -58,8 +58,9 @@ def test_grid_runs_in_parallel_skips_finished_cells_and_draws_figures(tmp_path, 
     assert (results / "sibench_improvement.png").stat().st_size > 0 and (results / "sibench_absolute.png").exists()
     # the paper's findings on the table (Hopper's only here: every other one is not measured)
     findings = (results / "findings.md").read_text()
-    assert findings.startswith("# The paper's findings at 6 updates") and "| Hopper: no method improves | **" in findings
-    assert "| HalfCheetah: vfo_bin improves | **not measured** |" in findings and f"findings: {results / 'findings.md'}" in figs.stdout
+    assert findings.startswith("# The paper's findings at 6 updates") and f"findings: {results / 'findings.md'}" in figs.stdout
+    unmeasured = findings.split("Not measured (no cells, or one seed each): ")[1]  # one seed per cell here
+    assert "Hopper: no method improves" in unmeasured and "HalfCheetah: vfo_bin improves" in unmeasured
     # the runs' evaluations during training (steps 3 and 6), once each whatever the re-runs
     curves = read_runs(results / "curves.csv")
     assert len(curves) == 16 and {r["step"] for r in curves} == {3.0, 6.0}

@@ -14,23 +14,35 @@ them from its figures): per cell (task, data, level, algorithm), the improvement
 background's return, mean over seeds with its standard error (the sample std over
 sqrt(seeds); for a claim against the data, combined in quadrature with the background return's
 own standard error, ``runs.csv``'s ``background_se``, where the table records it). A difference
-is *significant* when it exceeds two standard errors (of the improvement, or of the difference
-of two algorithms' improvements on a rung, their s.e. over seeds combined in quadrature: the
-background is the same for both). A claim about a task's rungs is **reproduced** when it holds significantly on a
-majority of the rungs and is significantly contradicted on none, **reversed** when it is
-significantly contradicted on a majority, **not reproduced** otherwise, and **not measured**
-when the table lacks the cells (or has one seed, which gives no standard error).
+is *significant* when it exceeds the Student-t critical value, at the two-sided level of two
+normal standard errors (p = 0.0455), times its standard error, on Welch-Satterthwaite's degrees
+of freedom (seeds - 1 for the seeds' part, background episodes - 1 for the background's): with
+3 seeds a lone cell needs 4.5 standard errors, with 2 seeds 14, with many seeds or a background
+that dominates, 2. On a success-scored task each part's s.e. is at least the Agresti-Coull s.e.
+of its pooled rate (all the seeds' evaluation episodes; the background's episodes), so that a
+0% rung or identical seeds never read as an exact number. The difference of two algorithms on a
+rung combines their seeds' s.e. (the background is the same for both). A claim about a task's
+rungs is **reproduced** when it holds significantly on a majority of the measured rungs and is
+significantly contradicted on none, **reversed** when it is significantly contradicted on a
+majority, **not reproduced** otherwise, and **not measured** when the table lacks the cells (or
+has one seed, which gives no standard error). "Close to" and "on par" read as *not
+significantly below*: an absence of evidence against the claim, not a test of equivalence. A
+claim over tasks (:func:`most_tasks`) counts a task it has no cells for as not reproduced once a
+majority of the tasks are measured.
 """
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from statistics import NormalDist
 
 from torchrl_vfo.evaluation.results import aggregate, latest_evaluations, success_scored_tasks
 
 REPRODUCED, NOT_REPRODUCED, REVERSED, NOT_MEASURED = "reproduced", "not reproduced", "reversed", "not measured"
-Z = 2.0  # standard errors for a significant difference
+Z = 2.0  # the normal standard errors whose two-sided level a significant difference reaches
+LEVEL = 2.0 * (1.0 - NormalDist().cdf(Z))  # 0.0455
 ROBOMIMIC = ("Lift", "PickPlaceCan", "NutAssemblySquare")
 
 
@@ -58,11 +70,46 @@ def is_default_run(row: dict, ignore: str | None = None) -> bool:
     return ok_alpha and ok_temperature
 
 
+def critical_value(df: float) -> float:
+    """The Student-t critical value at the two-sided level :data:`LEVEL` on ``df`` degrees of
+    freedom (:data:`Z` for infinitely many).
+
+    Examples:
+        >>> from torchrl_vfo.evaluation.findings import critical_value
+        >>> [round(critical_value(df), 2) for df in (1, 2, 4, float("inf"))]
+        [13.97, 4.53, 2.87, 2.0]
+    """
+    if math.isinf(df):
+        return Z
+    if not df > 0:
+        raise ValueError(f"degrees of freedom must be positive, got {df}.")
+    from scipy.stats import t
+
+    return float(t.ppf(1.0 - LEVEL / 2.0, df))
+
+
+def welch_df(terms: Sequence[tuple[float, float]]) -> float:
+    """Welch-Satterthwaite's degrees of freedom of a sum of independent estimates, given as
+    ``(standard error, degrees of freedom)`` pairs (``inf``: a part known exactly enough)."""
+    total = sum(se ** 2 for se, _ in terms) ** 2
+    spread = sum(se ** 4 / df for se, df in terms if se > 0 and not math.isinf(df))
+    return math.inf if spread == 0 else total / spread
+
+
+def agresti_coull_se(rate: float, n: float) -> float:
+    """The Agresti-Coull standard error of a success rate (a fraction) over ``n`` episodes: that
+    of ``(successes + 2) / (n + 4)``, which is not 0 at 0% or 100%."""
+    p = (rate * n + 2.0) / (n + 4.0)
+    return math.sqrt(p * (1.0 - p) / (n + 4.0))
+
+
 @dataclass(frozen=True)
 class Cell:
     """One (task, data, level, algorithm) of the table: the improvement's mean and s.e. over
     seeds, the policy's and background's returns, and the background's own s.e. (``0`` where
-    the table does not record it)."""
+    the table does not record it). On a success-scored task (``success``; values in percent and
+    points) ``episodes`` (per seed) and ``background_episodes`` floor each s.e. at the
+    Agresti-Coull s.e. of its rate (:func:`agresti_coull_se`)."""
 
     level: float
     improvement: float
@@ -71,33 +118,83 @@ class Cell:
     ret: float
     background: float
     background_se: float = 0.0
+    success: bool = False
+    episodes: float = 0.0
+    background_episodes: float = 0.0
+
+    def _part(self, se: float, rate: float, n: float, df: float) -> tuple[float, float]:
+        if self.success and n > 0:
+            floor = 100.0 * agresti_coull_se(rate / 100.0, n)
+            if floor > se:
+                return floor, n - 1.0
+        return se, df
+
+    @property
+    def policy_part(self) -> tuple[float, float]:
+        """``(s.e., degrees of freedom)`` of the policies' mean return over seeds."""
+        return self._part(self.se, self.ret, self.episodes * self.seeds, self.seeds - 1.0)
+
+    @property
+    def background_part(self) -> tuple[float, float]:
+        """``(s.e., degrees of freedom)`` of the background's return (``inf`` where the table
+        does not say how many episodes it has)."""
+        n = self.background_episodes
+        return self._part(self.background_se, self.background, n, n - 1.0 if n > 1 else math.inf)
 
     @property
     def se_vs_data(self) -> float:
         """The s.e. of the improvement as a claim about the data: the seeds' and the background
         estimate's (one for every seed and algorithm of the rung) in quadrature. Comparisons of
-        two algorithms on a rung use :attr:`se`, the background cancelling out."""
-        return math.hypot(self.se, self.background_se)
+        two algorithms on a rung use :attr:`policy_part`, the background cancelling out."""
+        return math.hypot(self.policy_part[0], self.background_part[0])
+
+    @property
+    def df_vs_data(self) -> float:
+        return welch_df([self.policy_part, self.background_part])
 
 
 class Cells:
     """The table's default-setting cells, ``cells(task, data, algorithm)`` -> by level (on a
     success-scored task, in percent and percentage points; each run at its latest evaluation,
-    :func:`~torchrl_vfo.evaluation.results.latest_evaluations`)."""
+    :func:`~torchrl_vfo.evaluation.results.latest_evaluations`). A cell whose runs were trained
+    under several ``settings`` digests is refused (their seeds would pool two experiments); one
+    whose runs were evaluated under several ``eval_settings`` is counted with a warning."""
 
     def __init__(self, rows: Sequence[dict]):
         self._by: dict[tuple, dict[float, Cell]] = {}
         rows = latest_evaluations([r for r in rows if is_default_run(r)])
+        _one_setting_per_cell(rows)
         success = success_scored_tasks(rows)
         for s in aggregate(rows, by=("task", "data", "algorithm", "level")):
-            k = 100.0 if s["task"] in success else 1.0
+            ok = s["task"] in success
+            k = 100.0 if ok else 1.0
             cell = Cell(float(s["level"]), k * s["improvement_mean"], k * s["improvement_se"], s["seeds"],
                         k * s["return_mean_mean"], k * s["background_return_mean"],
-                        k * s.get("background_se_mean", 0.0))
+                        k * s.get("background_se_mean", 0.0), success=ok, episodes=s.get("eval_episodes_mean", 0.0),
+                        background_episodes=s.get("background_episodes_mean", 0.0))
             self._by.setdefault((s["task"], s["data"], s["algorithm"]), {})[cell.level] = cell
 
     def __call__(self, task: str, data: str, algorithm: str) -> dict[float, Cell]:
         return self._by.get((task, data, algorithm), {})
+
+
+def _one_setting_per_cell(rows: Sequence[dict]) -> None:
+    """Refuses a cell (task, data, algorithm, level) of several ``settings`` digests; warns
+    about one of several ``eval_settings``."""
+    digests: dict[tuple, dict[str, set]] = {}
+    for r in rows:
+        key = (r["task"], r["data"], r["algorithm"], float(r["level"]))
+        for col in ("settings", "eval_settings"):
+            digests.setdefault(key, {}).setdefault(col, set()).add(str(r.get(col) or ""))
+    for key, cols in digests.items():
+        name = "{} {} {} level {:g}".format(*key)
+        if len(cols["settings"]) > 1:
+            raise ValueError(f"{name}: its runs were trained under {len(cols['settings'])} settings digests "
+                             f"({sorted(cols['settings'])}); keep one experiment per table (move the other "
+                             "rows to another runs.csv).")
+        if len(cols["eval_settings"]) > 1:
+            warnings.warn(f"{name}: its runs were evaluated under {len(cols['eval_settings'])} protocols "
+                          f"({sorted(cols['eval_settings'])}); their seeds are counted together.", stacklevel=3)
 
 
 def _measured(cell: Cell | None) -> bool:
@@ -116,26 +213,39 @@ def _tally(signs: list[int]) -> str:
     return NOT_REPRODUCED
 
 
-def _sign(value: float, se: float) -> int:
-    return 1 if value > Z * se else (-1 if value < -Z * se else 0)
+def _sign(value: float, se: float, df: float = math.inf) -> int:
+    """+1 / -1 when ``value`` is significantly above / below 0 (:func:`critical_value` on ``df``
+    times ``se``), else 0."""
+    bound = critical_value(df) * se
+    return 1 if value > bound else (-1 if value < -bound else 0)
 
 
 def _fmt(level: float, value: float, se: float) -> str:
     return f"{level:g}: {value:+.0f} ± {se:.0f}"
 
 
+def _difference(a: Cell, b: Cell) -> tuple[float, float, float]:
+    """``a``'s improvement minus ``b``'s on one rung, its s.e. and degrees of freedom."""
+    parts = [a.policy_part, b.policy_part]
+    return a.improvement - b.improvement, math.hypot(parts[0][0], parts[1][0]), welch_df(parts)
+
+
 def _differences(ca: dict[float, Cell], cb: dict[float, Cell]):
-    """``(level, a's improvement - b's, its s.e.)`` on the rungs both measured."""
+    """``(level, a's improvement - b's, its s.e., its degrees of freedom)`` on the rungs both measured."""
     for lv in sorted(set(ca) & set(cb)):
         if _measured(ca[lv]) and _measured(cb[lv]):
-            yield lv, ca[lv].improvement - cb[lv].improvement, math.hypot(ca[lv].se, cb[lv].se)
+            yield lv, *_difference(ca[lv], cb[lv])
+
+
+def _vs_data(c: Cell) -> int:
+    return _sign(c.improvement, c.se_vs_data, c.df_vs_data)
 
 
 def improves(task: str, data: str, algorithm: str) -> Callable[[Cells], tuple[str, str]]:
     """``algorithm`` improves significantly on its background on the task's rungs."""
     def check(cells: Cells):
         mine = {lv: c for lv, c in cells(task, data, algorithm).items() if _measured(c)}
-        signs = [_sign(c.improvement, c.se_vs_data) for c in mine.values()]
+        signs = [_vs_data(c) for c in mine.values()]
         return _tally(signs), "; ".join(_fmt(lv, c.improvement, c.se_vs_data) for lv, c in sorted(mine.items()))
     return check
 
@@ -145,8 +255,8 @@ def compares(task: str, data: str, a: str, b: str, relation: str) -> Callable[[C
     ``"not_worse"`` (a not significantly below b: "close to", "on par") or ``"worse"`` (a < b)."""
     def check(cells: Cells):
         signs, parts = [], []
-        for lv, diff, se in _differences(cells(task, data, a), cells(task, data, b)):
-            s = _sign(diff, se)
+        for lv, diff, se, df in _differences(cells(task, data, a), cells(task, data, b)):
+            s = _sign(diff, se, df)
             if relation == "better":
                 signs.append(s)
             elif relation == "worse":
@@ -165,7 +275,7 @@ def at_most_scattered(task: str, data: str, algorithm: str) -> Callable[[Cells],
         mine = {lv: c for lv, c in cells(task, data, algorithm).items() if _measured(c)}
         if not mine:
             return NOT_MEASURED, ""
-        ups = sum(_sign(c.improvement, c.se_vs_data) > 0 for c in mine.values())
+        ups = sum(_vs_data(c) > 0 for c in mine.values())
         verdict = (REPRODUCED if ups <= len(mine) / 3 else REVERSED if ups > len(mine) / 2 else NOT_REPRODUCED)
         return verdict, f"{ups} of {len(mine)} rungs significantly above the data: " + "; ".join(
             _fmt(lv, c.improvement, c.se_vs_data) for lv, c in sorted(mine.items()))
@@ -174,17 +284,23 @@ def at_most_scattered(task: str, data: str, algorithm: str) -> Callable[[Cells],
 
 def none_improves(task: str, data: str, algorithms: Sequence[str]) -> Callable[[Cells], tuple[str, str]]:
     """No algorithm improves significantly on a majority of the task's rungs ("all methods
-    underperform"); reversed when one does."""
+    underperform"): **reversed** when one does, **not reproduced** when one does on some rungs
+    (a minority), **reproduced** when none does on any rung."""
     def check(cells: Cells):
-        verdicts, parts = [], []
+        ups, parts = [], []
         for algorithm in algorithms:
-            verdict, evidence = improves(task, data, algorithm)(cells)
-            if verdict != NOT_MEASURED:
-                verdicts.append(verdict)
-                parts.append(f"{algorithm}: {evidence}")
-        if not verdicts:
+            mine = {lv: c for lv, c in cells(task, data, algorithm).items() if _measured(c)}
+            if not mine:
+                continue
+            up = sum(_vs_data(c) > 0 for c in mine.values())
+            ups.append((up, len(mine)))
+            parts.append(f"{algorithm}: {up} of {len(mine)} rungs significantly above the data (" + "; ".join(
+                _fmt(lv, c.improvement, c.se_vs_data) for lv, c in sorted(mine.items())) + ")")
+        if not ups:
             return NOT_MEASURED, ""
-        return (REVERSED if REPRODUCED in verdicts else REPRODUCED), " | ".join(parts)
+        if any(up > n / 2 for up, n in ups):
+            return REVERSED, " | ".join(parts)
+        return (NOT_REPRODUCED if any(up for up, _ in ups) else REPRODUCED), " | ".join(parts)
     return check
 
 
@@ -202,13 +318,13 @@ def low_fraction_gain(task: str, a: Sequence[str], b: Sequence[str]) -> Callable
                 if not _measured(ca):
                     continue
                 if not b:
-                    signs.append(_sign(ca.improvement, ca.se_vs_data))
+                    signs.append(_vs_data(ca))
                     parts.append(f"{alg} {_fmt(lv, ca.improvement, ca.se_vs_data)}")
                 for other in b:
                     cb = cells(task, "bimodal", other).get(lv)
                     if _measured(cb):
-                        diff, se = ca.improvement - cb.improvement, math.hypot(ca.se, cb.se)
-                        signs.append(_sign(diff, se))
+                        diff, se, df = _difference(ca, cb)
+                        signs.append(_sign(diff, se, df))
                         parts.append(f"{alg} − {other} {_fmt(lv, diff, se)}")
         return _tally(signs), "; ".join(parts)
     return check
@@ -221,7 +337,7 @@ def improves_somewhere(task: str, data: str, algorithm: str) -> Callable[[Cells]
         mine = {lv: c for lv, c in cells(task, data, algorithm).items() if _measured(c)}
         if not mine:
             return NOT_MEASURED, ""
-        signs = [_sign(c.improvement, c.se_vs_data) for c in mine.values()]
+        signs = [_vs_data(c) for c in mine.values()]
         verdict = (REVERSED if signs.count(-1) > len(signs) / 2
                    else REPRODUCED if 1 in signs and -1 not in signs else NOT_REPRODUCED)
         return verdict, "; ".join(_fmt(lv, c.improvement, c.se_vs_data) for lv, c in sorted(mine.items()))
@@ -320,8 +436,8 @@ def compares_all(task: str, data: str, a: str, others: Sequence[str]) -> Callabl
         signs, parts = [], []
         for other in others:
             shown = []
-            for lv, diff, se in _differences(cells(task, data, a), cells(task, data, other)):
-                signs.append(_sign(diff, se))
+            for lv, diff, se, df in _differences(cells(task, data, a), cells(task, data, other)):
+                signs.append(_sign(diff, se, df))
                 shown.append(_fmt(lv, diff, se))
             if shown:
                 parts.append(f"{a} − {other}: " + "; ".join(shown))
@@ -359,7 +475,7 @@ def check_findings(rows: Sequence[dict], findings: Sequence[Finding] = FINDINGS)
 
 def findings_markdown(results: Sequence[dict]) -> str:
     """The findings as a markdown table (the paper's words once per statement), the measured
-    ones only; the findings the table has no cells for follow it in one line, so that a grid of
+    ones only; the findings the table has no cells for (or one seed of each) follow it in one line, so that a grid of
     one benchmark does not list the other benchmark's statements one by one."""
     lines = ["| finding | verdict | improvement ± s.e. by level (or the difference; in percentage points on the "
              "success-scored tasks) | the paper |", "|---|---|---|---|"]
@@ -372,5 +488,5 @@ def findings_markdown(results: Sequence[dict]) -> str:
         seen.add(r["paper"])
         lines.append(f"| {r['finding']} | **{r['verdict']}** | {r['evidence'] or '—'} | {paper} |")
     if unmeasured:
-        lines.append(f"\nNot measured (the table has no cells for them): {'; '.join(unmeasured)}.")
+        lines.append(f"\nNot measured (no cells, or one seed each): {'; '.join(unmeasured)}.")
     return "\n".join(lines)

@@ -288,7 +288,8 @@ def plot_benchmark(
                          "success improvement over the data (points)" if relative else "success (%)")
         else:
             _label_panel(ax, task, "background data return", "improvement over the data" if relative else "return")
-    return _finish_panels(plt, fig, path, title)
+    bars = "error bars: std over seeds (ddof 0)"
+    return _finish_panels(plt, fig, path, f"{title} ({bars})" if title else bars)
 
 
 def plot_self_improvement(

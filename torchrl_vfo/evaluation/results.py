@@ -29,7 +29,12 @@ COLUMNS = (
     # the standard error of background_return (the data card's episodes: their std, ddof 1, over
     # sqrt(episodes)), one estimate shared by every run of the rung
     "background_se",
+    # how many episodes that estimate has (for a success rate at 0% or 100%, whose std is 0)
+    "background_episodes",
 )
+# the columns that hold text (names, digests, reasons), never read as numbers: a digest such as
+# "1234e5678" is not a float
+TEXT_COLUMNS = ("task", "data", "algorithm", "settings", "eval_settings", "failed")
 # what identifies a run: a second run with the same values is skipped
 KEY_COLUMNS = ("task", "data", "level", "algorithm", "seed", "temperature", "alpha", "steps", "settings",
                "eval_settings")
@@ -38,13 +43,15 @@ KEY_COLUMNS = ("task", "data", "level", "algorithm", "seed", "temperature", "alp
 def run_key(row: dict) -> tuple:
     """The identity of a run, normalised so that ``2`` and ``"2.0"`` match (and ``1000000`` and
     ``1000001`` do not)."""
-    def norm(v):
-        try:
-            return f"{float(v):.12g}"
-        except (TypeError, ValueError):
-            return "" if v is None else str(v)
+    def norm(key, v):
+        if key not in TEXT_COLUMNS:
+            try:
+                return f"{float(v):.12g}"
+            except (TypeError, ValueError):
+                pass
+        return "" if v is None else str(v)
 
-    return tuple(norm(row.get(k)) for k in KEY_COLUMNS)
+    return tuple(norm(k, row.get(k)) for k in KEY_COLUMNS)
 
 
 def latest_evaluations(rows: list[dict]) -> list[dict]:
@@ -126,19 +133,49 @@ def _header(path: Path, columns: tuple) -> None:
 
 
 def read_runs(path: str | Path) -> list[dict]:
-    """All rows of a ``runs.csv`` (an empty list when it does not exist yet); numeric columns as floats."""
+    """All rows of a ``runs.csv`` (an empty list when it does not exist yet); numeric columns as
+    floats, :data:`TEXT_COLUMNS` as text.
+
+    A last line without its newline (a writer that died mid-line) is left out with a warning;
+    any other row whose number of fields is not the header's is refused, naming its line.
+
+    Examples:
+        >>> import tempfile, warnings
+        >>> from pathlib import Path
+        >>> from torchrl_vfo.evaluation.results import read_runs
+        >>> path = Path(tempfile.mkdtemp()) / "runs.csv"
+        >>> _ = path.write_text("task,level,settings\\nLift,1,1234e5678\\nLift,5,00")
+        >>> with warnings.catch_warnings(record=True):
+        ...     read_runs(path)
+        [{'task': 'Lift', 'level': 1.0, 'settings': '1234e5678'}]
+    """
     path = Path(path)
     if not path.exists():
         return []
     with path.open(newline="") as f:
-        rows = list(csv.DictReader(f))
-    for row in rows:
+        text = f.read()
+    if text and not text.endswith(("\n", "\r")):
+        keep = max(text.rfind("\n"), text.rfind("\r")) + 1
+        warnings.warn(f"{path}: left out a partial last line ({len(text) - keep} characters, no newline).",
+                      stacklevel=2)
+        text = text[:keep]
+    reader = csv.reader(io.StringIO(text, newline=""))
+    header = next(reader, [])
+    rows = []
+    for fields in reader:
+        if not fields:  # a blank line
+            continue
+        if len(fields) != len(header):
+            raise ValueError(f"{path}, line {reader.line_num}: {len(fields)} fields where the header has "
+                             f"{len(header)}: the table is damaged (mend or remove that line).")
+        row = dict(zip(header, fields))
         for key, value in row.items():
-            if key not in ("task", "data", "algorithm") and value not in ("", None):
+            if key not in TEXT_COLUMNS and value != "":
                 try:
                     row[key] = float(value)
                 except ValueError:
                     pass
+        rows.append(row)
     return rows
 
 
@@ -249,14 +286,25 @@ def success_scored_tasks(rows: list[dict]) -> set[str]:
     return {t for t in {r["task"] for r in rows} if success_scored([r for r in rows if r["task"] == t])}
 
 
+# what aggregate averages where the rows record it: the background's s.e. and its episodes (one
+# estimate per rung) and the evaluation's episodes
+_OPTIONAL = ("background_se", "background_episodes", "eval_episodes")
+
+
+def _sort_key(key: tuple) -> tuple:
+    """Numbers as numbers (levels 2, 10, 20 in that order), then text."""
+    return tuple((0, x, "") if isinstance(x, (int, float)) else (1, 0.0, str(x)) for x in key)
+
+
 def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> list[dict]:
     """Mean over seeds of ``return_mean``, ``improvement`` and ``background_return`` (and of the
     mode's ``mode_return_mean`` and ``mode_improvement`` where every member has them, and of
-    ``background_se`` over the members that record it), with their
-    std over seeds (``_std``: numpy's population std, ``ddof=0``, what the tables print) and
-    standard error (``_se``: the sample std over ``sqrt(seeds)``; NaN for one seed), one entry
-    per ``by`` group, sorted by it. Rows of runs that ``failed`` (a stacked member stopped by a
-    non-finite loss) are left out, with a warning, and counted in ``failed``.
+    ``background_se``, ``background_episodes`` and ``eval_episodes`` over the members that record
+    them), with their std over seeds (``_std``: numpy's population std, ``ddof=0``, what the
+    tables print) and standard error (``_se``: the sample std over ``sqrt(seeds)``; NaN for one
+    seed), one entry per ``by`` group, sorted by it (numbers as numbers). Rows of runs that
+    ``failed`` (a stacked member stopped by a non-finite loss) are left out, with a warning, and
+    counted in ``failed``; a non-finite value in a run that did not fail is refused.
 
     Examples:
         >>> from torchrl_vfo.evaluation.results import aggregate
@@ -270,7 +318,7 @@ def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> li
     for row in rows:
         groups[tuple(row[k] for k in by)].append(row)
     out = []
-    for key in sorted(groups, key=lambda k: tuple(str(x) for x in k)):
+    for key in sorted(groups, key=_sort_key):
         failed = [m for m in groups[key] if m.get("failed") not in (None, "")]
         members = [m for m in groups[key] if m.get("failed") in (None, "")]
         if failed:
@@ -281,15 +329,18 @@ def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> li
         entry = dict(zip(by, key))
         entry["seeds"], entry["failed"] = len(members), len(failed)
         for col in ("return_mean", "improvement", "background_return", "mode_return_mean", "mode_improvement",
-                    "background_se"):
+                    "background_se", "background_episodes", "eval_episodes"):
             raw = [m.get(col) for m in members]
-            if col == "background_se":  # one estimate per rung: from the rows that record it (older ones do not)
+            if col in _OPTIONAL:  # from the rows that record them (older ones do not)
                 raw = [v for v in raw if v not in (None, "")]
                 if not raw:
                     continue
             elif col.startswith("mode_") and any(v in (None, "") for v in raw):
                 continue
             values = np.array([float(v) for v in raw])
+            if not np.isfinite(values).all():
+                raise ValueError(f"{dict(zip(by, key))}: a run that did not fail has a non-finite {col} "
+                                 f"({[float(v) for v in raw]}): mark it failed or remove its row.")
             entry[f"{col}_mean"] = float(values.mean())
             entry[f"{col}_std"] = float(values.std())
             entry[f"{col}_se"] = float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
@@ -323,7 +374,7 @@ def curve_summary(rows: list[dict], column: str = "return_mean") -> list[dict]:
     for row in rows:
         groups[tuple(row.get(k) or "" if k == "settings" else row.get(k) for k in by)].append(row)
     out = []
-    for key in sorted(groups, key=lambda k: tuple((0, x, "") if isinstance(x, float) else (1, 0.0, str(x)) for x in k)):
+    for key in sorted(groups, key=_sort_key):
         members = groups[key]
         per_seed = defaultdict(dict)
         for r in members:
