@@ -47,3 +47,16 @@ def test_runs_evaluated_on_other_episode_counts_are_other_curves(tmp_path):
     append_curve(path, {**RUN, "level": 2, "seed": 0}, history([1, 2, 3], episodes=5))
     append_curve(path, {**RUN, "level": 2, "seed": 1, "steps": 31}, history([1, 2, 3], episodes=100))
     assert len(curve_summary(read_runs(path))) == 2
+
+
+
+def test_curves_of_one_algorithm_are_labelled_by_what_differs():
+    """Two curves of BC that differ only in their settings digest and evaluation episodes (BC has
+    no temperature: a blank) are labelled by those two, and nothing else."""
+    from torchrl_vfo.evaluation.plots import curve_labels
+
+    base = {"level": 2.0, "algorithm": "bc", "temperature": "", "alpha": 1.0, "steps": 20.0}
+    curves = [{**base, "settings": "aaaaaaaaaaaa", "eval_episodes": 10.0},
+              {**base, "settings": "bbbbbbbbbbbb", "eval_episodes": 100.0}, {**base, "algorithm": "awr"}]
+    assert curve_labels(curves, {"bc": "BC"}) == ["BC (eval_episodes=10, settings=aaaaaaaa)",
+                                                  "BC (eval_episodes=100, settings=bbbbbbbb)", "awr"]

@@ -360,6 +360,42 @@ def plot_self_improvement(
     return _finish_panels(plt, fig, path, title)
 
 
+# what tells two learning curves of one algorithm apart (curve_summary's groups but the level)
+_CURVE_KNOBS = ("temperature", "alpha", "steps", "eval_episodes", "settings")
+
+
+def _curve_variant(c: dict) -> tuple:
+    return (c["algorithm"], *(c.get(k) for k in _CURVE_KNOBS))
+
+
+def curve_labels(curves: list[dict], labels: dict | None = None, *, among: list[dict] | None = None) -> list[str]:
+    """A legend label per curve: the algorithm's name, and where ``among`` (default: ``curves``)
+    holds several curves of that algorithm, the knobs that differ between them (a sweep, two
+    budgets, evaluation protocols or settings digests).
+
+    Examples:
+        >>> from torchrl_vfo.evaluation.plots import curve_labels
+        >>> curve_labels([{"algorithm": "bc", "steps": 10.0, "settings": "a"},
+        ...               {"algorithm": "bc", "steps": 20.0, "settings": "a"}, {"algorithm": "awr"}])
+        ['bc (steps=10)', 'bc (steps=20)', 'awr']
+    """
+    def short(value):
+        if value in (None, ""):
+            return "—"
+        return f"{value:g}" if isinstance(value, (int, float)) else str(value)[:8]
+
+    variants = sorted({_curve_variant(c) for c in (among if among is not None else curves)}, key=str)
+    out = []
+    for c in curves:
+        label = (labels or {}).get(c["algorithm"], c["algorithm"])
+        same = [v for v in variants if v[0] == c["algorithm"]]
+        varying = [i for i in range(len(_CURVE_KNOBS)) if len({str(v[i + 1]) for v in same}) > 1]
+        if varying:
+            label += " (" + ", ".join(f"{_CURVE_KNOBS[i]}={short(c.get(_CURVE_KNOBS[i]))}" for i in varying) + ")"
+        out.append(label)
+    return out
+
+
 def plot_benchmark_curves(
     curves: list[dict],
     path: str | Path,
@@ -387,16 +423,11 @@ def plot_benchmark_curves(
     plt = _pyplot()
     levels = sorted({float(c["level"]) for c in curves})
     path, fig, axes = _task_panels(plt, path, levels, 4.8)
-    knobs = ("temperature", "alpha", "steps")
-    variants = sorted({(c["algorithm"], *(c.get(k) for k in knobs)) for c in curves}, key=str)
+    variants = sorted({_curve_variant(c) for c in curves}, key=str)
     for ax, level in zip(axes[0], levels):
-        mine = [c for c in curves if float(c["level"]) == level]
-        for c in sorted(mine, key=lambda c: str((c["algorithm"], *(c.get(k) for k in knobs)))):
-            variant = (c["algorithm"], *(c.get(k) for k in knobs))
-            color = f"C{variants.index(variant) % 10}"
-            label = (labels or {}).get(c["algorithm"], c["algorithm"])
-            if sum(v[0] == c["algorithm"] for v in variants) > 1:  # a sweep: tell its curves apart
-                label += " (" + ", ".join(f"{k}={c.get(k):g}" for k in knobs if c.get(k) is not None) + ")"
+        mine = sorted((c for c in curves if float(c["level"]) == level), key=lambda c: str(_curve_variant(c)))
+        for c, label in zip(mine, curve_labels(mine, labels, among=curves)):
+            color = f"C{variants.index(_curve_variant(c)) % 10}"
             steps, mean = np.array(c["steps_evaluated"]), np.array(c["mean"])
             se = np.nan_to_num(np.array(c["se"], dtype=float))
             ax.plot(steps, mean, marker=".", color=color,
