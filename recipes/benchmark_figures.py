@@ -21,6 +21,7 @@ from torchrl_vfo.evaluation.findings import check_findings, findings_markdown, i
 from torchrl_vfo.evaluation.results import (
     aggregate,
     latest_evaluations,
+    one_setting_per_cell,
     read_runs,
     success_scored_tasks,
 )
@@ -76,6 +77,7 @@ def main() -> None:
         # the main figures compare algorithms at their default temperature (the paper's on the
         # task) and mixing ratio
         main_rows = [r for r in subset if is_default_run(r)]
+        one_setting_per_cell(main_rows)  # a figure's point pools a cell's seeds: one experiment each
         if not main_rows:
             print(f"{data}: no run at its algorithm's default temperature and mixing ratio: no main figure.")
         # one figure per training budget: two budgets' seeds never merge into one point

@@ -33,12 +33,16 @@ majority of the tasks are measured.
 from __future__ import annotations
 
 import math
-import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from statistics import NormalDist
 
-from torchrl_vfo.evaluation.results import aggregate, latest_evaluations, success_scored_tasks
+from torchrl_vfo.evaluation.results import (
+    aggregate,
+    latest_evaluations,
+    one_setting_per_cell,
+    success_scored_tasks,
+)
 
 REPRODUCED, NOT_REPRODUCED, REVERSED, NOT_MEASURED = "reproduced", "not reproduced", "reversed", "not measured"
 Z = 2.0  # the normal standard errors whose two-sided level a significant difference reaches
@@ -163,7 +167,7 @@ class Cells:
     def __init__(self, rows: Sequence[dict]):
         self._by: dict[tuple, dict[float, Cell]] = {}
         rows = latest_evaluations([r for r in rows if is_default_run(r)])
-        _one_setting_per_cell(rows)
+        one_setting_per_cell(rows)
         success = success_scored_tasks(rows)
         for s in aggregate(rows, by=("task", "data", "algorithm", "level")):
             ok = s["task"] in success
@@ -176,25 +180,6 @@ class Cells:
 
     def __call__(self, task: str, data: str, algorithm: str) -> dict[float, Cell]:
         return self._by.get((task, data, algorithm), {})
-
-
-def _one_setting_per_cell(rows: Sequence[dict]) -> None:
-    """Refuses a cell (task, data, algorithm, level) of several ``settings`` digests; warns
-    about one of several ``eval_settings``."""
-    digests: dict[tuple, dict[str, set]] = {}
-    for r in rows:
-        key = (r["task"], r["data"], r["algorithm"], float(r["level"]))
-        for col in ("settings", "eval_settings"):
-            digests.setdefault(key, {}).setdefault(col, set()).add(str(r.get(col) or ""))
-    for key, cols in digests.items():
-        name = "{} {} {} level {:g}".format(*key)
-        if len(cols["settings"]) > 1:
-            raise ValueError(f"{name}: its runs were trained under {len(cols['settings'])} settings digests "
-                             f"({sorted(cols['settings'])}); keep one experiment per table (move the other "
-                             "rows to another runs.csv).")
-        if len(cols["eval_settings"]) > 1:
-            warnings.warn(f"{name}: its runs were evaluated under {len(cols['eval_settings'])} protocols "
-                          f"({sorted(cols['eval_settings'])}); their seeds are counted together.", stacklevel=3)
 
 
 def _measured(cell: Cell | None) -> bool:

@@ -256,6 +256,36 @@ def append_curve(path: str | Path, row: dict, history: list[dict]) -> bool:
     return _locked_append(path, CURVE_COLUMNS, row, lines)
 
 
+def one_setting_per_cell(rows: list[dict]) -> None:
+    """Refuses a cell (task, data, algorithm, level) whose runs were trained under several
+    ``settings`` digests (its seeds would pool two experiments), naming it; warns about one
+    evaluated under several ``eval_settings``. For the findings and the figures, which group
+    runs by cell; the markdown table keeps settings apart instead.
+
+    Examples:
+        >>> from torchrl_vfo.evaluation.results import one_setting_per_cell
+        >>> row = {"task": "T", "data": "sibench", "algorithm": "bc", "level": 1.0}
+        >>> one_setting_per_cell([{**row, "settings": "a"}, {**row, "settings": "b"}])
+        Traceback (most recent call last):
+        ...
+        ValueError: T sibench bc level 1: its runs were trained under 2 settings digests (['a', 'b']); keep one experiment per table (move the other rows to another runs.csv).
+    """
+    digests: dict[tuple, dict[str, set]] = {}
+    for r in rows:
+        key = (r["task"], r["data"], r["algorithm"], float(r["level"]))
+        for col in ("settings", "eval_settings"):
+            digests.setdefault(key, {}).setdefault(col, set()).add(str(r.get(col) or ""))
+    for key, cols in digests.items():
+        name = "{} {} {} level {:g}".format(*key)
+        if len(cols["settings"]) > 1:
+            raise ValueError(f"{name}: its runs were trained under {len(cols['settings'])} settings digests "
+                             f"({sorted(cols['settings'])}); keep one experiment per table (move the other "
+                             "rows to another runs.csv).")
+        if len(cols["eval_settings"]) > 1:
+            warnings.warn(f"{name}: its runs were evaluated under {len(cols['eval_settings'])} protocols "
+                          f"({sorted(cols['eval_settings'])}); their seeds are counted together.", stacklevel=2)
+
+
 def success_scored(rows: list[dict]) -> bool:
     """Whether the rows' return *is* their success rate: every row that did not fail reports a
     ``success_rate`` equal to its ``return_mean`` (a sparse reward of 1 that success ends, as on
