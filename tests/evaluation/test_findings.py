@@ -234,10 +234,32 @@ def test_a_success_rate_is_never_an_exact_number():
     assert evidence["robomimic: vfo_bin improves on most tasks"]["verdict"] == REPRODUCED
 
 
+def test_a_one_episode_background_and_agreeing_seeds_keep_their_degrees_of_freedom():
+    """The floor raises a success rate's s.e. but keeps its degrees of freedom: two seeds that
+    agree (18% and 22%) are still two seeds: +10 points over a 10% rung (s.e. 3 over 100
+    episodes) is 2.4 s.e. on ~4.5 degrees of freedom, not significant (on the 199 of the pooled
+    episodes it would be); a background of one episode (blank s.e.) does not break the check."""
+    rows = [{**r, "background_return": 0.1, "return_mean": rate, "success_rate": rate, "improvement": rate - 0.1,
+             "background_se": 0.03, "background_episodes": 100.0, "eval_episodes": 100.0}
+            for r, rate in zip(rows_of("Lift", "sibench", "vfo_bin", {1: 0.0}, seeds=2), (0.18, 0.22))]
+    cell = Cells(rows)("Lift", "sibench", "vfo_bin")[1.0]
+    assert cell.policy_part[1] == 1.0 and cell.policy_part[0] > cell.se
+    assert 4.0 < cell.df_vs_data < 5.0 and _sign_vs_data(cell) == 0
+    one = [{**r, "background_se": "", "background_episodes": 1.0} for r in rows]
+    assert Cells(one)("Lift", "sibench", "vfo_bin")[1.0].background_part[1] == float("inf")
+    check_findings(one)
+
+
+def _sign_vs_data(cell):
+    from torchrl_vfo.evaluation.findings import _vs_data
+
+    return _vs_data(cell)
+
+
 def test_a_cell_of_two_experiments_is_refused_and_one_of_two_protocols_is_warned_about():
     rows = rows_of("HalfCheetah-v5", "sibench", "vfo_bin", {1: 50.0})
     mixed = [{**r, "settings": "a" if r["seed"] else "b"} for r in rows]
-    with pytest.raises(ValueError, match=r"HalfCheetah-v5 sibench vfo_bin level 1: .* 2 settings digests"):
+    with pytest.raises(ValueError, match=r"HalfCheetah-v5 sibench vfo_bin level 1, 1000 updates: .* 2 settings digests"):
         Cells(mixed)
     protocols = [{**r, "settings": "a", "eval_settings": "x" if r["seed"] else "y"} for r in rows]
     with pytest.warns(UserWarning, match="evaluated under 2 protocols"):

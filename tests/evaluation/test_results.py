@@ -99,7 +99,7 @@ def test_a_damaged_table_is_refused_by_line_and_digests_stay_text(tmp_path):
     with pytest.raises(ValueError, match=r"line 4: 4 fields where the header has 3"):
         read_runs(path)
     path.write_text("task,level,settings\nLift,1,1e5\nLift,5,100000\nLift,2")
-    with pytest.warns(UserWarning, match="partial last line"):
+    with pytest.warns(UserWarning, match="partial last record"):
         rows = read_runs(path)
     assert [r["settings"] for r in rows] == ["1e5", "100000"] and rows[0]["level"] == 1.0
     assert run_key({**rows[0], "level": 5.0}) != run_key(rows[1])

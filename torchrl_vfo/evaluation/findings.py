@@ -18,9 +18,10 @@ is *significant* when it exceeds the Student-t critical value, at the two-sided 
 normal standard errors (p = 0.0455), times its standard error, on Welch-Satterthwaite's degrees
 of freedom (seeds - 1 for the seeds' part, background episodes - 1 for the background's): with
 3 seeds a lone cell needs 4.5 standard errors, with 2 seeds 14, with many seeds or a background
-that dominates, 2. On a success-scored task each part's s.e. is at least the Agresti-Coull s.e.
-of its pooled rate (all the seeds' evaluation episodes; the background's episodes), so that a
-0% rung or identical seeds never read as an exact number. The difference of two algorithms on a
+that dominates, 2 (a difference of two 2-seed cells has 1 to 2 degrees of freedom: 6 to 14). On a
+success-scored task each part's s.e. is at least the Agresti-Coull s.e. of its pooled rate (all
+the seeds' evaluation episodes; the background's episodes), so that a 0% rung or identical seeds
+never read as an exact number; the floor keeps the part's degrees of freedom. The difference of two algorithms on a
 rung combines their seeds' s.e. (the background is the same for both). A claim about a task's
 rungs is **reproduced** when it holds significantly on a majority of the measured rungs and is
 significantly contradicted on none, **reversed** when it is significantly contradicted on a
@@ -127,10 +128,10 @@ class Cell:
     background_episodes: float = 0.0
 
     def _part(self, se: float, rate: float, n: float, df: float) -> tuple[float, float]:
+        # the floor only raises the s.e.: the degrees of freedom stay the estimate's own (a
+        # few seeds that agree are still a few seeds)
         if self.success and n > 0:
-            floor = 100.0 * agresti_coull_se(rate / 100.0, n)
-            if floor > se:
-                return floor, n - 1.0
+            se = max(se, 100.0 * agresti_coull_se(rate / 100.0, n))
         return se, df
 
     @property
@@ -269,8 +270,9 @@ def at_most_scattered(task: str, data: str, algorithm: str) -> Callable[[Cells],
 
 def none_improves(task: str, data: str, algorithms: Sequence[str]) -> Callable[[Cells], tuple[str, str]]:
     """No algorithm improves significantly on a majority of the task's rungs ("all methods
-    underperform"): **reversed** when one does, **not reproduced** when one does on some rungs
-    (a minority), **reproduced** when none does on any rung."""
+    underperform", read as *not significantly above the data*): **reversed** when one does,
+    **not reproduced** when one does on some rungs (a minority), **reproduced** when none does
+    on any rung."""
     def check(cells: Cells):
         ups, parts = [], []
         for algorithm in algorithms:

@@ -154,19 +154,16 @@ def read_runs(path: str | Path) -> list[dict]:
         return []
     with path.open(newline="") as f:
         text = f.read()
-    if text and not text.endswith(("\n", "\r")):
-        keep = max(text.rfind("\n"), text.rfind("\r")) + 1
-        warnings.warn(f"{path}: left out a partial last line ({len(text) - keep} characters, no newline).",
-                      stacklevel=2)
-        text = text[:keep]
     reader = csv.reader(io.StringIO(text, newline=""))
     header = next(reader, [])
+    records = [(reader.line_num, fields) for fields in reader if fields]  # blank lines are none
+    if records and not text.endswith(("\n", "\r")):  # a writer that died mid-record
+        warnings.warn(f"{path}: left out a partial last record (line {records[-1][0]}, no newline).", stacklevel=2)
+        records.pop()
     rows = []
-    for fields in reader:
-        if not fields:  # a blank line
-            continue
+    for line, fields in records:
         if len(fields) != len(header):
-            raise ValueError(f"{path}, line {reader.line_num}: {len(fields)} fields where the header has "
+            raise ValueError(f"{path}, line {line}: {len(fields)} fields where the header has "
                              f"{len(header)}: the table is damaged (mend or remove that line).")
         row = dict(zip(header, fields))
         for key, value in row.items():
@@ -257,26 +254,26 @@ def append_curve(path: str | Path, row: dict, history: list[dict]) -> bool:
 
 
 def one_setting_per_cell(rows: list[dict]) -> None:
-    """Refuses a cell (task, data, algorithm, level) whose runs were trained under several
+    """Refuses a cell (task, data, algorithm, level, steps) whose runs were trained under several
     ``settings`` digests (its seeds would pool two experiments), naming it; warns about one
     evaluated under several ``eval_settings``. For the findings and the figures, which group
     runs by cell; the markdown table keeps settings apart instead.
 
     Examples:
         >>> from torchrl_vfo.evaluation.results import one_setting_per_cell
-        >>> row = {"task": "T", "data": "sibench", "algorithm": "bc", "level": 1.0}
+        >>> row = {"task": "T", "data": "sibench", "algorithm": "bc", "level": 1.0, "steps": 10.0}
         >>> one_setting_per_cell([{**row, "settings": "a"}, {**row, "settings": "b"}])
         Traceback (most recent call last):
         ...
-        ValueError: T sibench bc level 1: its runs were trained under 2 settings digests (['a', 'b']); keep one experiment per table (move the other rows to another runs.csv).
+        ValueError: T sibench bc level 1, 10 updates: its runs were trained under 2 settings digests (['a', 'b']); keep one experiment per table (move the other rows to another runs.csv).
     """
     digests: dict[tuple, dict[str, set]] = {}
     for r in rows:
-        key = (r["task"], r["data"], r["algorithm"], float(r["level"]))
+        key = (r["task"], r["data"], r["algorithm"], float(r["level"]), float(r["steps"]))
         for col in ("settings", "eval_settings"):
             digests.setdefault(key, {}).setdefault(col, set()).add(str(r.get(col) or ""))
     for key, cols in digests.items():
-        name = "{} {} {} level {:g}".format(*key)
+        name = "{} {} {} level {:g}, {:g} updates".format(*key)
         if len(cols["settings"]) > 1:
             raise ValueError(f"{name}: its runs were trained under {len(cols['settings'])} settings digests "
                              f"({sorted(cols['settings'])}); keep one experiment per table (move the other "
