@@ -40,11 +40,13 @@ def in_percent(curves: list[dict]) -> list[dict]:
 
 
 def markdown(curves: list[dict]) -> str:
-    """One line per curve (returns; success rates in % on the success-scored tasks)."""
+    """One line per curve (returns; success rates in % on the success-scored tasks), with what
+    tells two curves of one algorithm apart: the budget, the episodes per evaluation and the
+    settings digest."""
     curves = in_percent(curves)
-    lines = ["| task | data | level | algorithm | λ | α | seeds | evaluations (first–last step) | "
-             "last: mean ± s.e. | best: mean (step) | plateau step |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| task | data | level | algorithm | λ | α | budget | episodes | settings | seeds | "
+             "evaluations (first–last step) | last: mean ± s.e. | best: mean (step) | plateau step |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for c in curves:
         steps, mean, se = c["steps_evaluated"], c["mean"], c["se"]
         if not steps:
@@ -54,7 +56,8 @@ def markdown(curves: list[dict]) -> str:
         pct = "%" if c.get("percent") else ""
         lines.append(
             f"| {c['task']} | {c['data']} | {float(c['level']):g} | {LABELS.get(c['algorithm'], c['algorithm'])} | "
-            f"{_g(c['temperature'])} | {float(c['alpha']):g} | {c['seeds']} | {len(steps)} ({steps[0]:,}–{steps[-1]:,}) | "
+            f"{_g(c['temperature'])} | {float(c['alpha']):g} | {_g(c.get('steps'))} | {_g(c.get('eval_episodes'))} | "
+            f"{str(c.get('settings') or '—')[:8]} | {c['seeds']} | {len(steps)} ({steps[0]:,}–{steps[-1]:,}) | "
             f"{mean[-1]:.0f}{pct}{'' if c['seeds'] < 2 else f' ± {se[-1]:.0f}{pct}'} | {mean[best]:.0f}{pct} "
             f"({steps[best]:,}) | {plateau} |")
     return "\n".join(lines)

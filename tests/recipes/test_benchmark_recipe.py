@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -78,7 +79,9 @@ def test_grid_runs_in_parallel_skips_finished_cells_and_draws_figures(tmp_path, 
     drawn = subprocess.run([sys.executable, str(ROOT / "recipes" / "benchmark_curves.py"), str(results / "curves.csv")],
                            capture_output=True, text=True, timeout=300, cwd=ROOT)
     assert drawn.returncode == 0, drawn.stderr[-3000:]
-    assert "| Hopper-v5 | sibench | 1 | VfO-bin | 1 | 0.5 | 1 | 2 (3–6) |" in drawn.stdout
+    # budget 6, the evaluations' episodes and the settings digest, then 1 seed, 2 evaluations
+    assert re.search(r"\| Hopper-v5 \| sibench \| 1 \| VfO-bin \| 1 \| 0.5 \| 6 \| \d+ \| \w{8} \| 1 \| 2 \(3–6\) \|",
+                     drawn.stdout), drawn.stdout
     assert (results / "curves_Hopper-v5_sibench.png").stat().st_size > 0
     drawn = subprocess.run([sys.executable, str(ROOT / "recipes" / "benchmark_curves.py"), str(results / "curves.csv"),
                             "--diagnostics", "train_advantage", "train_policy_entropy"],
