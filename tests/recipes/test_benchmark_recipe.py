@@ -476,5 +476,6 @@ def test_curves_of_a_success_task_read_in_percent(tmp_path):
              "settings": "x", "eval_settings": "y"}
             for task, base in (("Lift", 1.0), ("Hopper-v5", 1000.0)) for s in (0, 1) for step in (1, 2)]
     table = benchmark_curves.markdown(curve_summary(rows))
-    assert "| Lift | sibench | 1 | VfO-bin | 0.1 | 0.5 | 2 | 2 (1–2) | 31% ± 1% | 31% (2) |" in table
-    assert "| Hopper-v5 | sibench | 1 | VfO-bin | 0.1 | 0.5 | 2 | 2 (1–2) | 310 ± 10 | 310 (2) |" in table
+    # budget 10, no episode count in these rows, settings "x", then 2 seeds
+    assert "| Lift | sibench | 1 | VfO-bin | 0.1 | 0.5 | 10 | — | x | 2 | 2 (1–2) | 31% ± 1% | 31% (2) |" in table
+    assert "| Hopper-v5 | sibench | 1 | VfO-bin | 0.1 | 0.5 | 10 | — | x | 2 | 2 (1–2) | 310 ± 10 | 310 (2) |" in table
