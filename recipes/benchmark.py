@@ -346,7 +346,7 @@ def background_se(card: dict) -> float | str:
     if returns:
         returns = np.asarray(returns, dtype=float)
         return float(returns.std(ddof=1) / np.sqrt(len(returns))) if len(returns) > 1 else ""
-    n = int(card.get("episodes") or 0)
+    n = background_episodes(card) or 0
     return float(card["return_std"]) / np.sqrt(n - 1) if n > 1 and "return_std" in card else ""
 
 

@@ -80,22 +80,13 @@ def main() -> None:
         one_setting_per_cell(main_rows)  # a figure's point pools a cell's seeds: one experiment each
         if not main_rows:
             print(f"{data}: no run at its algorithm's default temperature and mixing ratio: no main figure.")
-        # one figure per training budget: two budgets' seeds never merge into one point
-        budgets = sorted({float(r["steps"]) for r in main_rows})
-        for steps in budgets:
-            runs = [r for r in main_rows if float(r["steps"]) == steps]
-            suffix = "" if len(budgets) == 1 else f"_steps{steps:g}"
+        for steps, runs, suffix in by_budget(main_rows):
             for relative, name in ((True, "improvement"), (False, "absolute")):
                 written.append(plot_benchmark(runs, out / f"{data}_{name}{suffix}.png", relative=relative,
                                               labels=LABELS, title=f"{data}: {name}, {steps:g} updates"))
         for param in ("temperature", "alpha"):
             for algo in sorted({r["algorithm"] for r in subset}):
-                runs = ablation_runs(subset, algo, param)
-                # one figure per training budget, as the main figures
-                budgets = sorted({float(r["steps"]) for r in runs})
-                for steps in budgets:
-                    same = [r for r in runs if float(r["steps"]) == steps]
-                    suffix = "" if len(budgets) == 1 else f"_steps{steps:g}"
+                for steps, same, suffix in by_budget(ablation_runs(subset, algo, param)):
                     if len({r[param] for r in same}) > 1:
                         written.append(plot_benchmark(
                             same, out / f"ablation_{param}_{algo}_{data}{suffix}.png", group=param,
@@ -111,6 +102,15 @@ def main() -> None:
         if args.findings:
             print(f"\n## The paper's findings at {steps:g} updates\n\n{table}")
         print(f"findings: {out / name}")
+
+
+def by_budget(rows: list[dict]):
+    """``(steps, rows of that budget, file-name suffix)`` per training budget, in order: one
+    figure each, so that two budgets' seeds never merge into one point (the suffix is empty
+    when there is one budget)."""
+    budgets = sorted({float(r["steps"]) for r in rows})
+    for steps in budgets:
+        yield steps, [r for r in rows if float(r["steps"]) == steps], "" if len(budgets) == 1 else f"_steps{steps:g}"
 
 
 def ablation_runs(rows: list[dict], algorithm: str, param: str) -> list[dict]:

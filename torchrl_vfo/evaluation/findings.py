@@ -227,12 +227,22 @@ def _vs_data(c: Cell) -> int:
     return _sign(c.improvement, c.se_vs_data, c.df_vs_data)
 
 
+def _measured_rungs(cells: Cells, task: str, data: str, algorithm: str) -> dict[float, Cell]:
+    """The algorithm's cells on the task's rungs that have a standard error, by level."""
+    return {lv: c for lv, c in cells(task, data, algorithm).items() if _measured(c)}
+
+
+def _vs_data_evidence(mine: dict[float, Cell]) -> str:
+    """``level: improvement ± its s.e. against the data`` for each rung, in level order."""
+    return "; ".join(_fmt(lv, c.improvement, c.se_vs_data) for lv, c in sorted(mine.items()))
+
+
 def improves(task: str, data: str, algorithm: str) -> Callable[[Cells], tuple[str, str]]:
     """``algorithm`` improves significantly on its background on the task's rungs."""
     def check(cells: Cells):
-        mine = {lv: c for lv, c in cells(task, data, algorithm).items() if _measured(c)}
+        mine = _measured_rungs(cells, task, data, algorithm)
         signs = [_vs_data(c) for c in mine.values()]
-        return _tally(signs), "; ".join(_fmt(lv, c.improvement, c.se_vs_data) for lv, c in sorted(mine.items()))
+        return _tally(signs), _vs_data_evidence(mine)
     return check
 
 
@@ -258,13 +268,12 @@ def at_most_scattered(task: str, data: str, algorithm: str) -> Callable[[Cells],
     """``algorithm`` improves significantly on at most a third of the rungs ("only improving
     on the data on scattered occasions"); reversed when it does on a majority."""
     def check(cells: Cells):
-        mine = {lv: c for lv, c in cells(task, data, algorithm).items() if _measured(c)}
+        mine = _measured_rungs(cells, task, data, algorithm)
         if not mine:
             return NOT_MEASURED, ""
         ups = sum(_vs_data(c) > 0 for c in mine.values())
         verdict = (REPRODUCED if ups <= len(mine) / 3 else REVERSED if ups > len(mine) / 2 else NOT_REPRODUCED)
-        return verdict, f"{ups} of {len(mine)} rungs significantly above the data: " + "; ".join(
-            _fmt(lv, c.improvement, c.se_vs_data) for lv, c in sorted(mine.items()))
+        return verdict, f"{ups} of {len(mine)} rungs significantly above the data: " + _vs_data_evidence(mine)
     return check
 
 
@@ -276,13 +285,13 @@ def none_improves(task: str, data: str, algorithms: Sequence[str]) -> Callable[[
     def check(cells: Cells):
         ups, parts = [], []
         for algorithm in algorithms:
-            mine = {lv: c for lv, c in cells(task, data, algorithm).items() if _measured(c)}
+            mine = _measured_rungs(cells, task, data, algorithm)
             if not mine:
                 continue
             up = sum(_vs_data(c) > 0 for c in mine.values())
             ups.append((up, len(mine)))
-            parts.append(f"{algorithm}: {up} of {len(mine)} rungs significantly above the data (" + "; ".join(
-                _fmt(lv, c.improvement, c.se_vs_data) for lv, c in sorted(mine.items())) + ")")
+            parts.append(f"{algorithm}: {up} of {len(mine)} rungs significantly above the data "
+                         f"({_vs_data_evidence(mine)})")
         if not ups:
             return NOT_MEASURED, ""
         if any(up > n / 2 for up, n in ups):
@@ -321,13 +330,13 @@ def improves_somewhere(task: str, data: str, algorithm: str) -> Callable[[Cells]
     """``algorithm`` improves significantly on at least one rung ("some improvement") and is
     significantly below the data on none; reversed when it is below on a majority."""
     def check(cells: Cells):
-        mine = {lv: c for lv, c in cells(task, data, algorithm).items() if _measured(c)}
+        mine = _measured_rungs(cells, task, data, algorithm)
         if not mine:
             return NOT_MEASURED, ""
         signs = [_vs_data(c) for c in mine.values()]
         verdict = (REVERSED if signs.count(-1) > len(signs) / 2
                    else REPRODUCED if 1 in signs and -1 not in signs else NOT_REPRODUCED)
-        return verdict, "; ".join(_fmt(lv, c.improvement, c.se_vs_data) for lv, c in sorted(mine.items()))
+        return verdict, _vs_data_evidence(mine)
     return check
 
 

@@ -360,12 +360,16 @@ def plot_self_improvement(
     return _finish_panels(plt, fig, path, title)
 
 
-# what tells two learning curves of one algorithm apart (curve_summary's groups but the level)
-_CURVE_KNOBS = ("temperature", "alpha", "steps", "eval_episodes", "settings")
+def _curve_knobs() -> tuple[str, ...]:
+    """What tells two learning curves of one algorithm apart: curve_summary's groups but the
+    task, data, level and algorithm."""
+    from torchrl_vfo.evaluation.results import CURVE_GROUP
+
+    return tuple(k for k in CURVE_GROUP if k not in ("task", "data", "level", "algorithm"))
 
 
 def _curve_variant(c: dict) -> tuple:
-    return (c["algorithm"], *(c.get(k) for k in _CURVE_KNOBS))
+    return (c["algorithm"], *(c.get(k) for k in _curve_knobs()))
 
 
 def curve_labels(curves: list[dict], labels: dict | None = None, *, among: list[dict] | None = None) -> list[str]:
@@ -384,14 +388,15 @@ def curve_labels(curves: list[dict], labels: dict | None = None, *, among: list[
             return "—"
         return f"{value:g}" if isinstance(value, (int, float)) else str(value)[:8]
 
+    knobs = _curve_knobs()
     variants = sorted({_curve_variant(c) for c in (among if among is not None else curves)}, key=str)
     out = []
     for c in curves:
         label = (labels or {}).get(c["algorithm"], c["algorithm"])
         same = [v for v in variants if v[0] == c["algorithm"]]
-        varying = [i for i in range(len(_CURVE_KNOBS)) if len({str(v[i + 1]) for v in same}) > 1]
+        varying = [i for i in range(len(knobs)) if len({str(v[i + 1]) for v in same}) > 1]
         if varying:
-            label += " (" + ", ".join(f"{_CURVE_KNOBS[i]}={short(c.get(_CURVE_KNOBS[i]))}" for i in varying) + ")"
+            label += " (" + ", ".join(f"{knobs[i]}={short(c.get(knobs[i]))}" for i in varying) + ")"
         out.append(label)
     return out
 

@@ -356,7 +356,7 @@ def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> li
         entry = dict(zip(by, key))
         entry["seeds"], entry["failed"] = len(members), len(failed)
         for col in ("return_mean", "improvement", "background_return", "mode_return_mean", "mode_improvement",
-                    "background_se", "background_episodes", "eval_episodes"):
+                    *_OPTIONAL):
             raw = [m.get(col) for m in members]
             if col in _OPTIONAL:  # from the rows that record them (older ones do not)
                 raw = [v for v in raw if v not in (None, "")]
@@ -373,6 +373,10 @@ def aggregate(rows: list[dict], by=("task", "data", "algorithm", "level")) -> li
             entry[f"{col}_se"] = float(values.std(ddof=1) / np.sqrt(len(values))) if len(values) > 1 else float("nan")
         out.append(entry)
     return out
+
+
+# what one learning curve is: the runs (seeds) that share these
+CURVE_GROUP = ("task", "data", "level", "algorithm", "temperature", "alpha", "steps", "eval_episodes", "settings")
 
 
 def curve_summary(rows: list[dict], column: str = "return_mean") -> list[dict]:
@@ -396,7 +400,7 @@ def curve_summary(rows: list[dict], column: str = "return_mean") -> list[dict]:
         >>> c["steps_evaluated"], c["mean"], c["seeds"], c["plateau_step"]
         ([10, 20, 30], [1.5, 5.5, 6.0], 2, 20)
     """
-    by = ("task", "data", "level", "algorithm", "temperature", "alpha", "steps", "eval_episodes", "settings")
+    by = CURVE_GROUP
     groups = defaultdict(list)
     for row in rows:
         groups[tuple(row.get(k) or "" if k == "settings" else row.get(k) for k in by)].append(row)
