@@ -107,7 +107,7 @@ def expert_demos(cfg: DictConfig, task: str, episodes: int, **kw) -> dict:
         return expert_demos_from_source(
             cfg.demos.source, cfg.root, task_spec(task).obs_dim, episodes,
             minari_root=cfg.demos.minari_root, d4rl_root=cfg.demos.d4rl_root,
-            obs_keys=robomimic_keys(cfg),
+            obs_keys=robomimic_keys(cfg), image_keys=image_keys(cfg),
         )
     if task in ROBOSUITE_TASKS:
         return build_scripted_demos(cfg.root, task, episodes, seed=cfg.demos.seed, progress=True,
@@ -124,7 +124,8 @@ def source_expert_half(cfg: DictConfig, episodes: int):
     random trajectories); ``None`` without a source (the shipped expert's or scripted rollouts)."""
     if not cfg.demos.source:
         return None
-    imported = imported_path(cfg.demos.source, cfg.root, obs_keys=robomimic_keys(cfg))  # by expert_demos
+    imported = imported_path(cfg.demos.source, cfg.root, obs_keys=robomimic_keys(cfg),
+                             image_keys=image_keys(cfg))  # by expert_demos
     try:
         return source_episodes(imported, episodes, cfg.bimodal.episodes)
     except ValueError as err:

@@ -334,6 +334,16 @@ def obs_keys_errors(cfg: DictConfig, source_key: str, keys_key: str) -> list[str
     return []
 
 
+def source_image_errors(cfg: DictConfig, source_key: str) -> list[str]:
+    """``images.enabled=true`` with an external ``source_key`` reads the images of a
+    ``robomimic:<file>`` (robomimic's image datasets) only: the other formats hold none."""
+    source = _get(cfg, source_key)
+    if _get(cfg, "images.enabled") is True and source and not str(source).startswith("robomimic:"):
+        return [f"images.enabled=true with {source_key}={source}: an external expert set's images are read from "
+                "a robomimic:<file> (robomimic's image datasets) only; the other formats hold no images"]
+    return []
+
+
 BENCHMARK = {
     "name": string(),
     "algorithm": Rule("one of the benchmark's algorithms (torchrl_vfo.trainers.ALGORITHMS)",
@@ -398,9 +408,7 @@ def check_benchmark(cfg: DictConfig) -> None:
                      "sweep seed=... with stack=true; a one-seed cell trains in fp32")
     extra += image_errors(cfg)
     extra += obs_keys_errors(cfg, "datasets.demos_source", "datasets.demos_robomimic_obs_keys")
-    if _get(cfg, "images.enabled") is True and _get(cfg, "datasets.demos_source"):
-        extra.append(f"images.enabled=true with datasets.demos_source={cfg.datasets.demos_source}: an external "
-                     "expert set has no images of these cameras")
+    extra += source_image_errors(cfg, "datasets.demos_source")
     if _valid(cfg, BENCHMARK, "network.conv.num_cells", "network.conv.kernel_sizes", "network.conv.strides"):
         sizes = {k: len(cfg.network.conv[k]) for k in ("num_cells", "kernel_sizes", "strides")}
         if len(set(sizes.values())) > 1:
@@ -502,9 +510,7 @@ def check_sibench(cfg: DictConfig) -> None:
             if others:
                 extra.append(f"images.enabled=true with task {others}: camera images are recorded on the "
                              f"robosuite tasks only ({', '.join(ROBOSUITE_TASKS)})")
-            if cfg.demos.source:
-                extra.append(f"images.enabled=true with demos.source={cfg.demos.source}: an external expert "
-                             "set has no images of these cameras (the scripted demonstrations are rendered here)")
+            extra += source_image_errors(cfg, "demos.source")
     extra += obs_keys_errors(cfg, "demos.source", "demos.robomimic_obs_keys")
     validate(cfg, SIBENCH, extra)
 

@@ -148,6 +148,81 @@ def test_robomimic_hdf5(tmp_path):
                                rtol=1e-6)
 
 
+def _write_robomimic_images(path, lengths, *, size=6, next_obs=True, dtype=np.uint8):
+    """robomimic's image layout: uint8 [T, H, W, 3] per camera under obs/ (and next_obs/)."""
+    rng = np.random.default_rng(1)
+    frames = []
+    with h5py.File(path, "w") as f:
+        for i, t in enumerate(lengths):
+            g = f.create_group(f"data/demo_{i}")
+            view = rng.integers(0, 256, (t + 1, size, size, 3)).astype(dtype)
+            frames.append(view)
+            g["obs/object"], g["obs/agentview_image"] = rng.normal(size=(t, 2)), view[:-1]
+            if next_obs:
+                g["next_obs/object"], g["next_obs/agentview_image"] = rng.normal(size=(t, 2)), view[1:]
+            g["actions"], g["rewards"], g["dones"] = rng.uniform(-1, 1, (t, 7)), np.zeros(t), np.zeros(t, int)
+    return frames
+
+
+def test_robomimic_images_are_read_as_uint8_frames(tmp_path):
+    frames = _write_robomimic_images(tmp_path / "image.hdf5", (3, 2))
+    td = read_robomimic(tmp_path / "image.hdf5", image_keys=["agentview_image"])
+    assert td["observation"].shape == (5, 2)  # the default low-dimensional keys leave the image out
+    assert td["agentview_image"].dtype == torch.uint8 and td["agentview_image"].shape == (5, 6, 6, 3)
+    np.testing.assert_array_equal(td["agentview_image"].numpy(), np.concatenate([v[:-1] for v in frames]))
+    np.testing.assert_array_equal(td["next", "agentview_image"].numpy(), np.concatenate([v[1:] for v in frames]))
+    assert "agentview_image" not in read_robomimic(tmp_path / "image.hdf5").keys()  # none unless asked
+    with pytest.raises(ValueError, match=r"\['object'\] are both obs_keys and image_keys"):
+        read_robomimic(tmp_path / "image.hdf5", obs_keys=["object"], image_keys=["object"])
+    with pytest.raises(DatasetError, match=r"obs keys \['agentview_image'\] are images \(\[\[6, 6, 3\]\]\).*image_keys"):
+        read_robomimic(tmp_path / "image.hdf5", obs_keys=["object", "agentview_image"])
+    with pytest.raises(DatasetError, match=r"demo_0 lacks the image obs/robot0_eye_in_hand_image"):
+        read_robomimic(tmp_path / "image.hdf5", image_keys=["robot0_eye_in_hand_image"])
+    # without next_obs the next frame is the following step's, and the last transition is dropped
+    frames = _write_robomimic_images(tmp_path / "short.hdf5", (3, 2), next_obs=False)
+    with pytest.warns(UserWarning, match="no 'next_obs'"):
+        short = read_robomimic(tmp_path / "short.hdf5", image_keys=["agentview_image"])
+    np.testing.assert_array_equal(short["agentview_image"].numpy(), np.concatenate([v[:-2] for v in frames]))
+    np.testing.assert_array_equal(short["next", "agentview_image"].numpy(), np.concatenate([v[1:-1] for v in frames]))
+    _write_robomimic_images(tmp_path / "float.hdf5", (3,), dtype=np.float32)
+    with pytest.raises(DatasetError, match=r"demo_0: obs/agentview_image is float32 \[3, 6, 6, 3\], expected uint8"):
+        read_robomimic(tmp_path / "float.hdf5", image_keys=["agentview_image"])
+    _write_robomimic_images(tmp_path / "sizes.hdf5", (3, 2))
+    with h5py.File(tmp_path / "sizes.hdf5", "a") as f:
+        for group in ("obs", "next_obs"):
+            del f[f"data/demo_1/{group}/agentview_image"]
+            f[f"data/demo_1/{group}/agentview_image"] = np.zeros((2, 8, 8, 3), np.uint8)
+    with pytest.raises(DatasetError, match=r"demo_1: obs/agentview_image has images of \[8, 8, 3\], the file's first "
+                                           r"demo \[6, 6, 3\]"):
+        read_robomimic(tmp_path / "sizes.hdf5", image_keys=["agentview_image"])
+
+
+def test_robomimic_images_import_into_an_expert_set_with_its_cameras(tmp_path):
+    from torchrl_vfo.data.interop import expert_demos_from_source, imported_path, source_episodes
+
+    _write_robomimic_images(tmp_path / "image.hdf5", (3, 2, 4), size=84)
+    source, root = f"robomimic:{tmp_path / 'image.hdf5'}", tmp_path / "root"
+    path = imported_path(source, root, image_keys=["agentview_image"])
+    assert path.name.endswith("_images-agentview") and path != imported_path(source, root)
+    # the low-dimensional import of the same file keeps the name it always had (no image tag)
+    assert imported_path(source, root) == imported_path(source, root, image_keys=())
+    with pytest.raises(ValueError, match=r"image_keys=\['agentview_image'\] with 'minari:x'"):
+        imported_path("minari:x", root, image_keys=["agentview_image"])
+    paths = expert_demos_from_source(source, root, 2, 2, image_keys=["agentview_image"])
+    demos, card = load_dataset(paths["observations"], check_values=False)
+    assert demos["agentview_image"].dtype == torch.uint8 and demos["next", "agentview_image"].shape == (5, 84, 84, 3)
+    assert "action" not in demos.keys() and card["image_keys"] == ["agentview_image"] and card["image_size"] == 84
+    assert paths["observations"].parent.parent == path.parent and path.name in str(paths["observations"])
+    half, half_card = load_dataset(source_episodes(path, 2, 1), check_values=False)
+    assert half["agentview_image"].shape == (4, 84, 84, 3) and half_card["image_keys"] == ["agentview_image"]
+    # the ladder's rollouts render 84x84 cameras: other sizes would not fit one encoder
+    _write_robomimic_images(tmp_path / "small.hdf5", (3,), size=6)
+    with pytest.raises(DatasetError, match=r"images \{'agentview_image': \[6, 6, 3\]\}.*render \[84, 84, 3\]"):
+        expert_demos_from_source(f"robomimic:{tmp_path / 'small.hdf5'}", root, 2, 1, image_keys=["agentview_image"])
+    with pytest.raises(ValueError, match="images are read from a robomimic file only"):
+        import_dataset(f"dataset:{path}", root, image_keys=["agentview_image"])
+
+
 def test_import_cache_split_and_errors(tmp_path, hopper_data):
     data, returns = hopper_data
     write_minari(data, "torchrl_vfo/hopper/expert-v0", task="Hopper-v5", minari_root=tmp_path / "minari")

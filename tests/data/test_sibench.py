@@ -318,3 +318,20 @@ def test_a_cached_rung_fills_an_empty_carry(tmp_path, demos):
     carried = tmp_path / "carry" / TASK / f"{rung.name}.pt"
     state = torch.load(rung / "policy.pt", weights_only=True)
     assert all(torch.equal(v, torch.load(carried, weights_only=True)[k]) for k, v in state.items())
+
+
+def test_an_external_expert_half_must_hold_the_points_cameras(tmp_path):
+    """build_bimodal's expert_rollouts (an imported source's episodes) with image_keys: refused
+    before any rollout unless the source was imported with these very cameras."""
+    from tensordict import TensorDict
+
+    from torchrl_vfo.data.store import save_dataset
+
+    half = TensorDict({"observation": torch.zeros(4, 19), "action": torch.zeros(4, 7),
+                       "episode": torch.tensor([0, 0, 1, 1]), ("next", "reward"): torch.zeros(4, 1)}, [4])
+    low_dim = save_dataset(half, tmp_path / "half", {"episodes": 2})
+    with pytest.raises(ValueError, match=r"holds the images \[\], the points \['agentview_image'\]: import the source"):
+        build_bimodal(tmp_path, "Lift", [0.5], 2, image_keys=("agentview_image",), expert_rollouts=low_dim)
+    wrong = save_dataset(half, tmp_path / "wrong", {"episodes": 2, "image_keys": ["robot0_eye_in_hand_image"]})
+    with pytest.raises(ValueError, match=r"holds the images \['robot0_eye_in_hand_image'\]"):
+        build_bimodal(tmp_path, "Lift", [0.5], 2, image_keys=("agentview_image",), expert_rollouts=wrong)

@@ -173,6 +173,43 @@ def test_vfo_bin_and_bc_train_and_evaluate_on_camera_images(tmp_path):
     assert again.returncode == 0 and again.stdout.count("skipped") == 4, again.stderr[-3000:]
 
 
+@needs_robosuite
+def test_a_cell_learns_from_the_images_of_a_robomimic_file(tmp_path):
+    """datasets.demos_source=robomimic:<image file> with images.enabled=true: the expert set is
+    the file's frames, imported under the data root with its cameras' tag."""
+    pytest.importorskip("h5py")
+    require_rendering()
+    from torchrl_vfo.data import rollout_image_episodes
+    from torchrl_vfo.data.interop import (
+        import_dataset,
+        imported_path,
+        split_expert_dataset,
+        write_robomimic,
+    )
+
+    data, results = tmp_path / "data", tmp_path / "results"
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    save_tiny_image_data(data)  # the rung d = 1 with both cameras (and scripted demos, unused here)
+    expert, _ = rollout_image_episodes("Lift", None, 1, image_keys=KEYS, camera_size=32, num_envs=1, seed=7,
+                                       max_episode_steps=6)
+    hdf5 = write_robomimic(expert, tmp_path / "image.hdf5", env_name="Lift")
+    source = f"robomimic:{hdf5}"
+    # imported as the recipe would (its 84x84 check aside: these tiny frames are 32x32)
+    split_expert_dataset(import_dataset(source, data, obs_dim=19, image_keys=list(KEYS)), 1)
+    cmd = [sys.executable, str(ROOT / "recipes" / "benchmark.py"), f"root={data}", f"results_dir={results}",
+           *IMAGES, *TINY_NETWORK, f"datasets.demos_source={source}", "datasets.demos_episodes=1",
+           "datasets.ladder_episodes=2", "optim.steps=2", "optim.batch_size=8", "eval.every=1000",
+           "eval.final_episodes=1", "eval.mode_episodes=0", "eval.num_envs=1", "eval.max_episode_steps=2",
+           "checkpoint.every=1000", "algorithm=vfo_bin", "level=1"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
+    assert out.returncode == 0, out.stderr[-4000:]
+    [row] = read_runs(results / "runs.csv")
+    assert row["algorithm"] == "vfo_bin" and row["data"] == "sibench" + TAG
+    run = next((results / "runs").glob("*algorithm=vfo_bin*"))
+    assert OmegaConf.load(run / "config.yaml").datasets.demos_source == source
+    assert imported_path(source, data, image_keys=KEYS).name.endswith(TAG)
+
+
 def _flat_keys(state, prefix="") -> list[str]:
     if isinstance(state, dict):
         return [k for key, value in state.items() for k in _flat_keys(value, f"{prefix}{key}.")]

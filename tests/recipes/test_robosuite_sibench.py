@@ -204,11 +204,21 @@ def test_robomimic_keys_need_a_robomimic_source():
         validation.check_sibench(OmegaConf.merge(cfg, {"demos": {"source": None, "robomimic_obs_keys": []}}))
 
 
-def test_the_benchmark_refuses_images_from_an_external_expert_set():
+def test_images_from_an_external_expert_set_come_from_a_robomimic_file_only():
+    """robomimic's image datasets hold the cameras' frames; a Minari or D4RL set holds none."""
     from hydra import compose, initialize_config_dir
 
+    images = ["task=Lift", "images.enabled=true", "network.encoder=conv"]
     with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
-        cfg = compose("benchmark", overrides=["task=Lift", "images.enabled=true", "network.encoder=conv",
-                                              "datasets.demos_source=robomimic:lift.hdf5"])
-    with pytest.raises(validation.ConfigError, match="images.enabled=true with datasets.demos_source=robomimic:lift.hdf5"):
-        validation.check_benchmark(cfg)
+        good = compose("benchmark", overrides=[*images, "datasets.demos_source=robomimic:lift/image.hdf5"])
+        bad = compose("benchmark", overrides=[*images, "datasets.demos_source=minari:mujoco/halfcheetah/expert-v0"])
+    validation.check_benchmark(good)
+    with pytest.raises(validation.ConfigError, match="images.enabled=true with datasets.demos_source=minari:mujoco/"
+                                                     "halfcheetah/expert-v0: an external expert set's images are "
+                                                     "read from a robomimic:<file>"):
+        validation.check_benchmark(bad)
+    cfg = OmegaConf.merge(OmegaConf.load(ROOT / "recipes" / "config" / "sibench.yaml"),
+                          {"root": "x", "figure": "x.png", "task": "Lift", "images": {"enabled": True}})
+    validation.check_sibench(OmegaConf.merge(cfg, {"demos": {"source": "robomimic:lift/image.hdf5"}}))
+    with pytest.raises(validation.ConfigError, match="images.enabled=true with demos.source=d4rl:x.hdf5"):
+        validation.check_sibench(OmegaConf.merge(cfg, {"demos": {"source": "d4rl:x.hdf5"}}))

@@ -35,6 +35,7 @@ from torchrl_vfo.data.store import (
     DatasetError,
     dataset_exists,
     load_dataset,
+    read_card,
     read_memmap,
     return_stats,
     save_dataset,
@@ -289,16 +290,38 @@ def _open_hdf5(h5py, path: Path, what: str):
         raise DatasetError(f"{what} file {path} is not a readable HDF5 file ({err}).") from err
 
 
-def read_robomimic(path: str | Path, *, obs_keys=None) -> TensorDict:
+def read_robomimic(path: str | Path, *, obs_keys=None, image_keys=()) -> TensorDict:
     """Reads a robomimic-layout HDF5 file (``data/demo_<i>/obs/<key>``, ``actions``, ``rewards``,
     ``dones``, optional ``next_obs/<key>``); the low-dimensional ``obs_keys`` (default: every
     1-D key, sorted) are concatenated into ``observation``. A demo ends terminated when its last
     ``dones`` is 1, else truncated. A demo without ``next_obs`` loses its last transition, whose
     next state is unknown (with a warning), and ends truncated.
 
+    ``image_keys`` (robomimic's ``"<camera>_image"``, e.g. ``agentview_image`` of its image
+    datasets) are read as they are stored, ``uint8`` ``[N, H, W, C]``, into the entries of
+    that name and ``("next", key)``: the layout of this package's image datasets
+    (:func:`~torchrl_vfo.data.image_rollout.rollout_image_episodes`). None by default.
+
     A file that is not HDF5, has no demos, demos not named ``demo_<i>``, a demo without
-    ``actions``, ``obs`` or transitions, or arrays whose lengths differ from its ``actions``
-    raises :class:`~torchrl_vfo.data.store.DatasetError` naming the file, the demo and the entry.
+    ``actions``, ``obs`` or transitions, arrays whose lengths differ from its ``actions``, or an
+    image that is not ``uint8`` ``[N, H, W, C]`` of the first demo's size raises
+    :class:`~torchrl_vfo.data.store.DatasetError` naming the file, the demo and the entry.
+
+    Examples:
+        >>> import pytest, tempfile, torch
+        >>> _ = pytest.importorskip("h5py")
+        >>> from tensordict import TensorDict
+        >>> from torchrl_vfo.data.interop import read_robomimic, write_robomimic
+        >>> image = torch.randint(0, 255, (4, 84, 84, 3), dtype=torch.uint8)
+        >>> data = TensorDict({"observation": torch.randn(4, 3), "action": torch.zeros(4, 2),
+        ...     "agentview_image": image, ("next", "agentview_image"): image.flip(0),
+        ...     "episode": torch.tensor([0, 0, 1, 1]), ("next", "observation"): torch.randn(4, 3),
+        ...     ("next", "reward"): torch.zeros(4, 1),
+        ...     ("next", "terminated"): torch.tensor([[0], [1], [0], [1]]).bool()}, [4])
+        >>> back = read_robomimic(write_robomimic(data, tempfile.mkdtemp() + "/lift.hdf5"),
+        ...                       image_keys=["agentview_image"])
+        >>> back["agentview_image"].dtype, torch.equal(back["next", "agentview_image"], image.flip(0))
+        (torch.uint8, True)
     """
     h5py = _require("h5py")
     path = Path(path)
@@ -322,16 +345,55 @@ def read_robomimic(path: str | Path, *, obs_keys=None) -> TensorDict:
         )
         if not keys:
             raise DatasetError(f"robomimic file {path}: data/{demos[0]}/obs has no low-dimensional key.")
-        parts = {k: [] for k in ("obs", "act", "rew", "term", "trunc", "nobs")}
+        image_keys = [image_keys] if isinstance(image_keys, str) else list(image_keys)
+        first = f["data"][demos[0]]["obs"]
+        shared = sorted(set(keys) & set(image_keys))
+        if shared:
+            raise ValueError(f"{shared} are both obs_keys and image_keys: obs_keys are concatenated into "
+                             "'observation', image_keys kept as images.")
+        flat = [k for k in keys if k in first and first[k].ndim > 2]
+        if flat:
+            raise DatasetError(f"robomimic file {path}: obs keys {flat} are images "
+                               f"({[list(first[k].shape[1:]) for k in flat]}), not low-dimensional observations: "
+                               "read them with image_keys.")
+        parts = {k: [] for k in ("obs", "act", "rew", "term", "trunc", "nobs", "images")}
+        image_shape = {}
         for name in demos:
-            parts_of_demo = _robomimic_demo(path, name, f["data"][name], keys)
+            parts_of_demo = _robomimic_demo(path, name, f["data"][name], keys, image_keys, image_shape)
             for k, v in zip(parts, parts_of_demo):
                 parts[k].append(v)
-    cat = {k: np.concatenate(v) for k, v in parts.items()}
-    return ted_from_arrays(cat["obs"], cat["act"], cat["rew"], cat["term"], cat["trunc"], cat["nobs"])
+    cat = {k: np.concatenate(v) for k, v in parts.items() if k != "images"}
+    td = ted_from_arrays(cat["obs"], cat["act"], cat["rew"], cat["term"], cat["trunc"], cat["nobs"])
+    for key in parts["images"][0]:
+        td.set(key, torch.from_numpy(np.concatenate([images[key] for images in parts["images"]])))
+    return td
 
 
-def _robomimic_demo(path: Path, name: str, demo, keys) -> tuple:
+def _robomimic_images(where: str, demo, keys, t: int, shapes: dict) -> dict:
+    """A demo's ``uint8`` ``[t, H, W, C]`` images of ``keys`` under ``key`` and, when the demo
+    has ``next_obs``, ``("next", key)``; every one of the first demo's shape (``shapes``,
+    filled by the first demo)."""
+    images = {}
+    for group, prefix in (("obs", ()), ("next_obs", ("next",))):
+        if group == "next_obs" and group not in demo:
+            continue
+        for key in keys:
+            if key not in demo[group]:
+                raise DatasetError(f"{where} lacks the image {group}/{key} (its {group} has "
+                                   f"{sorted(demo[group])}).")
+            value = demo[group][key]
+            if value.dtype != np.uint8 or value.ndim != 4 or len(value) != t:
+                raise DatasetError(f"{where}: {group}/{key} is {value.dtype} {list(value.shape)}, expected uint8 "
+                                   f"[{t}, H, W, C] (one image per action, as robomimic stores them).")
+            shape = shapes.setdefault(key, tuple(value.shape[1:]))
+            if tuple(value.shape[1:]) != shape:
+                raise DatasetError(f"{where}: {group}/{key} has images of {list(value.shape[1:])}, the file's "
+                                   f"first demo {list(shape)}: one image size per camera.")
+            images[(*prefix, key) if prefix else key] = value[()]
+    return images
+
+
+def _robomimic_demo(path: Path, name: str, demo, keys, image_keys=(), image_shape=None) -> tuple:
     where = f"robomimic file {path}: data/{name}"
     actions = demo["actions"][()]
     t = len(actions) if actions.ndim else 0
@@ -358,6 +420,7 @@ def _robomimic_demo(path: Path, name: str, demo, keys) -> tuple:
     dones = rows("dones").astype(bool).reshape(-1) if "dones" in demo else np.zeros(t, bool)
     rewards = rows("rewards").reshape(-1) if "rewards" in demo else np.zeros(t)
     actions = actions.reshape(t, -1)
+    images = _robomimic_images(where, demo, image_keys, t, {} if image_shape is None else image_shape)
     if "next_obs" not in demo:
         # the last action's next observation is unknown: that transition is dropped (a made-up
         # s' = s would be a fake transition for (s, s') targets) and the demo ends truncated
@@ -366,11 +429,13 @@ def _robomimic_demo(path: Path, name: str, demo, keys) -> tuple:
         warnings.warn(f"{where} has no 'next_obs': its last transition (next state unknown) is dropped and the "
                       "demo ends truncated.", stacklevel=3)
         obs, nobs, actions, rewards = obs[:-1], obs[1:], actions[:-1], rewards[:-1]
+        for key in image_keys:
+            images[key], images["next", key] = images[key][:-1], images[key][1:]
         t, dones = t - 1, np.zeros(t - 1, bool)
     term = np.zeros(t, bool)
     trunc = np.zeros(t, bool)
     term[-1], trunc[-1] = dones[-1], not dones[-1]
-    return obs, actions, rewards, term, trunc, nobs
+    return obs, actions, rewards, term, trunc, nobs, images
 
 
 # robomimic's environment types (robomimic/envs/env_base.py, EnvType)
@@ -520,15 +585,20 @@ def read_source(source: str, **kwargs) -> tuple[TensorDict, int]:
         return read_minari(ref, minari_root=kwargs.get("minari_root")), 0
     if kind == "d4rl":
         return _read_d4rl(ref, kwargs.get("d4rl_root"))
+    if kwargs.get("image_keys") and kind != "robomimic":
+        raise ValueError(f"image_keys={list(kwargs['image_keys'])} with {source!r}: images are read from a "
+                         "robomimic file only (the other formats store one observation vector).")
     if kind == "robomimic":
-        return read_robomimic(ref, obs_keys=kwargs.get("obs_keys")), 0
+        return read_robomimic(ref, obs_keys=kwargs.get("obs_keys"), image_keys=kwargs.get("image_keys") or ()), 0
     return load_dataset(ref)[0].to_tensordict(), 0
 
 
-def imported_path(source: str, root: str | Path, *, obs_keys=None) -> Path:
+def imported_path(source: str, root: str | Path, *, obs_keys=None, image_keys=()) -> Path:
     """Where :func:`import_dataset` caches ``source``: ``root/imported/<kind>_<slug>_<digest>``,
-    the digest covering the source string and, for a robomimic file, the ``obs_keys`` it was
-    read with (the same file read with other keys is another dataset).
+    the digest covering the source string and, for a robomimic file, the ``obs_keys`` and
+    ``image_keys`` it was read with (the same file read with other keys is another dataset); a
+    dataset with images ends with their :func:`~torchrl_vfo.envs.robosuite.image_tag`, as the
+    image datasets this package records do.
 
     Examples:
         >>> from torchrl_vfo.data.interop import imported_path
@@ -537,15 +607,24 @@ def imported_path(source: str, root: str | Path, *, obs_keys=None) -> Path:
         >>> a = imported_path("robomimic:lift.hdf5", "root", obs_keys=["object", "robot0_eef_pos"])
         >>> a != imported_path("robomimic:lift.hdf5", "root")
         True
+        >>> imported_path("robomimic:lift.hdf5", "root", image_keys=["agentview_image"]).name
+        'robomimic_lift.hdf5_b1b7bd5b_images-agentview'
     """
+    from torchrl_vfo.envs.robosuite import image_tag
+
     kind, ref = parse_source(source)
-    if obs_keys and kind != "robomimic":
-        raise ValueError(f"obs_keys={list(obs_keys)} with {source!r}: observation keys are chosen for a "
-                         "robomimic source only (the other formats store one observation vector).")
+    image_keys = [image_keys] if isinstance(image_keys, str) else list(image_keys or ())
+    for what, keys, rule in (("obs_keys", obs_keys, "observation keys are chosen for a robomimic source only"),
+                             ("image_keys", image_keys, "images are read from a robomimic file only")):
+        if keys and kind != "robomimic":
+            raise ValueError(f"{what}={list(keys)} with {source!r}: {rule} (the other formats store one "
+                             "observation vector).")
     slug = "".join(c if c.isalnum() or c in "-_." else "_" for c in ref)[-60:]
     key = str(source) if not obs_keys else f"{source}|obs_keys={','.join(obs_keys)}"
+    if image_keys:  # added only with images: the low-dimensional imports keep their names
+        key += f"|image_keys={','.join(image_keys)}"
     digest = hashlib.sha1(key.encode()).hexdigest()[:8]
-    return Path(root) / "imported" / f"{kind}_{slug}_{digest}"
+    return Path(root) / "imported" / f"{kind}_{slug}_{digest}{image_tag(image_keys)}"
 
 
 def import_dataset(source: str, root: str | Path, *, obs_dim: int | None = None, **kwargs) -> Path:
@@ -557,7 +636,8 @@ def import_dataset(source: str, root: str | Path, *, obs_dim: int | None = None,
     dataset offered for HalfCheetah fails here, with both sizes in the message).
     """
     obs_keys = kwargs.get("obs_keys")
-    path = imported_path(source, root, obs_keys=obs_keys)
+    image_keys = list(kwargs.get("image_keys") or ())
+    path = imported_path(source, root, obs_keys=obs_keys, image_keys=image_keys)
     if not dataset_exists(path):
         data, dropped = read_source(source, **kwargs)
         returns = episode_returns(data)
@@ -565,6 +645,12 @@ def import_dataset(source: str, root: str | Path, *, obs_dim: int | None = None,
                 "dropped_rows": dropped, **return_stats(returns), "episode_returns": returns}
         if obs_keys:
             card["obs_keys"] = list(obs_keys)
+        if image_keys:  # what an image dataset's card records (image_rollout.image_settings)
+            shapes = {k: list(data[k].shape[1:]) for k in image_keys}
+            sizes = {(h, w) for h, w, _ in shapes.values()}
+            square = len(sizes) == 1 and len({*next(iter(sizes))}) == 1
+            card.update(image_keys=image_keys, image_size=next(iter(sizes))[0] if square else None,
+                        image_shapes=shapes)
         save_dataset(data, path, card, overwrite=True)
     data, _ = load_dataset(path, check_values=False)
     if obs_dim is not None and data["observation"].shape[-1] != obs_dim:
@@ -600,10 +686,12 @@ def split_expert_dataset(path: str | Path, num_episodes: int | None = None) -> d
         return paths
     demos = select_episodes(data, n).to_tensordict()
     returns = episode_returns(demos)
+    images = list(card.get("image_keys", ()))  # an import with images keeps them in the expert set
     base = {"kind": "expert", "source_policy": card.get("source", str(path)), "episodes": n,
-            **({"obs_keys": card["obs_keys"]} if "obs_keys" in card else {}),
+            **{k: card[k] for k in ("obs_keys", "image_keys", "image_size", "image_shapes") if k in card},
             **return_stats(returns), "episode_returns": returns}
-    save_dataset(demos.select(*EXPERT_KEYS), paths["observations"], base, overwrite=True)
+    keys = EXPERT_KEYS + tuple(images) + tuple(("next", k) for k in images)
+    save_dataset(demos.select(*keys), paths["observations"], base, overwrite=True)
     save_dataset(demos.select("action", "episode", "step", ("next", "reward")), paths["actions"],
                  {**base, "kind": "expert_actions"}, overwrite=True)
     return paths
@@ -643,7 +731,8 @@ def source_episodes(path: str | Path, first: int, count: int) -> Path:
     returns = episode_returns(part)
     source = card.get("source", str(path))
     out_card = {"kind": "rollouts_expert", "source_policy": f"{source} (episodes {first}-{first + count - 1})",
-                "episodes": count, **({"obs_keys": card["obs_keys"]} if "obs_keys" in card else {}),
+                "episodes": count,
+                **{k: card[k] for k in ("obs_keys", "image_keys", "image_size", "image_shapes") if k in card},
                 **return_stats(returns), "episode_returns": returns}
     return save_dataset(part, out, out_card, overwrite=True)
 
@@ -656,6 +745,20 @@ def expert_demos_from_source(
     against the task's observation size, split into ``observations`` and ``actions``; the
     first ``num_episodes`` episodes are used. Returns the two paths
     (what :func:`~torchrl_vfo.data.generation.build_expert_demos` returns for the shipped expert).
+
+    With ``image_keys`` (a robomimic file's cameras, robomimic's ``"<camera>_image"``) the
+    expert set keeps their images, which must be the ``84x84x3`` that this package's image
+    rollouts render (:data:`~torchrl_vfo.data.image_rollout.IMAGE_SIZE`, robomimic's size),
+    so that the demonstrations and the ladder's rollouts feed one encoder.
     """
     path = import_dataset(source, root, obs_dim=task_obs_dim, **kwargs)
+    if kwargs.get("image_keys"):
+        from torchrl_vfo.data.image_rollout import IMAGE_SIZE
+
+        shapes = read_card(path)["image_shapes"]
+        wrong = {k: v for k, v in shapes.items() if v != [IMAGE_SIZE, IMAGE_SIZE, 3]}
+        if wrong:
+            raise DatasetError(f"{source}: images {wrong}, where the env's cameras render "
+                               f"[{IMAGE_SIZE}, {IMAGE_SIZE}, 3] (robomimic's 84x84): the demonstrations and "
+                               "the rollouts would not fit one encoder.")
     return split_expert_dataset(path, num_episodes)

@@ -352,7 +352,7 @@ def build_bimodal(
     (:func:`bimodal_path`). ``expert_rollouts``: a dataset of full expert episodes to take the
     expert half from instead (an external expert set's episodes after its demonstrations,
     :func:`~torchrl_vfo.data.interop.source_episodes`; its exploration is recorded as
-    ``"dataset"``).
+    ``"dataset"``), holding the images of ``image_keys`` when there are any.
 
     Returns one dict per point: ``level`` (the expert fraction), ``path``, return statistics.
     """
@@ -361,11 +361,12 @@ def build_bimodal(
             raise ValueError(f"Bimodal expert fractions must lie in [0, 1], got {f}.")
     kw = {"seed": seed, "num_envs": num_envs, "chunk_episodes": chunk_episodes, "image_keys": image_keys}
     if expert_rollouts is not None:
-        if image_keys:
-            raise ValueError("expert_rollouts with image_keys: an external expert set has no images of these cameras.")
         exploration = "dataset"
         expert = Path(expert_rollouts)
         _, card = load_dataset(expert, required_keys=("action", ("next", "reward")), check_values=False)
+        if list(card.get("image_keys", ())) != list(image_keys):
+            raise ValueError(f"expert_rollouts {expert} holds the images {card.get('image_keys', [])}, the points "
+                             f"{list(image_keys)}: import the source with these image_keys.")
         if card.get("episodes", 0) < num_episodes:
             raise ValueError(f"expert_rollouts {expert} holds {card.get('episodes')} episodes: a point of "
                              f"{num_episodes} episodes may need all of them expert.")
@@ -497,7 +498,8 @@ def cell_datasets(
     command that builds them. The keyword defaults are ``recipes/sibench.py``'s.
     ``demos_source`` (and a robomimic file's ``demos_robomimic_obs_keys``): the expert set of a
     ladder built with ``recipes/sibench.py demos.source=...`` (a Minari, D4RL or robomimic
-    dataset, e.g. robomimic's human demonstrations), imported under ``root/imported/``.
+    dataset, e.g. robomimic's human demonstrations), imported under ``root/imported/``; with
+    ``image_keys``, a robomimic file's images of these cameras (robomimic's image datasets).
 
     Examples:
         >>> import tempfile
@@ -524,13 +526,11 @@ def cell_datasets(
         demos_episodes = default_demos_episodes(task)
     source = ""
     if demos_source:
-        if image_keys:
-            raise ValueError(f"demos_source={demos_source!r} with image_keys {list(image_keys)}: an external "
-                             "expert set has no images of these cameras.")
         from torchrl_vfo.data.interop import imported_path, split_paths
 
         keys = list(demos_robomimic_obs_keys) if demos_robomimic_obs_keys else None
-        demos = split_paths(imported_path(demos_source, root, obs_keys=keys), demos_episodes)["observations"].parent
+        imported = imported_path(demos_source, root, obs_keys=keys, image_keys=image_keys)
+        demos = split_paths(imported, demos_episodes)["observations"].parent
         source = f" demos.source={demos_source}" + (f" 'demos.robomimic_obs_keys=[{','.join(keys)}]'" if keys else "")
     else:
         demos = expert_demos_path(root, task, demos_episodes, demos_seed, demos_exploration, image_keys)
