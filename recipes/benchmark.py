@@ -358,10 +358,13 @@ def background_episodes(card: dict) -> int | str:
 
 
 def record(cfg: DictConfig, spec, data: dict, row: dict, final: dict, run_dir: Path, history: list,
-           updates_per_s, t0: float, *, mode: dict | None = None, failed: str | None = None, **extra) -> dict:
+           updates_per_s, t0: float, *, mode: dict | None = None, failed: str | None = None,
+           resumed_s: float = 0.0, **extra) -> dict:
     """Writes a finished cell's ``result.json`` and appends its row to ``runs.csv`` (``mode``: the
     evaluation of the policy's mode on the same episodes; ``failed``: why a stacked member
-    stopped early)."""
+    stopped early). ``wall_time_s`` is this start's seconds since ``t0`` plus ``resumed_s``, the
+    training time of the earlier starts it resumed (:func:`~torchrl_vfo.trainers.vfo.fit`'s
+    ``resumed_time_s``)."""
     row = dict(row)
     background = data["background_card"]["return_mean"]
     row.update({
@@ -370,7 +373,7 @@ def record(cfg: DictConfig, spec, data: dict, row: dict, final: dict, run_dir: P
         "background_episodes": background_episodes(data["background_card"]),
         "expert_return": data["expert_card"]["return_mean"],
         "improvement": final["return_mean"] - background,
-        "eval_episodes": final["num_episodes"], "wall_time_s": round(time.time() - t0, 1),
+        "eval_episodes": final["num_episodes"], "wall_time_s": round(time.time() - t0 + resumed_s, 1),
         "failed": failed or "",
     })
     if mode is not None:
@@ -432,7 +435,8 @@ def run_cell(cfg: DictConfig, spec, paths: dict, row: dict, run_dir: Path, t0: f
     if mode_episodes(cfg):
         mode = evaluate_policy(cfg.task, actor, mode_episodes(cfg), seed=final_seed(row["seed"]),
                                **{**settings, "exploration": "deterministic"})
-    out = record(cfg, spec, data, row, final, run_dir, result["history"], result["updates_per_s"], t0, mode=mode)
+    out = record(cfg, spec, data, row, final, run_dir, result["history"], result["updates_per_s"], t0, mode=mode,
+                 resumed_s=result["resumed_time_s"])
     drop_carry(cfg, run_dir)
     return out
 
@@ -523,7 +527,8 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
         run_dir.mkdir(parents=True, exist_ok=True)
         job.export_run(run, run_dir / "checkpoint.pt", step=result["step"], history=history)
         out.append(record(cfg, spec, datas[row["level"]], row, finals[run], run_dir, history, result["updates_per_s"], t0,
-                          mode=modes[run], failed=engine.failures.get(run), stacked_runs=k, precision=cfg.precision))
+                          mode=modes[run], failed=engine.failures.get(run), resumed_s=result["resumed_time_s"],
+                          stacked_runs=k, precision=cfg.precision))
     for run_dir in (job_dir, *run_dirs):  # every row is in: the job is done
         drop_carry(cfg, run_dir)
     return out

@@ -149,12 +149,14 @@ def run(cfg: DictConfig, out_dir: Path, t_start: float) -> dict:
         mode = (final_evaluation(policy, "deterministic")
                 if cfg.eval.final_deterministic and cfg.eval.exploration != "deterministic" else None)
     summary = summarize(cfg, cfg.env.seed, data, result["step"], final, mode, result["history"],
-                        updates_per_s=result["updates_per_s"], t_start=t_start)
+                        updates_per_s=result["updates_per_s"], t_start=t_start - result["resumed_time_s"])
     return report(cfg, out_dir, summary, logger, data)
 
 
 def summarize(cfg: DictConfig, seed: int, data: dict, step: int, final: dict, mode: dict | None,
               history: list, *, updates_per_s, t_start: float, **extra) -> dict:
+    """The run's summary; ``wall_time_s`` counts from ``t_start``, which the callers move back by
+    the training time of the starts a resumed run continues (``fit``'s ``resumed_time_s``)."""
     background_return = data["background_card"]["return_mean"]
     summary = {
         "task": cfg.env.task,
@@ -294,7 +296,8 @@ def run_stacked(cfg: DictConfig, out_dir: Path, t_start: float) -> dict:
     summaries = []
     for run, (seed, run_dir) in enumerate(zip(seeds, run_dirs)):
         summary = summarize(cfg, seed, data, result["step"], finals[run], modes[run], histories[run],
-                            updates_per_s=result["updates_per_s"], t_start=t_start, stacked_runs=k,
+                            updates_per_s=result["updates_per_s"], t_start=t_start - result["resumed_time_s"],
+                            stacked_runs=k,
                             precision=cfg.precision, failed=engine.failures.get(run))
         # the run on its own: a single-run checkpoint + config, so that run_dir resumes as a one-seed run
         job.export_run(run, run_dir / "checkpoint.pt", step=result["step"], history=summary["history"])

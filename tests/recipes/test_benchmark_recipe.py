@@ -164,10 +164,18 @@ def test_a_killed_cell_continues_on_another_machine_from_its_carry(tmp_path, dat
     assert 0 < step < 3000
     disc = torch.load(carried.parent / "discriminator.pt", weights_only=True)
     shutil.rmtree(results / "runs")  # another machine: the committed carry, no run directory
+    # the row's wall time counts the training time of the start that wrote the carry: made long
+    # here (an hour) so that it shows in the row
+    from torchrl_vfo.checkpoint import load_checkpoint, save_checkpoint
+
+    state = load_checkpoint(carried)
+    assert 0 < state["train_time_s"] < 300
+    save_checkpoint(carried, {**state, "train_time_s": 3600.0})
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-4000:]
     assert "continued from its carry" in out.stdout and f"{step}/3000" in out.stderr
-    assert len(read_runs(results / "runs.csv")) == 1 and not list(carry.glob("*"))
+    [row] = read_runs(results / "runs.csv")
+    assert 3600 < row["wall_time_s"] < 3600 + 600 and not list(carry.glob("*"))
     (run_dir,) = (results / "runs").iterdir()
     kept = torch.load(run_dir / "discriminator.pt", weights_only=True)
     assert all(torch.equal(kept[k], v) for k, v in disc.items() if isinstance(v, torch.Tensor))

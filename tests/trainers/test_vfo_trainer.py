@@ -97,6 +97,30 @@ def test_fit_resumes_exactly(tmp_path, spec):
     )
 
 
+def test_fit_counts_the_training_time_of_every_start(tmp_path, spec, monkeypatch):
+    """A resumed run's training time is the earlier starts' (up to the checkpoint it resumes)
+    plus its own: the checkpoint keeps the sum, fit returns both."""
+    import time as time_module
+
+    from torchrl_vfo.checkpoint import load_checkpoint, save_checkpoint
+
+    clock = iter(range(0, 10_000, 7))  # every perf_counter call 7 s later than the last
+    monkeypatch.setattr(time_module, "perf_counter", lambda: float(next(clock)))
+    rb, ckpt = make_rb(), tmp_path / "ckpt.pt"
+    first = fit(make_updater(spec), rb.sample, 4, checkpoint_path=ckpt, checkpoint_every=4, eval_every=50)
+    assert first["resumed_time_s"] == 0.0 and first["train_time_s"] > 0
+    kept = load_checkpoint(ckpt)["train_time_s"]
+    assert 0 < kept <= first["train_time_s"]
+    second = fit(make_updater(spec), rb.sample, 8, checkpoint_path=ckpt, checkpoint_every=4, eval_every=50)
+    assert second["resumed_time_s"] == kept and second["train_time_s"] > kept
+    assert load_checkpoint(ckpt)["train_time_s"] > kept
+    # a checkpoint written before the time was recorded resumes from 0 s
+    state = load_checkpoint(ckpt)
+    del state["train_time_s"]
+    save_checkpoint(ckpt, state)
+    assert fit(make_updater(spec), rb.sample, 8, checkpoint_path=ckpt, eval_every=50)["resumed_time_s"] == 0.0
+
+
 def test_fit_checkpoints_the_batch_stream_of_a_sampler(tmp_path, spec):
     """fit(sampler=OneRunSampler): the stream's state is checkpointed and restored, so a resumed
     run draws the batches the uninterrupted one draws (whatever the global RNG then holds); a

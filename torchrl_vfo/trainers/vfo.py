@@ -242,7 +242,11 @@ def fit(
     draws from, e.g. :class:`~torchrl_vfo.trainers.stacked.OneRunSampler`), the batch stream's
     state; with ``resume=True`` an existing checkpoint is continued. ``on_checkpoint(step)`` is
     called after each checkpoint is written (e.g. to copy it where another machine finds it).
-    Returns ``{"history": [...], "step": ..., "updates_per_s": ...}``.
+    Returns ``{"history": [...], "step": ..., "updates_per_s": ..., "resumed_time_s": ...,
+    "train_time_s": ...}``: the seconds of the training loop (updates and evaluations) that
+    earlier starts spent up to the checkpoint this one resumed (0 for a fresh run, or for a
+    checkpoint written before they were recorded), and that plus this start's, the training time
+    of the updates the result is made of (work lost after a start's last checkpoint is not in it).
 
     A non-finite loss or gradient (raised by the updater's check) or evaluation result stops
     the run with a :class:`~torchrl_vfo.trainers.finite.NonFiniteError` naming the step and the
@@ -259,7 +263,7 @@ def fit(
         if isinstance(value, bool) or not isinstance(value, int) or value < low:
             raise ValueError(f"{name}={value!r}: expected an integer >= {low}.")
     history: list[dict] = []
-    step = 0
+    step, resumed_time = 0, 0.0
     checkpoint_path = Path(checkpoint_path) if checkpoint_path is not None else None
     if checkpoint_path is not None and checkpoint_path.exists():
         if resume:
@@ -272,6 +276,7 @@ def fit(
                     "was left in place; use another output directory or resume=false."
                 ) from err
             step, history = int(state["step"]), list(state["history"])
+            resumed_time = float(state.get("train_time_s", 0.0))
             torch.set_rng_state(state["rng"])
             if sampler is not None:
                 if "sampler" in state:
@@ -300,6 +305,7 @@ def fit(
                     "step": step,
                     "history": history,
                     "rng": torch.get_rng_state(),
+                    "train_time_s": resumed_time + time.perf_counter() - t0,  # over every start
                     **({"sampler": sampler.state_dict()} if sampler is not None else {}),
                     **(extra_state or {}),
                 },
@@ -354,6 +360,8 @@ def fit(
         "history": history,
         "step": step,
         "updates_per_s": (step - start) / elapsed if step > start else None,
+        "resumed_time_s": resumed_time,
+        "train_time_s": resumed_time + elapsed,
     }
 
 
