@@ -64,7 +64,9 @@ INITS = ("scratch", "previous")
 ITERATION_COLUMNS = (
     "task", "algorithm", "seed", "iteration", "dataset_return", "dataset_return_std", "policy_return_mean",
     "policy_return_std", "updates", "episodes", "eval_episodes", "expert_return", "seed_data", "init",
-    "wall_time_s",  # the process that finished the iteration: a resumed one counts only its last part
+    # the start that finished the iteration plus the training time of the starts it resumed
+    # (kept in the checkpoint; fit's resumed_time_s)
+    "wall_time_s",
 )
 ITERATION_KEY = ("task", "algorithm", "seed", "seed_data", "init", "iteration")
 
@@ -479,7 +481,8 @@ class SelfImprovementLoop:
         row = {**self.row_of(k), "dataset_return": card["return_mean"], "dataset_return_std": card["return_std"],
                "policy_return_mean": evaluation["return_mean"], "policy_return_std": evaluation["return_std"],
                "updates": result["step"], "episodes": card["episodes"], "eval_episodes": evaluation["num_episodes"],
-               "expert_return": expert_card.get("return_mean"), "wall_time_s": round(time.time() - t0, 1)}
+               "expert_return": expert_card.get("return_mean"),
+               "wall_time_s": round(time.time() - t0 + result["resumed_time_s"], 1)}
         self._write_carry(k)
         if self.table.append(row):
             torchrl_logger.info(f"{spec.label} {self.task} seed {self.seed} iteration {k}: policy "
