@@ -525,7 +525,8 @@ def run_stacked_cells(cfg: DictConfig, spec, paths: dict, rows: list[dict], job_
             continue
         history = histories[run]
         run_dir.mkdir(parents=True, exist_ok=True)
-        job.export_run(run, run_dir / "checkpoint.pt", step=result["step"], history=history)
+        job.export_run(run, run_dir / "checkpoint.pt", step=result["step"], history=history,
+                       train_time_s=result["train_time_s"])
         out.append(record(cfg, spec, datas[row["level"]], row, finals[run], run_dir, history, result["updates_per_s"], t0,
                           mode=modes[run], failed=engine.failures.get(run), resumed_s=result["resumed_time_s"],
                           stacked_runs=k, precision=cfg.precision))

@@ -300,7 +300,8 @@ def run_stacked(cfg: DictConfig, out_dir: Path, t_start: float) -> dict:
                             stacked_runs=k,
                             precision=cfg.precision, failed=engine.failures.get(run))
         # the run on its own: a single-run checkpoint + config, so that run_dir resumes as a one-seed run
-        job.export_run(run, run_dir / "checkpoint.pt", step=result["step"], history=summary["history"])
+        job.export_run(run, run_dir / "checkpoint.pt", step=result["step"], history=summary["history"],
+                       train_time_s=result["train_time_s"])
         utils.write_config(single_run_config(cfg, seed, run_dir), run_dir / "config.yaml")
         summaries.append(report(cfg, run_dir, summary, loggers[run], data))
     return summarize_seeds(out_dir, summaries)

@@ -184,6 +184,16 @@ def test_robomimic_images_are_read_as_uint8_frames(tmp_path):
         short = read_robomimic(tmp_path / "short.hdf5", image_keys=["agentview_image"])
     np.testing.assert_array_equal(short["agentview_image"].numpy(), np.concatenate([v[:-2] for v in frames]))
     np.testing.assert_array_equal(short["next", "agentview_image"].numpy(), np.concatenate([v[1:-1] for v in frames]))
+    # a file where only some demos have next_obs: each demo read its own way
+    frames = _write_robomimic_images(tmp_path / "mixed.hdf5", (3, 2))
+    with h5py.File(tmp_path / "mixed.hdf5", "a") as f:
+        del f["data/demo_1/next_obs"]
+    with pytest.warns(UserWarning, match="demo_1 has no 'next_obs'"):
+        mixed = read_robomimic(tmp_path / "mixed.hdf5", image_keys=["agentview_image"])
+    np.testing.assert_array_equal(mixed["agentview_image"].numpy(), np.concatenate([frames[0][:-1], frames[1][:-2]]))
+    np.testing.assert_array_equal(mixed["next", "agentview_image"].numpy(),
+                                  np.concatenate([frames[0][1:], frames[1][1:-1]]))
+    assert mixed["next", "truncated"].squeeze(-1).tolist() == [0, 0, 1, 1]
     _write_robomimic_images(tmp_path / "float.hdf5", (3,), dtype=np.float32)
     with pytest.raises(DatasetError, match=r"demo_0: obs/agentview_image is float32 \[3, 6, 6, 3\], expected uint8"):
         read_robomimic(tmp_path / "float.hdf5", image_keys=["agentview_image"])
@@ -217,8 +227,10 @@ def test_robomimic_images_import_into_an_expert_set_with_its_cameras(tmp_path):
     assert half["agentview_image"].shape == (4, 84, 84, 3) and half_card["image_keys"] == ["agentview_image"]
     # the ladder's rollouts render 84x84 cameras: other sizes would not fit one encoder
     _write_robomimic_images(tmp_path / "small.hdf5", (3,), size=6)
-    with pytest.raises(DatasetError, match=r"images \{'agentview_image': \[6, 6, 3\]\}.*render \[84, 84, 3\]"):
-        expert_demos_from_source(f"robomimic:{tmp_path / 'small.hdf5'}", root, 2, 1, image_keys=["agentview_image"])
+    small = f"robomimic:{tmp_path / 'small.hdf5'}"
+    with pytest.raises(DatasetError, match=r"images \{'agentview_image': \[6, 6, 3\]\}, where \[84, 84, 3\] are wanted"):
+        expert_demos_from_source(small, root, 2, 1, image_keys=["agentview_image"])
+    assert not imported_path(small, root, image_keys=["agentview_image"]).exists()  # refused before writing
     with pytest.raises(ValueError, match="images are read from a robomimic file only"):
         import_dataset(f"dataset:{path}", root, image_keys=["agentview_image"])
 

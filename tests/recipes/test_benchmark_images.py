@@ -179,13 +179,17 @@ def test_a_cell_learns_from_the_images_of_a_robomimic_file(tmp_path):
     the file's frames, imported under the data root with its cameras' tag."""
     pytest.importorskip("h5py")
     require_rendering()
+    import shutil
+
     from torchrl_vfo.data import rollout_image_episodes
+    from torchrl_vfo.data.generation import scripted_demos_path
     from torchrl_vfo.data.interop import (
         import_dataset,
         imported_path,
         split_expert_dataset,
         write_robomimic,
     )
+    from torchrl_vfo.data.store import load_dataset
 
     data, results = tmp_path / "data", tmp_path / "results"
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
@@ -196,6 +200,7 @@ def test_a_cell_learns_from_the_images_of_a_robomimic_file(tmp_path):
     source = f"robomimic:{hdf5}"
     # imported as the recipe would (its 84x84 check aside: these tiny frames are 32x32)
     split_expert_dataset(import_dataset(source, data, obs_dim=19, image_keys=list(KEYS)), 1)
+    shutil.rmtree(scripted_demos_path(data, "Lift", 1, 0, KEYS))  # a cell on them would fail: missing datasets
     cmd = [sys.executable, str(ROOT / "recipes" / "benchmark.py"), f"root={data}", f"results_dir={results}",
            *IMAGES, *TINY_NETWORK, f"datasets.demos_source={source}", "datasets.demos_episodes=1",
            "datasets.ladder_episodes=2", "optim.steps=2", "optim.batch_size=8", "eval.every=1000",
@@ -207,7 +212,31 @@ def test_a_cell_learns_from_the_images_of_a_robomimic_file(tmp_path):
     assert row["algorithm"] == "vfo_bin" and row["data"] == "sibench" + TAG
     run = next((results / "runs").glob("*algorithm=vfo_bin*"))
     assert OmegaConf.load(run / "config.yaml").datasets.demos_source == source
-    assert imported_path(source, data, image_keys=KEYS).name.endswith(TAG)
+    imported = load_dataset(imported_path(source, data, image_keys=KEYS), check_values=False)[1]
+    assert imported["image_keys"] == list(KEYS) and row["expert_return"] == imported["return_mean"]
+
+
+@needs_robosuite
+def test_a_robomimic_image_import_mixes_with_rendered_rollouts(tmp_path):
+    """A bimodal point concatenates the source's expert half and rendered random episodes: an
+    image import holds the entries, dtypes and shapes the image rollouts hold."""
+    pytest.importorskip("h5py")
+    require_rendering()
+    from torchrl_vfo.data import rollout_image_episodes
+    from torchrl_vfo.data.interop import import_dataset, source_episodes, write_robomimic
+    from torchrl_vfo.data.store import load_dataset
+
+    def rollout(n, seed):
+        return rollout_image_episodes("Lift", None, n, image_keys=KEYS[:1], camera_size=6, num_envs=1, seed=seed,
+                                      max_episode_steps=2)[0]
+
+    hdf5 = write_robomimic(rollout(3, 1), tmp_path / "image.hdf5", env_name="Lift")
+    imported = import_dataset(f"robomimic:{hdf5}", tmp_path, image_keys=list(KEYS[:1]))
+    half = load_dataset(source_episodes(imported, 1, 2), check_values=False)[0].to_tensordict()
+    rendered = rollout(1, 2)
+    entries = {k: (v.dtype, tuple(v.shape[1:])) for k, v in rendered.items(True, True)}
+    assert {k: (v.dtype, tuple(v.shape[1:])) for k, v in half.items(True, True)} == entries
+    assert torch.cat([half, rendered]).batch_size == (half.shape[0] + rendered.shape[0],)
 
 
 def _flat_keys(state, prefix="") -> list[str]:

@@ -27,7 +27,9 @@ def test_seeds_train_stacked_in_one_process_and_each_resumes_alone(tmp_path, tin
         assert isinstance(res["history"][0]["return_mean"], float)
         assert (out / f"seed_{seed}" / "learning_curve.png").stat().st_size > 1000
         assert list((out / f"seed_{seed}" / "logs").rglob("*.csv"))
-        assert load_checkpoint(out / f"seed_{seed}" / "checkpoint.pt")["step"] == 10
+        exported = load_checkpoint(out / f"seed_{seed}" / "checkpoint.pt")
+        # the job's training time goes with each exported run, which a one-seed resume adds to
+        assert exported["step"] == 10 and exported["train_time_s"] > 0
     assert "2 seeds: policy return" in proc.stdout
     rows = [r["return_mean"] for r in group["runs"]]
     assert rows[0] != rows[1], "two seeds, two policies"
@@ -37,9 +39,15 @@ def test_seeds_train_stacked_in_one_process_and_each_resumes_alone(tmp_path, tin
     assert [h["step"] for h in res["history"]] == [5, 10, 15]
     # ... and one seed's directory resumes as a one-seed run
     if reward == "bin":
+        from torchrl_vfo.checkpoint import save_checkpoint
+
+        # its summary's wall time adds the exported training time (made an hour here, to show)
+        state = load_checkpoint(out / "seed_5" / "checkpoint.pt")
+        save_checkpoint(out / "seed_5" / "checkpoint.pt", {**state, "train_time_s": 3600.0})
         run(tmp_path, tiny_experts, "env.seed=5", "optim.steps=20", "eval.every=5", out="out/seed_5")
         res = json.loads((out / "seed_5" / "results.json").read_text())
         assert res["steps"] == 20 and [h["step"] for h in res["history"]] == [5, 10, 15, 20]
+        assert 3600 < res["wall_time_s"] < 3600 + 600
         # the stacked job re-run (re-evaluated at its own step 15) keeps that progress aside
         run(tmp_path, tiny_experts, "env.seeds=[3,5]", "optim.steps=15", "eval.every=5")
         kept = list((out / "seed_5").glob("checkpoint.pt.bak-*"))

@@ -24,6 +24,7 @@ import hashlib
 import os
 import re
 import warnings
+from collections.abc import Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -35,7 +36,6 @@ from torchrl_vfo.data.store import (
     DatasetError,
     dataset_exists,
     load_dataset,
-    read_card,
     read_memmap,
     return_stats,
     save_dataset,
@@ -356,25 +356,41 @@ def read_robomimic(path: str | Path, *, obs_keys=None, image_keys=()) -> TensorD
             raise DatasetError(f"robomimic file {path}: obs keys {flat} are images "
                                f"({[list(first[k].shape[1:]) for k in flat]}), not low-dimensional observations: "
                                "read them with image_keys.")
-        parts = {k: [] for k in ("obs", "act", "rew", "term", "trunc", "nobs", "images")}
-        image_shape = {}
+        parts = {k: [] for k in ("obs", "act", "rew", "term", "trunc", "nobs")}
+        shapes, lengths = {}, []
         for name in demos:
-            parts_of_demo = _robomimic_demo(path, name, f["data"][name], keys, image_keys, image_shape)
+            demo = f["data"][name]
+            parts_of_demo = _robomimic_demo(path, name, demo, keys)
             for k, v in zip(parts, parts_of_demo):
                 parts[k].append(v)
-    cat = {k: np.concatenate(v) for k, v in parts.items() if k != "images"}
-    td = ted_from_arrays(cat["obs"], cat["act"], cat["rew"], cat["term"], cat["trunc"], cat["nobs"])
-    for key in parts["images"][0]:
-        td.set(key, torch.from_numpy(np.concatenate([images[key] for images in parts["images"]])))
+            _check_robomimic_images(f"robomimic file {path}: data/{name}", demo, image_keys, len(demo["actions"]),
+                                    shapes)
+            lengths.append(len(parts_of_demo[0]))
+        cat = {k: np.concatenate(v) for k, v in parts.items()}
+        td = ted_from_arrays(cat["obs"], cat["act"], cat["rew"], cat["term"], cat["trunc"], cat["nobs"])
+        # the frames straight into one array per entry (an image file's frames are gigabytes:
+        # no per-demo copies concatenated)
+        for key in image_keys:
+            frames = {key: np.empty((len(td), *shapes[key]), np.uint8),
+                      ("next", key): np.empty((len(td), *shapes[key]), np.uint8)}
+            start = 0
+            for name, n in zip(demos, lengths):
+                demo, rows = f["data"][name], np.s_[start:start + n]
+                demo["obs"][key].read_direct(frames[key], np.s_[:n], rows)
+                # without next_obs the next frame is the following step's (its last transition dropped)
+                source, first_row = ((demo["next_obs"][key], 0) if "next_obs" in demo else (demo["obs"][key], 1))
+                source.read_direct(frames["next", key], np.s_[first_row:first_row + n], rows)
+                start += n
+            for entry, value in frames.items():
+                td.set(entry, torch.from_numpy(value))
     return td
 
 
-def _robomimic_images(where: str, demo, keys, t: int, shapes: dict) -> dict:
-    """A demo's ``uint8`` ``[t, H, W, C]`` images of ``keys`` under ``key`` and, when the demo
-    has ``next_obs``, ``("next", key)``; every one of the first demo's shape (``shapes``,
-    filled by the first demo)."""
-    images = {}
-    for group, prefix in (("obs", ()), ("next_obs", ("next",))):
+def _check_robomimic_images(where: str, demo, keys, t: int, shapes: dict) -> None:
+    """A demo's images of ``keys`` (under ``obs`` and, when the demo has it, ``next_obs``) are
+    ``uint8`` ``[t, H, W, C]``, each key of the shape it has in the first demo (``shapes``,
+    filled by the first demo); read from the file's metadata, not its frames."""
+    for group in ("obs", "next_obs"):
         if group == "next_obs" and group not in demo:
             continue
         for key in keys:
@@ -389,11 +405,9 @@ def _robomimic_images(where: str, demo, keys, t: int, shapes: dict) -> dict:
             if tuple(value.shape[1:]) != shape:
                 raise DatasetError(f"{where}: {group}/{key} has images of {list(value.shape[1:])}, the file's "
                                    f"first demo {list(shape)}: one image size per camera.")
-            images[(*prefix, key) if prefix else key] = value[()]
-    return images
 
 
-def _robomimic_demo(path: Path, name: str, demo, keys, image_keys=(), image_shape=None) -> tuple:
+def _robomimic_demo(path: Path, name: str, demo, keys) -> tuple:
     where = f"robomimic file {path}: data/{name}"
     actions = demo["actions"][()]
     t = len(actions) if actions.ndim else 0
@@ -420,7 +434,6 @@ def _robomimic_demo(path: Path, name: str, demo, keys, image_keys=(), image_shap
     dones = rows("dones").astype(bool).reshape(-1) if "dones" in demo else np.zeros(t, bool)
     rewards = rows("rewards").reshape(-1) if "rewards" in demo else np.zeros(t)
     actions = actions.reshape(t, -1)
-    images = _robomimic_images(where, demo, image_keys, t, {} if image_shape is None else image_shape)
     if "next_obs" not in demo:
         # the last action's next observation is unknown: that transition is dropped (a made-up
         # s' = s would be a fake transition for (s, s') targets) and the demo ends truncated
@@ -429,13 +442,11 @@ def _robomimic_demo(path: Path, name: str, demo, keys, image_keys=(), image_shap
         warnings.warn(f"{where} has no 'next_obs': its last transition (next state unknown) is dropped and the "
                       "demo ends truncated.", stacklevel=3)
         obs, nobs, actions, rewards = obs[:-1], obs[1:], actions[:-1], rewards[:-1]
-        for key in image_keys:
-            images[key], images["next", key] = images[key][:-1], images[key][1:]
         t, dones = t - 1, np.zeros(t - 1, bool)
     term = np.zeros(t, bool)
     trunc = np.zeros(t, bool)
     term[-1], trunc[-1] = dones[-1], not dones[-1]
-    return obs, actions, rewards, term, trunc, nobs, images
+    return obs, actions, rewards, term, trunc, nobs
 
 
 # robomimic's environment types (robomimic/envs/env_base.py, EnvType)
@@ -581,13 +592,13 @@ def read_source(source: str, **kwargs) -> tuple[TensorDict, int]:
     """Reads any supported source string into a TED ``TensorDict``; returns it with the number
     of source rows dropped (D4RL rows whose next state is unknown)."""
     kind, ref = parse_source(source)
+    if kwargs.get("image_keys") and kind != "robomimic":
+        raise ValueError(f"image_keys={list(kwargs['image_keys'])} with {source!r}: images are read from a "
+                         "robomimic file only (the other formats store one observation vector).")
     if kind == "minari":
         return read_minari(ref, minari_root=kwargs.get("minari_root")), 0
     if kind == "d4rl":
         return _read_d4rl(ref, kwargs.get("d4rl_root"))
-    if kwargs.get("image_keys") and kind != "robomimic":
-        raise ValueError(f"image_keys={list(kwargs['image_keys'])} with {source!r}: images are read from a "
-                         "robomimic file only (the other formats store one observation vector).")
     if kind == "robomimic":
         return read_robomimic(ref, obs_keys=kwargs.get("obs_keys"), image_keys=kwargs.get("image_keys") or ()), 0
     return load_dataset(ref)[0].to_tensordict(), 0
@@ -627,19 +638,35 @@ def imported_path(source: str, root: str | Path, *, obs_keys=None, image_keys=()
     return Path(root) / "imported" / f"{kind}_{slug}_{digest}{image_tag(image_keys)}"
 
 
-def import_dataset(source: str, root: str | Path, *, obs_dim: int | None = None, **kwargs) -> Path:
+def import_dataset(source: str, root: str | Path, *, obs_dim: int | None = None,
+                   image_shape: Sequence[int] | None = None, **kwargs) -> Path:
     """Imports ``source`` once into :func:`imported_path` (a dataset with a card: source,
-    episodes, return statistics, dropped rows, a robomimic file's ``obs_keys``) and returns its
-    path; cached afterwards.
+    episodes, return statistics, dropped rows, a robomimic file's ``obs_keys`` and, with
+    ``image_keys``, its cameras' ``image_keys``, ``image_size`` and ``image_shapes``) and
+    returns its path; cached afterwards.
 
     ``obs_dim``, when given, is checked against the source's observations (e.g. a Hopper
-    dataset offered for HalfCheetah fails here, with both sizes in the message).
+    dataset offered for HalfCheetah fails here, with both sizes in the message), and
+    ``image_shape`` (``[H, W, C]``) against every camera's frames; a source that fails is
+    refused before anything is written.
     """
     obs_keys = kwargs.get("obs_keys")
     image_keys = list(kwargs.get("image_keys") or ())
     path = imported_path(source, root, obs_keys=obs_keys, image_keys=image_keys)
+
+    def check(data) -> None:
+        if obs_dim is not None and data["observation"].shape[-1] != obs_dim:
+            raise DatasetError(f"{source}: observations have {data['observation'].shape[-1]} dimensions, the task "
+                               f"expects {obs_dim}.")
+        wrong = {k: list(data[k].shape[1:]) for k in image_keys
+                 if image_shape is not None and list(data[k].shape[1:]) != list(image_shape)}
+        if wrong:
+            raise DatasetError(f"{source}: images {wrong}, where {list(image_shape)} are wanted (the env's cameras "
+                               "render those): the demonstrations and the rollouts would not fit one encoder.")
+
     if not dataset_exists(path):
         data, dropped = read_source(source, **kwargs)
+        check(data)
         returns = episode_returns(data)
         card = {"kind": "imported", "source": str(source), "episodes": len(returns),
                 "dropped_rows": dropped, **return_stats(returns), "episode_returns": returns}
@@ -652,12 +679,7 @@ def import_dataset(source: str, root: str | Path, *, obs_dim: int | None = None,
             card.update(image_keys=image_keys, image_size=next(iter(sizes))[0] if square else None,
                         image_shapes=shapes)
         save_dataset(data, path, card, overwrite=True)
-    data, _ = load_dataset(path, check_values=False)
-    if obs_dim is not None and data["observation"].shape[-1] != obs_dim:
-        raise DatasetError(
-            f"{source}: observations have {data['observation'].shape[-1]} dimensions, the task "
-            f"expects {obs_dim}."
-        )
+    check(load_dataset(path, check_values=False)[0])  # a cached import too
     return path
 
 
@@ -751,14 +773,8 @@ def expert_demos_from_source(
     rollouts render (:data:`~torchrl_vfo.data.image_rollout.IMAGE_SIZE`, robomimic's size),
     so that the demonstrations and the ladder's rollouts feed one encoder.
     """
-    path = import_dataset(source, root, obs_dim=task_obs_dim, **kwargs)
-    if kwargs.get("image_keys"):
-        from torchrl_vfo.data.image_rollout import IMAGE_SIZE
+    from torchrl_vfo.data.image_rollout import IMAGE_SIZE
 
-        shapes = read_card(path)["image_shapes"]
-        wrong = {k: v for k, v in shapes.items() if v != [IMAGE_SIZE, IMAGE_SIZE, 3]}
-        if wrong:
-            raise DatasetError(f"{source}: images {wrong}, where the env's cameras render "
-                               f"[{IMAGE_SIZE}, {IMAGE_SIZE}, 3] (robomimic's 84x84): the demonstrations and "
-                               "the rollouts would not fit one encoder.")
+    shape = (IMAGE_SIZE, IMAGE_SIZE, 3) if kwargs.get("image_keys") else None
+    path = import_dataset(source, root, obs_dim=task_obs_dim, image_shape=shape, **kwargs)
     return split_expert_dataset(path, num_episodes)

@@ -114,7 +114,7 @@ class StackedRuns:
         self.engine.load_state_dict(state["engine"])
         self.sampler.load_state_dict(state["sampler"])
 
-    def export_run(self, run: int, path, *, step: int, history: list):
+    def export_run(self, run: int, path, *, step: int, history: list, train_time_s: float | None = None):
         """Writes run ``run``'s :meth:`run_checkpoint` to ``path`` (atomically). A checkpoint
         there that is further on than ``step`` (that run resumed on its own and trained on) or
         that cannot be read is kept aside as ``<name>.bak-<time>``, never overwritten; one at
@@ -140,15 +140,19 @@ class StackedRuns:
                 return path
             if there is None or there > int(step):
                 keep_aside(path, path.with_name(f"{path.name}.bak-{int(time.time())}"))
-        return save_checkpoint(path, self.run_checkpoint(run, step=step, history=history))
+        return save_checkpoint(path, self.run_checkpoint(run, step=step, history=history, train_time_s=train_time_s))
 
-    def run_checkpoint(self, run: int, *, step: int, history: list) -> dict:
+    def run_checkpoint(self, run: int, *, step: int, history: list, train_time_s: float | None = None) -> dict:
         """Run ``run`` as a single-run :func:`~torchrl_vfo.trainers.fit` checkpoint (its
-        updater's state, its batch stream, the step, its evaluation history): a single-run job
-        drawing from a :class:`~torchrl_vfo.trainers.stacked.OneRunSampler` resumes it where the
-        stacked run was."""
-        return {"updater": self.engine.run_state_dict(run), "sampler": self.sampler.run_state_dict(run),
-                "step": int(step), "history": list(history), "rng": torch.get_rng_state()}
+        updater's state, its batch stream, the step, its evaluation history and, when given,
+        ``train_time_s``: the job's training time, which every run of the job shared): a
+        single-run job drawing from a :class:`~torchrl_vfo.trainers.stacked.OneRunSampler`
+        resumes it where the stacked run was."""
+        state = {"updater": self.engine.run_state_dict(run), "sampler": self.sampler.run_state_dict(run),
+                 "step": int(step), "history": list(history), "rng": torch.get_rng_state()}
+        if train_time_s is not None:
+            state["train_time_s"] = float(train_time_s)
+        return state
 
 
 def gather_runs(results: Sequence[dict]) -> dict:
