@@ -46,6 +46,7 @@ import importlib
 import shutil
 import sys
 import time
+from contextlib import ExitStack, contextmanager
 from pathlib import Path
 
 import hydra
@@ -110,7 +111,7 @@ def cell_row(cfg: DictConfig, spec, settings: tuple[str, str] = ("", "")) -> dic
 # the settings that leave a cell's result alone (where it runs, how often it checkpoints or
 # evaluates during training, how many envs step together), or that its row's other columns hold
 NOT_SETTINGS = ("name", "results_dir", "runs_csv", "curves_csv", "hydra", "threads", "checkpoint", "root", "seed",
-                "seeds", "level", "levels", "stack", "task", "data", "algorithm")
+                "seeds", "level", "levels", "stack", "task", "data", "algorithm", "skip_locked")
 
 
 # datasets.* settings added after tables were written: left out of a cell's digest while null
@@ -191,8 +192,8 @@ def main(cfg: DictConfig) -> dict | list | None:
         return None
     if cfg.seeds is None and cfg.get("levels") is None:
         run_dir = Path(cfg.results_dir) / "runs" / run_name(todo[0])
-        with exclusive_lock(run_dir):  # one writer per run directory
-            return run_cell(cfg, spec, paths[cfg.level], todo[0], run_dir, t0)
+        with held(cfg, run_dir, rows) as mine:  # one writer per run directory
+            return run_cell(cfg, spec, paths[cfg.level], todo[0], run_dir, t0) if mine else None
     # the job trains the cells it was given (its checkpoint's), and records the missing rows
     job = {"seed": "-".join(map(str, seeds))}
     if cfg.get("levels") is not None:
@@ -200,8 +201,35 @@ def main(cfg: DictConfig) -> dict | list | None:
         job["settings"] = "-".join(dict.fromkeys(d[0] for d in digests.values()))
     # a folder of its own (job_...), even for a job of one cell, whose cell folder holds a one-cell checkpoint
     job_dir = Path(cfg.results_dir) / "runs" / ("job_" + run_name(rows[0] | job))
-    with exclusive_lock(job_dir):
-        return run_stacked_cells(cfg, spec, paths, rows, job_dir, t0)
+    with held(cfg, job_dir, rows) as mine:
+        return run_stacked_cells(cfg, spec, paths, rows, job_dir, t0) if mine else None
+
+
+@contextmanager
+def held(cfg: DictConfig, directory: Path, rows: list[dict]):
+    """Holds the job's lock (``exclusive_lock``) for the ``with`` block and yields whether this
+    process is to train it: ``False`` where another process holds it (``skip_locked``, the
+    default: processes running the same grid share it; else the ``DirectoryLockedError``
+    naming the holder is raised) or where, by the time the lock was taken, another process had
+    recorded every row (a job it finished between this one's table check and its lock)."""
+    from torchrl_vfo.checkpoint import DirectoryLockedError
+
+    with ExitStack() as stack:
+        try:
+            stack.enter_context(exclusive_lock(directory))
+            holder = None
+        except DirectoryLockedError as err:
+            if not cfg.skip_locked:
+                raise
+            holder = err
+        if holder is not None:
+            print(f"skipped (another process trains it, {holder.holder}): {directory.name}")
+            yield False
+            return
+        done = all(has_run(Path(cfg.runs_csv), row) for row in rows)
+        if done:
+            print(f"skipped (its rows were recorded while it waited): {directory.name}")
+        yield not done
 
 
 def load_cell_data(cfg: DictConfig, paths: dict) -> dict:

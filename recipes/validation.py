@@ -383,6 +383,7 @@ BENCHMARK = {
     "runs_csv": string(),
     "curves_csv": OPTIONAL_PATH,
     "carry_dir": OPTIONAL_PATH,
+    "skip_locked": boolean(),
     "threads": NON_NEGATIVE,
 }
 

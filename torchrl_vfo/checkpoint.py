@@ -167,7 +167,12 @@ def remove_temporaries(directory: str | Path, name: str | None = None) -> list[P
 
 
 class DirectoryLockedError(RuntimeError):
-    """Another process holds the exclusive lock of a directory (see :func:`exclusive_lock`)."""
+    """Another process holds the exclusive lock of a directory (see :func:`exclusive_lock`);
+    ``holder`` says which (``"PID <pid> on <host>"``, as its lock file does)."""
+
+    def __init__(self, message: str, holder: str = "PID unknown"):
+        super().__init__(message)
+        self.holder = holder
 
 
 def _read_holder(lock_path: Path) -> str:
@@ -211,9 +216,10 @@ def exclusive_lock(directory: str | Path, *, what: str = "run directory") -> Ite
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
+            holder = _read_holder(lock_path)
             raise DirectoryLockedError(
-                f"The {what} {directory} is in use by another process ({_read_holder(lock_path)}; "
-                f"lock file {lock_path}). Wait for it to finish, stop it, or use another directory."
+                f"The {what} {directory} is in use by another process ({holder}; "
+                f"lock file {lock_path}). Wait for it to finish, stop it, or use another directory.", holder
             ) from None
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()} {socket.gethostname()} {time.strftime('%Y-%m-%dT%H:%M:%S')}\n".encode())

@@ -90,6 +90,11 @@ runs_csv: ${results_dir}/runs.csv
 # the learning curves of recipes/benchmark_curves.py; null: not kept
 curves_csv: ${results_dir}/curves.csv
 threads: 1
+# a job whose directory another process holds (the same grid command run by several processes,
+# e.g. one per core, or on machines that share results_dir on a local file system: flock is not
+# reliable over NFS) is skipped, with that process's PID, so that the processes share the grid;
+# false: refused with an error instead
+skip_locked: true
 hydra:
   run:
     dir: ${results_dir}/hydra/${now:%Y-%m-%d_%H-%M-%S}

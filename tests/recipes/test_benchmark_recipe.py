@@ -181,6 +181,41 @@ def test_a_killed_cell_continues_on_another_machine_from_its_carry(tmp_path, dat
     assert all(torch.equal(kept[k], v) for k, v in disc.items() if isinstance(v, torch.Tensor))
 
 
+def test_processes_running_one_grid_share_it(tmp_path, data_root):
+    """The same grid command in two processes: a job another process holds is skipped (its
+    holder named), the others are trained; skip_locked=false refuses it instead."""
+    from torchrl_vfo.checkpoint import exclusive_lock
+
+    probe, results = tmp_path / "probe", tmp_path / "results"
+    out = tiny_run(data_root, probe, "algorithm=bc", "level=1")  # where bc's run directory is
+    assert out.returncode == 0, out.stderr[-3000:]
+    (name,) = [d.name for d in (probe / "runs").iterdir()]
+    with exclusive_lock(results / "runs" / name):  # "another process" trains bc
+        out = tiny_run(data_root, results, "algorithm=bc,awr", "level=1")
+        assert out.returncode == 0, out.stderr[-3000:]
+        assert f"another process trains it, PID {__import__('os').getpid()}" in out.stdout and name in out.stdout
+        assert [r["algorithm"] for r in read_runs(results / "runs.csv")] == ["awr"]
+        # skip_locked is not a setting of the cell (its digest): this is the same run directory
+        refused = tiny_run(data_root, results, "algorithm=bc", "level=1", "skip_locked=false")
+        assert refused.returncode != 0 and "is in use by another process" in refused.stderr, refused.stdout[-3000:]
+    again = tiny_run(data_root, results, "algorithm=bc,awr", "level=1")  # released: bc is trained now
+    assert again.returncode == 0 and sorted(r["algorithm"] for r in read_runs(results / "runs.csv")) == ["awr", "bc"]
+
+
+def test_a_job_finished_by_another_process_while_waiting_is_not_trained_again(tmp_path):
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import benchmark
+    from omegaconf import OmegaConf
+
+    row = {"task": "Hopper-v5", "data": "sibench", "level": 1.0, "algorithm": "bc", "seed": 0}
+    cfg = OmegaConf.create({"runs_csv": str(tmp_path / "runs.csv"), "skip_locked": True})
+    with benchmark.held(cfg, tmp_path / "job", [row]) as mine:
+        assert mine
+    append_run(tmp_path / "runs.csv", {c: row.get(c, "") for c in COLUMNS} | {"return_mean": 1.0})
+    with benchmark.held(cfg, tmp_path / "job", [row]) as mine:
+        assert not mine
+
+
 BAD_GRIDS = [
     ("algorithm=vfo_bin,gail", "algorithm='gail': expected one of the benchmark's algorithms"),
     ("level=1,7", "missing datasets"),
