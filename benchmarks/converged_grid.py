@@ -6,7 +6,10 @@ concern, the Appendix D ablations, and the other baselines on Walker2d and Ant.
 Every stage is one ``recipes/benchmark.py -m`` sweep (or ``recipes/sibench.py`` for the data)
 into one results directory, so re-running the same command skips every finished cell and
 resumes the unfinished ones from their checkpoints (or, with the default ``carry_dir``, from
-the committed carry on another machine); commit ``results/<name>/`` as it grows.
+the committed carry on another machine); commit ``results/<name>/`` as it grows. Once a
+stage's data are built, its sweep can run in several processes at once (one per core, or per
+machine sharing the results directory on a local file system): each skips the jobs another
+holds (``skip_locked``).
 
     python benchmarks/converged_grid.py --steps 300000 --dry-run           # the commands, in order
     python benchmarks/converged_grid.py --steps 300000 --stage hc_sibench --stage hc_bimodal \\
