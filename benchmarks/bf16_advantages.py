@@ -1,0 +1,83 @@
+"""How much bf16 autocast moves a trained VfO cell's advantages and AWR weights.
+
+    TORCHRL_VFO_DATA=<root> python benchmarks/bf16_advantages.py <run dir> [<run dir> ...]
+
+Loads each finished benchmark cell (a run directory under ``results/<grid>/runs/`` with its
+``result.json`` and single-run ``checkpoint.pt``; the preset is read from its ``config.yaml``),
+evaluates its value network on the cell's background rows in fp32 and under
+``torch.autocast("cpu", dtype=torch.bfloat16)`` (what ``precision=bf16`` runs the forward passes
+under), and prints how far the advantage in units of the temperature, ``A / λ`` with
+``A = γ v(s') − v(s)`` (VfO-bin's background reward is 0; the AWR oracle's true reward is added
+for it), and the clipped weight ``min(exp(A / λ), max_weight)`` move: median, 95th percentile
+and largest change, and the share of rows whose weight changes by more than 10%. Read-only.
+The weights of a bf16 run would differ further (its networks train on these rounded numbers);
+this isolates the rounding of one forward pass.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+from omegaconf import OmegaConf
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "recipes"))
+
+
+def advantages(loss, rows, gamma: float, reward) -> torch.Tensor:
+    with torch.no_grad():
+        v = loss.value_network(rows.select("observation").clone())["state_value"].float().reshape(-1)
+        v_next = loss.value_network(rows["next"].select("observation").clone())["state_value"].float().reshape(-1)
+    return reward + gamma * v_next - v
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("run_dirs", nargs="+")
+    args = parser.parse_args()
+    import benchmark
+    import utils
+
+    from torchrl_vfo.checkpoint import load_checkpoint
+
+    torch.set_num_threads(1)
+    print("| cell | rows | A/λ: median Δ | 95th pct Δ | max Δ | weight: rows changed > 10% | clipped (fp32 / bf16) |")
+    print("|---|---|---|---|---|---|---|")
+    for run_dir in map(Path, args.run_dirs):
+        result = json.loads((run_dir / "result.json").read_text())
+        cfg = OmegaConf.load(run_dir / "config.yaml") if (run_dir / "config.yaml").exists() else None
+        if cfg is None:  # a stacked job's run: its job directory holds the config
+            job = next(run_dir.parent.glob(f"job_task={result['task']}_data={result['data']}_level="
+                                           f"{result['level']:g}*algorithm={result['algorithm']}_*"
+                                           f"settings={result['settings']}"))
+            cfg = OmegaConf.load(job / "config.yaml")
+        cfg.seed, cfg.level = int(result["seed"]), result["level"]
+        cfg.seeds = cfg.levels = None  # the one cell
+        cfg.setdefault("skip_locked", True)  # a config saved before the setting existed
+        paths = utils.benchmark_paths(cfg)[cfg.level]
+        data = benchmark.load_cell_data(cfg, paths)
+        updater, _ = benchmark.build_cell(cfg, int(result["seed"]), data)
+        updater.load_state_dict(load_checkpoint(run_dir / "checkpoint.pt")["updater"])
+        rows = data["background"].to_tensordict()
+        reward = rows["next", "reward"].reshape(-1).float() if result["algorithm"] == "awr" else 0.0
+        lam, clip, gamma = float(cfg.loss.temperature), cfg.loss.max_weight, float(cfg.loss.gamma)
+        full = advantages(updater.value_loss, rows, gamma, reward) / lam
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = advantages(updater.value_loss, rows, gamma, reward) / lam
+        delta = (low - full).abs()
+        w_full, w_low = full.exp(), low.exp()
+        if clip is not None:
+            w_full, w_low = w_full.clamp(max=clip), w_low.clamp(max=clip)
+        changed = ((w_low - w_full).abs() > 0.1 * w_full).float().mean()
+        clipped = [float((w >= clip).float().mean()) if clip is not None else 0.0 for w in (w_full, w_low)]
+        q = torch.quantile(delta, torch.tensor([0.5, 0.95]))
+        name = f"{result['task']} d={result['level']:g} {result['algorithm']} s{int(result['seed'])}"
+        print(f"| {name} | {len(delta)} | {q[0]:.3f} | {q[1]:.3f} | {delta.max():.3f} | {changed:.1%} | "
+              f"{clipped[0]:.1%} / {clipped[1]:.1%} |")
+
+
+if __name__ == "__main__":
+    main()
