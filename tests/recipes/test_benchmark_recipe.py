@@ -216,6 +216,22 @@ def test_a_job_finished_by_another_process_while_waiting_is_not_trained_again(tm
         assert not mine
 
 
+def test_bf16_advantages_measures_a_finished_cell(tmp_path, data_root):
+    """benchmarks/bf16_advantages.py on a finished cell: one row per run directory, and the bf16
+    forward pass does round (a nonzero largest change)."""
+    results = tmp_path / "results"
+    assert tiny_run(data_root, results, "algorithm=vfo_bin", "level=1").returncode == 0
+    (run_dir,) = (results / "runs").iterdir()
+    out = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "bf16_advantages.py"), str(run_dir)],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    (row,) = [line for line in out.stdout.splitlines() if line.startswith("| Hopper-v5 d=1 vfo_bin s0 |")]
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    median, p95, largest = map(float, cells[2:5])
+    assert int(cells[1]) > 0 and 0 <= median <= p95 <= largest and largest > 0
+    assert 0 <= float(cells[5].rstrip("%")) <= 100
+
+
 BAD_GRIDS = [
     ("algorithm=vfo_bin,gail", "algorithm='gail': expected one of the benchmark's algorithms"),
     ("level=1,7", "missing datasets"),
