@@ -16,22 +16,13 @@ this isolates the rounding of one forward pass.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 import torch
-from omegaconf import OmegaConf
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
-
-
-def advantages(loss, rows, gamma: float, reward) -> torch.Tensor:
-    with torch.no_grad():
-        v = loss.value_network(rows.select("observation").clone())["state_value"].float().reshape(-1)
-        v_next = loss.value_network(rows["next"].select("observation").clone())["state_value"].float().reshape(-1)
-    return reward + gamma * v_next - v
 
 
 def main() -> None:
@@ -39,34 +30,16 @@ def main() -> None:
     parser.add_argument("run_dirs", nargs="+")
     args = parser.parse_args()
     import benchmark
-    import utils
-
-    from torchrl_vfo.checkpoint import load_checkpoint
 
     torch.set_num_threads(1)
     print("| cell | rows | A/λ: median Δ | 95th pct Δ | max Δ | weight: rows changed > 10% | clipped (fp32 / bf16) |")
     print("|---|---|---|---|---|---|---|")
-    for run_dir in map(Path, args.run_dirs):
-        result = json.loads((run_dir / "result.json").read_text())
-        cfg = OmegaConf.load(run_dir / "config.yaml") if (run_dir / "config.yaml").exists() else None
-        if cfg is None:  # a stacked job's run: its job directory holds the config
-            job = next(run_dir.parent.glob(f"job_task={result['task']}_data={result['data']}_level="
-                                           f"{result['level']:g}*algorithm={result['algorithm']}_*"
-                                           f"settings={result['settings']}"))
-            cfg = OmegaConf.load(job / "config.yaml")
-        cfg.seed, cfg.level = int(result["seed"]), result["level"]
-        cfg.seeds = cfg.levels = None  # the one cell
-        cfg.setdefault("skip_locked", True)  # a config saved before the setting existed
-        paths = utils.benchmark_paths(cfg)[cfg.level]
-        data = benchmark.load_cell_data(cfg, paths)
-        updater, _ = benchmark.build_cell(cfg, int(result["seed"]), data)
-        updater.load_state_dict(load_checkpoint(run_dir / "checkpoint.pt")["updater"])
-        rows = data["background"].to_tensordict()
-        reward = rows["next", "reward"].reshape(-1).float() if result["algorithm"] == "awr" else 0.0
-        lam, clip, gamma = float(cfg.loss.temperature), cfg.loss.max_weight, float(cfg.loss.gamma)
-        full = advantages(updater.value_loss, rows, gamma, reward) / lam
+    for run_dir in args.run_dirs:
+        cfg, result, data, updater = benchmark.finished_cell(run_dir)
+        lam, clip = float(cfg.loss.temperature), cfg.loss.max_weight
+        full = benchmark.background_advantages(cfg, result, data, updater) / lam
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            low = advantages(updater.value_loss, rows, gamma, reward) / lam
+            low = benchmark.background_advantages(cfg, result, data, updater) / lam
         delta = (low - full).abs()
         w_full, w_low = full.exp(), low.exp()
         if clip is not None:

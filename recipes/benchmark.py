@@ -265,6 +265,48 @@ def eval_settings(cfg: DictConfig, data: dict) -> dict:
     return out
 
 
+def finished_cell(run_dir: str | Path) -> tuple:
+    """A finished cell's ``(cfg, result, data, updater)`` from its run directory (its
+    ``result.json``, its single-run ``checkpoint.pt`` and the ``config.yaml`` it or, for a run of
+    a stacked job, its job directory holds), for read-only analyses of trained networks
+    (``benchmarks/bf16_advantages.py``). The cell's datasets are read from the config's root."""
+    import json
+
+    from torchrl_vfo.checkpoint import load_checkpoint
+
+    run_dir = Path(run_dir)
+    result = json.loads((run_dir / "result.json").read_text())
+    config = run_dir / "config.yaml"
+    if not config.exists():  # a stacked job's run: its job directory holds the config
+        pattern = (f"job_task={result['task']}_data={result['data']}_level={result['level']:g}*"
+                   f"algorithm={result['algorithm']}_*settings={result['settings']}")
+        jobs = sorted(run_dir.parent.glob(pattern))
+        if not jobs:
+            raise FileNotFoundError(f"{run_dir} has no config.yaml and no job directory {pattern} beside it.")
+        config = jobs[0] / "config.yaml"
+    cfg = OmegaConf.load(config)
+    cfg.seed, cfg.level = int(result["seed"]), result["level"]
+    cfg.seeds = cfg.levels = None  # the one cell
+    cfg.setdefault("skip_locked", True)  # a config saved before the setting existed
+    data = load_cell_data(cfg, _recipe_module("utils").benchmark_paths(cfg)[cfg.level])
+    updater, _ = build_cell(cfg, cfg.seed, data)
+    updater.load_state_dict(load_checkpoint(run_dir / "checkpoint.pt")["updater"])
+    return cfg, result, data, updater
+
+
+def background_advantages(cfg: DictConfig, result: dict, data: dict, updater) -> torch.Tensor:
+    """A finished cell's advantages ``r + γ v(s') − v(s)`` on its background rows, one value
+    network pass each (under whatever autocast the caller holds), with the reward the
+    algorithm trains on there: the true reward for the AWR oracle, 0 for VfO-bin's background."""
+    rows = data["background"].to_tensordict()
+    value = updater.value_loss.value_network
+    reward = rows["next", "reward"].reshape(-1).float() if result["algorithm"] == "awr" else 0.0
+    with torch.no_grad():
+        v = value(rows.select("observation").clone())["state_value"].float().reshape(-1)
+        v_next = value(rows["next"].select("observation").clone())["state_value"].float().reshape(-1)
+    return reward + float(cfg.loss.gamma) * v_next - v
+
+
 def build_cell(cfg: DictConfig, seed: int, data: dict | None = None):
     """``(updater, actor)`` of one cell, its initial weights drawn from ``seed`` (``data``: the
     cell's datasets, whose images an image cell's networks read)."""

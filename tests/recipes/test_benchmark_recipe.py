@@ -230,6 +230,13 @@ def test_bf16_advantages_measures_a_finished_cell(tmp_path, data_root):
     median, p95, largest = map(float, cells[2:5])
     assert int(cells[1]) > 0 and 0 <= median <= p95 <= largest and largest > 0
     assert 0 <= float(cells[5].rstrip("%")) <= 100
+    # the same cell read by results/robomimic/weights_by_outcome.py (Hopper's dense positive
+    # reward: every episode has a positive return, so all the rows and weight are "successful")
+    out = subprocess.run([sys.executable, str(ROOT / "results" / "robomimic" / "weights_by_outcome.py"), str(run_dir)],
+                         capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-3000:]
+    (row,) = [line for line in out.stdout.splitlines() if line.startswith("| Hopper-v5 d=1 vfo_bin s0 |")]
+    assert [c.strip() for c in row.strip("|").split("|")][1:4] == ["3 of 3", "100.0%", "100.0%"]
 
 
 BAD_GRIDS = [
