@@ -21,6 +21,8 @@ from pathlib import Path
 
 import torch
 
+from torchrl_vfo.objectives import advantage_weights
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "recipes"))
 
@@ -37,15 +39,13 @@ def main() -> None:
     for run_dir in args.run_dirs:
         cfg, result, data, updater = benchmark.finished_cell(run_dir)
         lam, clip = float(cfg.loss.temperature), cfg.loss.max_weight
-        full = benchmark.background_advantages(cfg, result, data, updater) / lam
+        full = benchmark.background_advantages(cfg, result, data, updater)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            low = benchmark.background_advantages(cfg, result, data, updater) / lam
-        delta = (low - full).abs()
-        w_full, w_low = full.exp(), low.exp()
-        if clip is not None:
-            w_full, w_low = w_full.clamp(max=clip), w_low.clamp(max=clip)
+            low = benchmark.background_advantages(cfg, result, data, updater)
+        delta = (low - full).abs() / lam
+        (w_full, c_full), (w_low, c_low) = (advantage_weights(a, lam, clip) for a in (full, low))
         changed = ((w_low - w_full).abs() > 0.1 * w_full).float().mean()
-        clipped = [float((w >= clip).float().mean()) if clip is not None else 0.0 for w in (w_full, w_low)]
+        clipped = [float(c.float().mean()) for c in (c_full, c_low)]
         q = torch.quantile(delta, torch.tensor([0.5, 0.95]))
         name = f"{result['task']} d={result['level']:g} {result['algorithm']} s{int(result['seed'])}"
         print(f"| {name} | {len(delta)} | {q[0]:.3f} | {q[1]:.3f} | {delta.max():.3f} | {changed:.1%} | "

@@ -19,6 +19,8 @@ from pathlib import Path
 
 import torch
 
+from torchrl_vfo.objectives import advantage_weights
+
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "recipes"))
 
@@ -35,15 +37,14 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for run_dir in args.run_dirs:
         cfg, result, data, updater = benchmark.finished_cell(run_dir)
-        weight = (benchmark.background_advantages(cfg, result, data, updater) / float(cfg.loss.temperature)).exp()
-        clip = cfg.loss.max_weight
-        if clip is not None:
-            weight = weight.clamp(max=clip)
+        weight, at_clip = advantage_weights(
+            benchmark.background_advantages(cfg, result, data, updater), float(cfg.loss.temperature),
+            cfg.loss.max_weight,
+        )
         episode = data["background"]["episode"].reshape(-1).long()
         reward = data["background"]["next", "reward"].reshape(-1).float()
         returns = torch.zeros(int(episode.max()) + 1).index_add_(0, episode, reward)
         success = returns[episode] > 0
-        at_clip = weight >= clip if clip is not None else torch.zeros_like(success)
         name = f"{result['task']} d={result['level']:g} {result['algorithm']} s{int(result['seed'])}"
         if not bool(success.any()):
             print(f"| {name} | 0 of {len(returns)} | — | — | — / {weight.mean():.2f} | — / {at_clip.float().mean():.1%} |")
