@@ -7,6 +7,7 @@ data iteration k+1 trains on, starting from a bad SIBench rung; the expert demon
     python recipes/self_improvement.py 'algorithm=[vfo_bin,awr]' 'seed=[0,1]' launcher=ray ray.address=auto
     python recipes/self_improvement.py -m hydra/launcher=submitit_slurm algorithm=vfo_bin,awr seed=0,1
     python recipes/self_improvement_figures.py results/self_improvement/iterations.csv
+    MUJOCO_GL=egl python recipes/self_improvement.py task=Lift +preset=robomimic episodes=200   # robosuite
 
 Every loop is resumable per iteration (torchrl_vfo.trainers.self_improvement): re-running the
 same command continues at the iteration and step a killed run reached; each iteration's
@@ -14,7 +15,9 @@ dataset, checkpoint and evaluation stay under results_dir/runs/<loop>/iter_<k>/,
 ``iterations.csv`` gains one row per finished iteration. Every loop of the grid is checked
 before any work starts. With ``launcher=ray`` each (algorithm, seed) loop is one Ray task
 (``ray.address``: a cluster, or null for a local instance of ``ray.num_cpus`` CPUs);
-``collector=ray`` collects through TorchRL's RayCollector.
+``collector=ray`` collects through TorchRL's RayCollector. On a robosuite task (its SIBench
+ladder built by ``recipes/sibench.py task=<task>``) the return is the success, so every return
+column is a success rate; ``+preset=robomimic`` sets the paper's robomimic hyperparameters.
 """
 from __future__ import annotations
 
@@ -32,7 +35,7 @@ from torchrl_vfo._hydra_fixes import expose_editable_plugins
 from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.checkpoint import atomic_write
 from torchrl_vfo.data.generation import action_spec_for
-from torchrl_vfo.data.sibench import cell_datasets
+from torchrl_vfo.data.sibench import cell_datasets, default_demos_episodes
 from torchrl_vfo.data.store import read_card
 from torchrl_vfo.envs import task_spec
 from torchrl_vfo.evaluation.plots import plot_self_improvement
@@ -62,7 +65,8 @@ def make_loop(cfg: DictConfig, algorithm: str, seed: int) -> SelfImprovementLoop
     obs_dim, cells = task_spec(cfg.task).obs_dim, tuple(cfg.network.num_cells)
     build = functools.partial(
         build_algorithm, algorithm, obs_dim, action_spec_for(cfg.task), head=cfg.network.head, num_cells=cells,
-        encoder=cfg.network.encoder, gamma=cfg.loss.gamma, lr=cfg.optim.lr, temperature=cfg.loss.temperature,
+        encoder=cfg.network.encoder, gamma=cfg.loss.gamma, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay,
+        temperature=cfg.loss.temperature,
         max_weight=cfg.loss.max_weight, target_update_interval=cfg.loss.target_update_interval,
         pretrain_steps=cfg.bco.pretrain_steps, num_steps=cfg.updates,
     )
@@ -91,9 +95,17 @@ def make_loop(cfg: DictConfig, algorithm: str, seed: int) -> SelfImprovementLoop
 def loop_settings(cfg: DictConfig) -> dict:
     """What defines a loop's rows beyond its table key, recorded beside the table: a later run of
     the loop with other values is refused (``iterations`` may grow; threads, env counts and shard
-    sizes change no result of the default collector and are left out)."""
+    sizes change no result of the default collector and are left out). The defaults of the
+    settings added since the first loops are recorded as those loops were: ``datasets.demos_episodes``
+    as the task's default it stands for, ``optim.weight_decay`` only when it is not 0."""
+    datasets = OmegaConf.to_container(cfg.datasets, resolve=True)
+    if datasets["demos_episodes"] is None:
+        datasets["demos_episodes"] = default_demos_episodes(cfg.task)
+    optim = OmegaConf.to_container(cfg.optim, resolve=True)
+    if optim.get("weight_decay") == 0:
+        optim.pop("weight_decay")
     keep = {"episodes": cfg.episodes, "updates": cfg.updates, "collector": cfg.collector,
-            "datasets": cfg.datasets, "network": cfg.network, "loss": cfg.loss, "optim": cfg.optim,
+            "datasets": datasets, "network": cfg.network, "loss": cfg.loss, "optim": optim,
             "discriminator": cfg.discriminator, "bco": cfg.bco,
             "eval": {"episodes": cfg.eval.episodes, "exploration": cfg.eval.exploration},
             "collect": {"exploration": cfg.collect.exploration}}
@@ -138,7 +150,7 @@ def check_seed_rung(cfg: DictConfig) -> None:
             f"{'unrecorded' if built is None else built} BC steps. Build the rung into another root with "
             f"recipes/sibench.py task={cfg.task} root=<other root> 'ladder.levels=[{cfg.seed_level}]' "
             f"ladder.bc_steps={cfg.seed_bc_steps} ladder.episodes={d.ladder_episodes} "
-            f"demos.episodes={d.demos_episodes} and run with root=<other root>, or pass "
+            f"demos.episodes={d.demos_episodes or default_demos_episodes(cfg.task)} and run with root=<other root>, or pass "
             f"seed_bc_steps={'null' if built is None else built} (seed_bc_steps=null: any).")
 
 

@@ -312,6 +312,7 @@ ALGORITHM_SETTINGS = {
     "loss.target_update_interval": POSITIVE,
     "optim.lr": LEARNING_RATE,
     "optim.batch_size": POSITIVE,
+    "optim.weight_decay": number(0),
 }
 # the pretraining stages of the algorithms that have one (VfO-disc's discriminator, BCO's inverse model)
 PRETRAINING = {
@@ -371,7 +372,6 @@ BENCHMARK = {
     "network.conv.out_features": POSITIVE,
     "images.enabled": boolean(),
     "images.cameras": CAMERA_LIST,
-    "optim.weight_decay": number(0),
     "optim.steps": POSITIVE,
     **PRETRAINING,
     **EVAL,
@@ -647,7 +647,7 @@ SELF_IMPROVEMENT = {
                  lambda v: (_is_int(v) and v >= 0) or (isinstance(v, (list, ListConfig)) and len(v) > 0
                                                         and all(_is_int(x) and x >= 0 for x in v)
                                                         and len(set(v)) == len(v))),
-    "task": TASK,
+    "task": SIBENCH_TASK,  # a locomotion or robosuite task (its SIBench ladder)
     "seed_level": POSITIVE,
     "seed_bc_steps": integer(1, optional=True),
     "iterations": POSITIVE,
@@ -658,6 +658,7 @@ SELF_IMPROVEMENT = {
     "collector": choice("rollout", "torchrl", "ray"),
     "root": string(),
     **_datasets("demos", "ladder"),
+    "datasets.demos_episodes": integer(1, optional=True),  # null: the task's default (100, robosuite 200)
     **ALGORITHM_SETTINGS,
     **PRETRAINING,
     "eval.episodes": POSITIVE,

@@ -7,7 +7,8 @@
 name: self_improvement
 algorithm: vfo_bin        # a registered algorithm (vfo_bin | vfo_disc | awr | bc | bco | smodice | dilo | sqil), or a list: the grid's
 seed: 0                   # or a list of seeds: the grid is algorithms x seeds, one loop each
-task: Hopper-v5
+task: Hopper-v5           # a locomotion task, or a robosuite one (Lift | PickPlaceCan | NutAssemblySquare;
+                          # with +preset=robomimic, the paper's robomimic hyperparameters); its SIBench ladder
 seed_level: 1             # the SIBench rung d of the seed dataset D_0. Paper: "seed with data with bad but
                           # non-zero performance" -> d = 1, BC on one demonstration (docs/sibench.md has each rung's return)
 seed_bc_steps: 5_000      # the BC steps the seed rung must have been built with (its card is checked; null: any):
@@ -24,7 +25,7 @@ carry_dir: null           # e.g. ${results_dir}/carry: the last finished iterati
 collector: rollout        # rollout (the batched gymnasium stepper, fastest on CPU) | torchrl (Collector) | ray (RayCollector)
 root: ${oc.env:TORCHRL_VFO_DATA,data_cache}
 datasets:                 # how recipes/sibench.py built them (defaults = its defaults)
-  demos_episodes: 100
+  demos_episodes: null    # null: the task's default (100; 200 scripted demos on a robosuite task)
   demos_seed: 0
   demos_exploration: deterministic
   ladder_episodes: 50
@@ -43,6 +44,7 @@ loss:
 optim:
   lr: 3.0e-4
   batch_size: 256
+  weight_decay: 0.0       # paper: 0 on D4RL, 0.1 on robomimic (+preset=robomimic)
 discriminator:
   steps: 10_000           # VfO-disc and SMODICE, retrained on every iteration's data
 bco:

@@ -193,6 +193,44 @@ def test_benchmark_cells_on_the_lift_ladder(lift_root):
     assert "success rate" in out.stdout
 
 
+@needs_robosuite
+def test_self_improvement_on_the_lift_ladder(lift_root):
+    """Two iterations of the VfO-bin loop on Lift's d = 1 rung with the paper's robomimic preset:
+    the policy collects robosuite episodes through TorchRL's Collector (over the project's
+    RobosuiteEnv: robosuite has no gymnasium id), every return column is a success rate, the preset's
+    weight decay reaches the optimiser, and the robosuite expert set is the task's default
+    (the ladder's 3 scripted demos here)."""
+    root, _ = lift_root
+    results = root / "si_results"
+    cmd = [sys.executable, str(ROOT / "recipes" / "self_improvement.py"), f"root={root / 'data'}",
+           f"results_dir={results}", "task=Lift", "+preset=robomimic", "network.num_cells=[8]",
+           "datasets.demos_episodes=3", "datasets.ladder_episodes=2", "seed_bc_steps=3", "updates=4",
+           "optim.batch_size=8", "eval.episodes=1", "eval.num_envs=1", "episodes=2", "collect.num_envs=2",
+           "collect.chunk_episodes=1", "collector=torchrl", "checkpoint.every=2", "iterations=2", "threads=1"]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=ROOT,
+                         env={**__import__("os").environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"})
+    assert out.returncode == 0, out.stderr[-4000:]
+    import csv
+
+    rows = list(csv.DictReader((results / "iterations.csv").open()))
+    assert [int(r["iteration"]) for r in rows] == [0, 1]
+    for r in rows:
+        assert r["task"] == "Lift" and float(r["expert_return"]) == 1.0
+        for key in ("dataset_return", "policy_return_mean"):
+            assert 0.0 <= float(r[key]) <= 1.0
+    _, card = load_dataset(next(results.glob("runs/*/iter_001/data")), check_values=False)
+    assert card["task"] == "Lift" and card["episodes"] == 2 and card["collector"] == "torchrl"
+    assert all(x in (0.0, 1.0) for x in card["episode_returns"])
+    (record,) = (results / "loops").glob("*.json")
+    settings = json.loads(record.read_text())
+    assert settings["optim"]["weight_decay"] == 0.1 and settings["loss"]["temperature"] == 0.1
+    assert settings["datasets"]["demos_episodes"] == 3
+    import torch
+
+    state = torch.load(next(results.glob("runs/*/iter_000/checkpoint.pt")), weights_only=False)["updater"]
+    assert [g["weight_decay"] for name in ("value_optim", "actor_optim") for g in state[name]["param_groups"]] == [0.1, 0.1]
+
+
 def test_robomimic_keys_need_a_robomimic_source():
     cfg = OmegaConf.load(ROOT / "recipes" / "config" / "sibench.yaml")
     cfg = OmegaConf.merge(cfg, {"root": "x", "figure": "x.png", "task": "Lift",

@@ -328,3 +328,25 @@ def test_summary_counts_only_iterations_every_seed_finished():
     assert summary["best_iteration"] == 1 and summary["best_return"] == pytest.approx(90.0)
     (alone,) = summarize_iterations(rows[:3])
     assert alone["last"] == 2 and alone["improvement_mean"] == pytest.approx(40.0) and math.isnan(alone["improvement_se"])
+
+
+def test_the_committed_loops_keep_their_recorded_settings():
+    """The loops of results/self_improvement/ (their README's command) still compose to the settings
+    recorded beside their table, so the same command continues them after a setting is added
+    (datasets.demos_episodes=null stands for the task's 100, weight_decay=0 is not recorded)."""
+    import json
+
+    from hydra import compose, initialize_config_dir
+
+    sys.path.insert(0, str(ROOT / "recipes"))
+    import self_improvement
+
+    records = sorted((ROOT / "results" / "self_improvement" / "loops").glob("*.json"))
+    assert records
+    for record in records:
+        task, algorithm = record.stem.split("_sibench")[0].split("_", 1)
+        with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+            cfg = compose("self_improvement", overrides=[
+                f"task={task}", f"algorithm={algorithm}", "iterations=10", "episodes=200", "updates=10000",
+                "network.num_cells=[256,256]", "eval.episodes=100", "bco.pretrain_steps=5000", "root=x"])
+        assert json.loads(json.dumps(self_improvement.loop_settings(cfg))) == json.loads(record.read_text()), record.name

@@ -56,6 +56,7 @@ from torchrl.envs import (
 from torchrl_vfo.data.rollout import _exploration, rollout_episodes
 from torchrl_vfo.data.store import ShardedBuild, cached, return_stats, spec_bounds
 from torchrl_vfo.envs.gym import _check_task
+from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS
 from torchrl_vfo.transforms import ObservationRewardTransform
 
 _has_ray = importlib.util.find_spec("ray") is not None
@@ -78,7 +79,8 @@ def make_collection_env(
 ) -> EnvBase:
     """The TorchRL env a policy collects self-improvement data in.
 
-    ``GymEnv(task)`` with :class:`~torchrl.envs.DoubleToFloat` (float32 observations), a copy
+    ``GymEnv(task)`` (a robosuite task's :class:`~torchrl_vfo.envs.robosuite.RobosuiteEnv`) with
+    :class:`~torchrl.envs.DoubleToFloat` (float32 observations), a copy
     of the true reward to ``("next", "env_reward")`` (:class:`~torchrl.envs.RenameTransform`,
     ``create_copy=True``) and ``reward_transform`` (default: VfO-bin's
     :class:`~torchrl_vfo.transforms.ObservationRewardTransform`), which overwrites
@@ -87,7 +89,8 @@ def make_collection_env(
     of such envs (a ``ParallelEnv`` spawns workers: scripts need a ``__main__`` guard).
 
     Args:
-        task (str): a locomotion task (:data:`~torchrl_vfo.envs.LOCOMOTION_TASKS`).
+        task (str): a locomotion or robosuite task (:data:`~torchrl_vfo.envs.LOCOMOTION_TASKS`,
+            :data:`~torchrl_vfo.envs.robosuite.ROBOSUITE_TASKS`).
 
     Keyword Args:
         reward_transform (ObservationRewardTransform, optional): the imitation reward.
@@ -121,9 +124,14 @@ def make_collection_env(
 
 def _single_env(task: str, reward_transform, gym_kwargs: dict) -> TransformedEnv:
     transform = ObservationRewardTransform() if reward_transform is None else reward_transform.clone()
+    if task in ROBOSUITE_TASKS:  # robosuite has no gymnasium id: the project's TorchRL env (float32 already)
+        from torchrl_vfo.envs.robosuite import RobosuiteEnv
+
+        base = RobosuiteEnv(task, **gym_kwargs)
+    else:
+        base = GymEnv(task, **gym_kwargs)
     return TransformedEnv(
-        GymEnv(task, **gym_kwargs),
-        Compose(DoubleToFloat(), RenameTransform(["reward"], [ENV_REWARD_KEY], create_copy=True), transform),
+        base, Compose(DoubleToFloat(), RenameTransform(["reward"], [ENV_REWARD_KEY], create_copy=True), transform),
     )
 
 
@@ -307,7 +315,7 @@ def collect_episodes(
     sample actions from unseeded generators, so its episodes are not reproducible.
 
     Args:
-        task (str): a locomotion task.
+        task (str): a locomotion or robosuite task.
         policy: a TorchRL policy module reading ``"observation"`` and writing ``"action"``.
         num_episodes (int): complete episodes to collect.
 
@@ -320,7 +328,8 @@ def collect_episodes(
             (default VfO-bin's: every env transition is background, reward ``0``).
         parallel (bool): ``"torchrl"`` with a :class:`~torchrl.envs.ParallelEnv`.
         ray_workers (int): remote collectors of ``"ray"``; ``ray_worker_cpus``: CPUs each takes.
-        **gym_kwargs: forwarded to ``gymnasium.make`` (TorchRL paths only).
+        **gym_kwargs: forwarded to ``gymnasium.make`` (a robosuite task: to
+            :class:`~torchrl_vfo.envs.robosuite.RobosuiteEnv`; TorchRL paths only).
 
     Returns:
         ``(data, returns)``: a flat ``TensorDict`` of transitions and the ``[num_episodes]``
