@@ -15,11 +15,17 @@ from torchrl.record.loggers import get_logger
 from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.checkpoint import atomic_write, keep_aside, load_checkpoint
 from torchrl_vfo.data import MixtureReplayBuffer, terminations_as_truncations
-from torchrl_vfo.data.generation import action_spec_for, build_bc_background, build_expert_demos
+from torchrl_vfo.data.generation import (
+    action_spec_for,
+    build_bc_background,
+    build_expert_demos,
+    build_scripted_demos,
+)
 from torchrl_vfo.data.interop import expert_demos_from_source
 from torchrl_vfo.data.sibench import is_success_task
 from torchrl_vfo.data.store import load_dataset
 from torchrl_vfo.envs import task_spec
+from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS
 from torchrl_vfo.modules import make_actor, make_discriminator, make_value_network
 from torchrl_vfo.threads import configure_threads
 from torchrl_vfo.trainers import VfOUpdater
@@ -49,14 +55,16 @@ def seed_training(seed: int) -> None:
 
 
 def make_expert_demos(data_cfg: DictConfig, task: str, root, num_episodes: int) -> dict:
-    """Expert demos from the shipped expert (rolled out), or from ``expert_source`` (a Minari,
-    D4RL, robomimic or torchrl_vfo dataset: one config change)."""
+    """Expert demos from the shipped expert (rolled out), a robosuite task's scripted
+    demonstrations, or ``expert_source`` (a Minari, D4RL, robomimic or torchrl_vfo dataset)."""
     if data_cfg.get("expert_source"):
         return expert_demos_from_source(
             data_cfg.expert_source, root, task_spec(task).obs_dim, num_episodes,
             minari_root=data_cfg.get("minari_root"), d4rl_root=data_cfg.get("d4rl_root"),
             obs_keys=data_cfg.get("robomimic_obs_keys"),
         )
+    if task in ROBOSUITE_TASKS:  # no shipped expert: the scripted demonstrator's successful episodes
+        return build_scripted_demos(root, task, num_episodes, seed=data_cfg.expert_seed, progress=True)
     return build_expert_demos(
         root, task, num_episodes, seed=data_cfg.expert_seed, expert_dir=data_cfg.expert_dir,
         exploration=data_cfg.expert_exploration, num_envs=data_cfg.num_envs,

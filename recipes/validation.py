@@ -196,7 +196,7 @@ OBS_KEYS = Rule("a non-empty list of distinct observation keys, e.g. [object, ro
 
 
 VFO_OFFLINE = {
-    "env.task": TASK,
+    "env.task": SIBENCH_TASK,  # a locomotion or robosuite task
     "env.seed": NON_NEGATIVE,
     "env.seeds": seed_list(),
     "precision": choice(*PRECISIONS),

@@ -45,6 +45,7 @@ from torchrl_vfo.checkpoint import (
     write_json,
 )
 from torchrl_vfo.data import evaluate_policy
+from torchrl_vfo.data.sibench import is_success_task
 from torchrl_vfo.evaluation import plot_learning_curve
 from torchrl_vfo.threads import poll_threads
 from torchrl_vfo.trainers import (
@@ -211,20 +212,22 @@ def report(cfg: DictConfig, out_dir: Path, summary: dict, logger, data: dict) ->
         final={"step": summary["steps"], **final},
         title=f"{summary['algorithm']} on {cfg.env.task} (background: BC on {cfg.data.bc_demos} demos)",
     )
+    # a robosuite task's return is its success (0 or 1): its mean is the success rate
+    d, success = (2, " (success rate)") if is_success_task(cfg.env.task) else (1, "")
     print(
         f"\n{cfg.env.task} {summary['algorithm']} seed {summary['seed']} after {summary['steps']} steps "
-        f"({summary['wall_time_s']:.0f} s):\n"
-        f"  background data return: {background_return:9.1f} ± {summary['background_return_std']:.1f}\n"
-        f"  expert return:          {expert_return:9.1f}\n"
-        f"  trained policy return:  {final['return_mean']:9.1f} ± {final['return_std']:.1f} "
+        f"({summary['wall_time_s']:.0f} s){success}:\n"
+        f"  background data return: {background_return:9.{d}f} ± {summary['background_return_std']:.{d}f}\n"
+        f"  expert return:          {expert_return:9.{d}f}\n"
+        f"  trained policy return:  {final['return_mean']:9.{d}f} ± {final['return_std']:.{d}f} "
         f"({final['num_episodes']} episodes, {cfg.eval.exploration})\n"
-        f"  improvement:            {summary['improvement']:+9.1f}"
+        f"  improvement:            {summary['improvement']:+9.{d}f}"
     )
     if has_mode:
         print(
-            f"  policy mode return:     {summary['deterministic_return_mean']:9.1f} ± "
-            f"{summary['deterministic_return_std']:.1f} (same episodes, deterministic), improvement "
-            f"{summary['deterministic_improvement']:+.1f}"
+            f"  policy mode return:     {summary['deterministic_return_mean']:9.{d}f} ± "
+            f"{summary['deterministic_return_std']:.{d}f} (same episodes, deterministic), improvement "
+            f"{summary['deterministic_improvement']:+.{d}f}"
         )
     print(f"  outputs: {out_dir}/results.json, {out_dir}/learning_curve.png")
     return {k: v for k, v in summary.items() if k != "history"}
@@ -331,8 +334,9 @@ def summarize_seeds(out_dir: Path, summaries: list[dict]) -> dict:
         keep_aside(path, out_dir / time.strftime("results.%Y%m%dT%H%M%SZ.json", time.gmtime()))
     write_json(path, group)
     stats = group["return_mean_over_seeds"]
-    print(f"\n{len(summaries)} seeds: policy return {stats['mean']:.1f} ± {stats['std']:.1f} over seeds, "
-          f"improvement {group['improvement_over_seeds']['mean']:+.1f} -> {path}")
+    d = 2 if is_success_task(summaries[0]["task"]) else 1  # a success rate: two decimals
+    print(f"\n{len(summaries)} seeds: policy return {stats['mean']:.{d}f} ± {stats['std']:.{d}f} over seeds, "
+          f"improvement {group['improvement_over_seeds']['mean']:+.{d}f} -> {path}")
     return group
 
 

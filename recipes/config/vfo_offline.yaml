@@ -1,7 +1,8 @@
 # VfO offline on one SIBench-style rung: expert demos (actions dropped) + background rolled out
 # from a BC policy trained on a few demos. Defaults are sized to finish in < 20 min on 2 CPU cores.
 env:
-  task: HalfCheetah-v5
+  task: HalfCheetah-v5       # a MuJoCo task, or a robosuite one (Lift | PickPlaceCan | NutAssemblySquare, with
+                              # +preset=robomimic; its scripted demonstrations are the expert set: docs/robosuite.md)
   seed: 0
   seeds: null                 # e.g. [0, 1, 2]: train these seeds together in one process (stacked
                               # engine, one output directory per seed under output_dir); null: env.seed alone

@@ -194,6 +194,55 @@ def test_benchmark_cells_on_the_lift_ladder(lift_root):
 
 
 @needs_robosuite
+def test_the_main_job_on_lift(lift_root, tmp_path):
+    """recipes/vfo_offline.py env.task=Lift: the scripted demonstrations are the expert set (the
+    ladder's 3, copied into a fresh data root so that the BC background is built there), a
+    success rate is reported, a stacked two-seed AWR-oracle job runs the same way, and a robomimic
+    file (written from scripted demos) is the expert set with its observation keys."""
+    import shutil
+
+    root, _ = lift_root
+    data = tmp_path / "data"
+    shutil.copytree(root / "data" / "Lift" / "scripted_n3_s0", data / "Lift" / "scripted_n3_s0")
+    base = [sys.executable, str(ROOT / "recipes" / "vfo_offline.py"), "env.task=Lift", "+preset=robomimic",
+            "data.bc_demos=1", "data.bc_steps=3",
+            "data.background_episodes=2", "data.num_envs=2", "network.num_cells=[8]", "discriminator.num_cells=[8]",
+            "optim.steps=4", "optim.batch_size=8", "eval.every=1000", "eval.episodes=1", "eval.final_episodes=1",
+            "eval.num_envs=1", "checkpoint.every=1000", "threads=1", "logger.backend=csv"]
+    env = {**__import__("os").environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": "egl"}
+    scripted = [f"data.root={data}", "data.expert_episodes=3"]
+    out = subprocess.run([*base, *scripted, f"output_dir={tmp_path / 'one'}"], capture_output=True, text=True,
+                         timeout=600, cwd=ROOT, env=env)
+    assert out.returncode == 0, out.stderr[-4000:]
+    assert "Lift vfo-bin seed 0 after 4 steps" in out.stdout and "(success rate):" in out.stdout
+    result = json.loads((tmp_path / "one" / "results.json").read_text())
+    assert result["task"] == "Lift" and result["expert_return"] == 1.0 and 0.0 <= result["return_mean"] <= 1.0
+    _, card = load_dataset(data / "Lift" / "background_bc1_discrete_n2_s0", check_values=False)
+    assert card["episodes"] == 2 and card["num_demos"] == 1
+    out = subprocess.run([*base, *scripted, "loss.reward=env", "env.seeds=[0,1]", f"output_dir={tmp_path / 'two'}"],
+                         capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
+    assert out.returncode == 0, out.stderr[-4000:]
+    assert json.loads((tmp_path / "two" / "results.json").read_text())["seeds"] == [0, 1]
+    # robomimic's files as the main job's expert set: the file and its observation keys
+    pytest.importorskip("h5py")
+    from torchrl_vfo.data.interop import write_robomimic
+    from torchrl_vfo.envs.robosuite import LOW_DIM_KEYS
+    from torchrl_vfo.envs.robosuite_demos import record_demos
+
+    demos, _ = record_demos("Lift", 2, seed=5)
+    hdf5 = write_robomimic(demos, tmp_path / "low_dim.hdf5", env_name="Lift", obs_keys=list(LOW_DIM_KEYS))
+    out = subprocess.run([*base, f"data.root={tmp_path / 'data_file'}", f"data.expert_source=robomimic:{hdf5}",
+                          "data.expert_episodes=2",
+                          f"data.robomimic_obs_keys=[{','.join(LOW_DIM_KEYS)}]", f"output_dir={tmp_path / 'file'}"],
+                         capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
+    assert out.returncode == 0, out.stderr[-4000:]
+    # the BC background was trained on the file's demonstrations, read with these keys
+    _, card = load_dataset(tmp_path / "data_file" / "Lift" / "background_bc1_discrete_n2_s0", check_values=False)
+    assert card["demonstrations"]["source_policy"] == f"robomimic:{hdf5}"
+    assert card["demonstrations"]["obs_keys"] == list(LOW_DIM_KEYS)
+
+
+@needs_robosuite
 def test_self_improvement_on_the_lift_ladder(lift_root):
     """Two iterations of the VfO-bin loop on Lift's d = 1 rung with the paper's robomimic preset:
     the policy collects robosuite episodes through TorchRL's Collector (over the project's
