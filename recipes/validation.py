@@ -258,6 +258,16 @@ def check_vfo_offline(cfg: DictConfig) -> None:
     """recipes/vfo_offline.py's settings."""
     extra = []
     extra += obs_keys_errors(cfg, "data.expert_source", "data.robomimic_obs_keys")
+    from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS
+
+    if _get(cfg, "env.task") in ROBOSUITE_TASKS and not _get(cfg, "data.expert_source"):
+        # a robosuite task's expert set is its scripted demonstrations: no expert policy to roll out
+        if _get(cfg, "data.expert_dir") is not None:
+            extra.append(f"data.expert_dir={cfg.data.expert_dir} with env.task={cfg.env.task}: a robosuite task has "
+                         "no expert policy (its expert set is the scripted demonstrations); drop data.expert_dir")
+        if _get(cfg, "data.expert_exploration") != "deterministic":
+            extra.append(f"data.expert_exploration={cfg.data.expert_exploration} with env.task={cfg.env.task}: the "
+                         "scripted demonstrator has no policy to sample; drop data.expert_exploration")
     if _valid(cfg, VFO_OFFLINE, "data.bc_demos", "data.expert_episodes") \
             and cfg.data.bc_demos > cfg.data.expert_episodes:
         extra.append(f"data.bc_demos={cfg.data.bc_demos}: expected at most data.expert_episodes="

@@ -219,6 +219,8 @@ def test_the_main_job_on_lift(lift_root, tmp_path):
     assert result["task"] == "Lift" and result["expert_return"] == 1.0 and 0.0 <= result["return_mean"] <= 1.0
     _, card = load_dataset(data / "Lift" / "background_bc1_discrete_n2_s0", check_values=False)
     assert card["episodes"] == 2 and card["num_demos"] == 1
+    # the copied demonstrations were the expert set: nothing recorded again beside them
+    assert sorted(p.name for p in (data / "Lift").iterdir()) == ["background_bc1_discrete_n2_s0", "scripted_n3_s0"]
     out = subprocess.run([*base, *scripted, "loss.reward=env", "env.seeds=[0,1]", f"output_dir={tmp_path / 'two'}"],
                          capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
     assert out.returncode == 0, out.stderr[-4000:]
@@ -246,9 +248,8 @@ def test_the_main_job_on_lift(lift_root, tmp_path):
 def test_self_improvement_on_the_lift_ladder(lift_root):
     """Two iterations of the VfO-bin loop on Lift's d = 1 rung with the paper's robomimic preset:
     the policy collects robosuite episodes through TorchRL's Collector (over the project's
-    RobosuiteEnv: robosuite has no gymnasium id), every return column is a success rate, the preset's
-    weight decay reaches the optimiser, and the robosuite expert set is the task's default
-    (the ladder's 3 scripted demos here)."""
+    RobosuiteEnv: robosuite has no gymnasium id, and a success ends the episode), every return
+    column is a success rate, and the preset's weight decay reaches the optimiser."""
     root, _ = lift_root
     results = root / "si_results"
     cmd = [sys.executable, str(ROOT / "recipes" / "self_improvement.py"), f"root={root / 'data'}",
@@ -270,6 +271,13 @@ def test_self_improvement_on_the_lift_ladder(lift_root):
     _, card = load_dataset(next(results.glob("runs/*/iter_001/data")), check_values=False)
     assert card["task"] == "Lift" and card["episodes"] == 2 and card["collector"] == "torchrl"
     assert all(x in (0.0, 1.0) for x in card["episode_returns"])
+    assert card["success_rate"] == sum(x > 0 for x in card["episode_returns"]) / 2
+    # the Collector's env ends an episode at its first success, as the ladder's rollouts do
+    from torchrl_vfo.data.collect import make_collection_env
+
+    env = make_collection_env("Lift")
+    assert env.base_env.terminate_on_success
+    env.close()
     (record,) = (results / "loops").glob("*.json")
     settings = json.loads(record.read_text())
     assert settings["optim"]["weight_decay"] == 0.1 and settings["loss"]["temperature"] == 0.1
@@ -278,6 +286,30 @@ def test_self_improvement_on_the_lift_ladder(lift_root):
 
     state = torch.load(next(results.glob("runs/*/iter_000/checkpoint.pt")), weights_only=False)["updater"]
     assert [g["weight_decay"] for name in ("value_optim", "actor_optim") for g in state[name]["param_groups"]] == [0.1, 0.1]
+
+
+def test_robosuite_settings_of_the_main_job_and_the_loop():
+    """No robosuite needed: the self-improvement loop on Lift records the task's 200 scripted
+    demonstrations for datasets.demos_episodes=null, and the main job refuses the expert-policy
+    settings a robosuite task has no use for, by name."""
+    import self_improvement
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "config"), version_base="1.3"):
+        loop = compose("self_improvement", overrides=["task=Lift", "+preset=robomimic", "root=x"])
+        main = compose("vfo_offline", overrides=["env.task=Lift", "+preset=robomimic"])
+    validation.check_self_improvement(loop)
+    settings = self_improvement.loop_settings(loop)
+    assert settings["datasets"]["demos_episodes"] == 200 and settings["optim"]["weight_decay"] == 0.1
+    validation.check_vfo_offline(main)
+    with pytest.raises(validation.ConfigError, match="data.expert_dir=/x with env.task=Lift: a robosuite task has no "
+                                                     "expert policy"):
+        validation.check_vfo_offline(OmegaConf.merge(main, {"data": {"expert_dir": "/x"}}))
+    with pytest.raises(validation.ConfigError, match="data.expert_exploration=random with env.task=Lift"):
+        validation.check_vfo_offline(OmegaConf.merge(main, {"data": {"expert_exploration": "random"}}))
+    # an external expert set takes the place of the scripted demonstrations: no refusal
+    validation.check_vfo_offline(OmegaConf.merge(main, {"data": {"expert_source": "robomimic:x.hdf5",
+                                                                 "expert_dir": "/x"}}))
 
 
 def test_robomimic_keys_need_a_robomimic_source():

@@ -410,7 +410,7 @@ def collect_dataset(
         >>> card["episodes"], len(card["episode_returns"]), card["collector"], len(card["shards"])
         (3, 3, 'torchrl', 2)
     """
-    from torchrl_vfo.data.generation import action_spec_for, rollout_into
+    from torchrl_vfo.data.generation import action_spec_for, rollout_into, success_stats
 
     if collector not in COLLECTORS:
         raise ValueError(f"Unknown collector {collector!r}: expected one of {', '.join(COLLECTORS)}.")
@@ -428,6 +428,7 @@ def collect_dataset(
         "kind": "self_collected",
         **settings,
         **return_stats(returns),
+        **success_stats(task, returns),  # a robosuite task's: the fraction of successful episodes
         "episode_returns": returns,
         "reward": "true environment reward (next/reward); next/imitation_reward: ObservationRewardTransform "
                   f"({transform.mode}) in the collection env, every row background",

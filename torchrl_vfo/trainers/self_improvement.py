@@ -154,7 +154,7 @@ class SelfImprovementLoop:
     ``D_k`` alone ("a new dataset for the next iteration"), not on the union of the datasets.
 
     Args:
-        task (str): the locomotion task.
+        task (str): the locomotion or robosuite task (a robosuite task's returns are successes).
         algorithm (str): a registered algorithm (:data:`~torchrl_vfo.trainers.algorithms.ALGORITHMS`).
         seed (int): the run's seed (initial weights, batches, episode seeds).
         expert (dict): ``{"observations": path, "actions": path}`` of the expert demonstrations
@@ -485,9 +485,10 @@ class SelfImprovementLoop:
                "wall_time_s": round(time.time() - t0 + result["resumed_time_s"], 1)}
         self._write_carry(k)
         if self.table.append(row):
+            d = 2 if is_success_task(self.task) else 1  # a success rate: two decimals
             torchrl_logger.info(f"{spec.label} {self.task} seed {self.seed} iteration {k}: policy "
-                                f"{row['policy_return_mean']:.1f} ± {row['policy_return_std']:.1f} "
-                                f"(data {row['dataset_return']:.1f})")
+                                f"{row['policy_return_mean']:.{d}f} ± {row['policy_return_std']:.{d}f} "
+                                f"(data {row['dataset_return']:.{d}f})")
         self._prune_carry(k)
         self._collect(k, actor, discriminator)
 
