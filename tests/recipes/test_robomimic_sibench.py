@@ -24,7 +24,8 @@ needs_robosuite = pytest.mark.skipif(importlib.util.find_spec("robosuite") is No
 def test_a_ladder_and_its_cells_from_a_robomimic_file(tmp_path):
     """robomimic's real demonstrations swap in with one setting: recipes/sibench.py
     demos.source=robomimic:<file> (and the keys the env's observation is made of) builds the
-    ladder on them, and the benchmark finds the same demos with datasets.demos_source."""
+    ladder on them, the benchmark finds the same demos with datasets.demos_source, and the main
+    job takes them with data.expert_source."""
     pytest.importorskip("h5py")
     import torch
 
@@ -73,3 +74,16 @@ def test_a_ladder_and_its_cells_from_a_robomimic_file(tmp_path):
                           capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
     assert cell.returncode == 0, cell.stderr[-3000:]
     assert [r["algorithm"] for r in read_runs(results / "runs.csv")] == ["bc"]
+    # the main job takes the same file and keys as its expert set (data.expert_source)
+    main = subprocess.run([sys.executable, str(ROOT / "recipes" / "vfo_offline.py"), "env.task=Lift",
+                           f"data.root={tmp_path / 'main_data'}", f"data.expert_source=robomimic:{hdf5}",
+                           f"data.robomimic_obs_keys={keys}", "data.expert_episodes=3", "data.bc_demos=1",
+                           "data.bc_steps=3", "data.background_episodes=1", "data.num_envs=1", "network.num_cells=[8]",
+                           "optim.steps=2", "optim.batch_size=8", "eval.every=1000", "eval.final_episodes=1",
+                           "eval.final_deterministic=false", "eval.num_envs=1", "checkpoint.every=1000", "threads=1",
+                           f"output_dir={tmp_path / 'main'}"],
+                          capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
+    assert main.returncode == 0, main.stderr[-3000:]
+    _, rung = load_dataset(tmp_path / "main_data" / "Lift" / "background_bc1_discrete_n1_s0", check_values=False)
+    assert rung["demonstrations"]["source_policy"] == f"robomimic:{hdf5}"
+    assert rung["demonstrations"]["obs_keys"] == list(LOW_DIM_KEYS)

@@ -197,8 +197,8 @@ def test_benchmark_cells_on_the_lift_ladder(lift_root):
 def test_the_main_job_on_lift(lift_root, tmp_path):
     """recipes/vfo_offline.py env.task=Lift: the scripted demonstrations are the expert set (the
     ladder's 3, copied into a fresh data root so that the BC background is built there), a
-    success rate is reported, a stacked two-seed AWR-oracle job runs the same way, and a robomimic
-    file (written from scripted demos) is the expert set with its observation keys."""
+    success rate is reported, and a stacked two-seed AWR-oracle job runs the same way (a robomimic
+    file as its expert set: tests/recipes/test_robomimic_sibench.py)."""
     import shutil
 
     root, _ = lift_root
@@ -221,27 +221,11 @@ def test_the_main_job_on_lift(lift_root, tmp_path):
     assert card["episodes"] == 2 and card["num_demos"] == 1
     # the copied demonstrations were the expert set: nothing recorded again beside them
     assert sorted(p.name for p in (data / "Lift").iterdir()) == ["background_bc1_discrete_n2_s0", "scripted_n3_s0"]
-    out = subprocess.run([*base, *scripted, "loss.reward=env", "env.seeds=[0,1]", f"output_dir={tmp_path / 'two'}"],
+    out = subprocess.run([*base, *scripted, "loss.reward=env", "env.seeds=[0,1]", "eval.final_deterministic=false",
+                          f"output_dir={tmp_path / 'two'}"],
                          capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
     assert out.returncode == 0, out.stderr[-4000:]
     assert json.loads((tmp_path / "two" / "results.json").read_text())["seeds"] == [0, 1]
-    # robomimic's files as the main job's expert set: the file and its observation keys
-    pytest.importorskip("h5py")
-    from torchrl_vfo.data.interop import write_robomimic
-    from torchrl_vfo.envs.robosuite import LOW_DIM_KEYS
-    from torchrl_vfo.envs.robosuite_demos import record_demos
-
-    demos, _ = record_demos("Lift", 2, seed=5)
-    hdf5 = write_robomimic(demos, tmp_path / "low_dim.hdf5", env_name="Lift", obs_keys=list(LOW_DIM_KEYS))
-    out = subprocess.run([*base, f"data.root={tmp_path / 'data_file'}", f"data.expert_source=robomimic:{hdf5}",
-                          "data.expert_episodes=2",
-                          f"data.robomimic_obs_keys=[{','.join(LOW_DIM_KEYS)}]", f"output_dir={tmp_path / 'file'}"],
-                         capture_output=True, text=True, timeout=600, cwd=ROOT, env=env)
-    assert out.returncode == 0, out.stderr[-4000:]
-    # the BC background was trained on the file's demonstrations, read with these keys
-    _, card = load_dataset(tmp_path / "data_file" / "Lift" / "background_bc1_discrete_n2_s0", check_values=False)
-    assert card["demonstrations"]["source_policy"] == f"robomimic:{hdf5}"
-    assert card["demonstrations"]["obs_keys"] == list(LOW_DIM_KEYS)
 
 
 @needs_robosuite
