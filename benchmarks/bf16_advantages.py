@@ -15,7 +15,6 @@ this isolates the rounding of one forward pass.
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -28,16 +27,12 @@ sys.path.insert(0, str(ROOT / "recipes"))
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dirs", nargs="+")
-    args = parser.parse_args()
     import benchmark
 
-    torch.set_num_threads(1)
+    cells = benchmark.finished_cells_from_command_line(__doc__.splitlines()[0])
     print("| cell | rows | A/λ: median Δ | 95th pct Δ | max Δ | weight: rows changed > 10% | clipped (fp32 / bf16) |")
     print("|---|---|---|---|---|---|---|")
-    for run_dir in args.run_dirs:
-        cfg, result, data, updater = benchmark.finished_cell(run_dir)
+    for name, cfg, result, data, updater in cells:
         lam, clip = float(cfg.loss.temperature), cfg.loss.max_weight
         full = benchmark.background_advantages(cfg, result, data, updater)
         with torch.autocast("cpu", dtype=torch.bfloat16):
@@ -47,7 +42,6 @@ def main() -> None:
         changed = ((w_low - w_full).abs() > 0.1 * w_full).float().mean()
         clipped = [float(c.float().mean()) for c in (c_full, c_low)]
         q = torch.quantile(delta, torch.tensor([0.5, 0.95]))
-        name = f"{result['task']} d={result['level']:g} {result['algorithm']} s{int(result['seed'])}"
         print(f"| {name} | {len(delta)} | {q[0]:.3f} | {q[1]:.3f} | {delta.max():.3f} | {changed:.1%} | "
               f"{clipped[0]:.1%} / {clipped[1]:.1%} |")
 

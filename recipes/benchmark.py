@@ -64,7 +64,7 @@ from torchrl_vfo.checkpoint import (
 )
 from torchrl_vfo.data import evaluate_policy
 from torchrl_vfo.data.generation import action_spec_for
-from torchrl_vfo.data.sibench import is_success_task
+from torchrl_vfo.data.sibench import is_success_task, return_decimals
 from torchrl_vfo.data.store import load_dataset, read_card
 from torchrl_vfo.envs import task_spec
 from torchrl_vfo.envs.robosuite import image_tag
@@ -294,6 +294,28 @@ def finished_cell(run_dir: str | Path) -> tuple:
     return cfg, result, data, updater
 
 
+def finished_cells_from_command_line(description: str):
+    """The finished cells a read-only analysis script names on its command line (``<run dir>
+    [<run dir> ...]``, parsed here, before any cell is loaded), each loaded in turn by
+    :func:`finished_cell` as ``(name, cfg, result, data, updater)``, ``name`` the cell's task,
+    rung, algorithm and seed; torch at one thread (benchmarks/bf16_advantages.py,
+    results/robomimic/weights_by_outcome.py)."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=description)
+    parser.add_argument("run_dirs", nargs="+")
+    run_dirs = parser.parse_args().run_dirs
+    torch.set_num_threads(1)
+
+    def cells():
+        for run_dir in run_dirs:
+            cfg, result, data, updater = finished_cell(run_dir)
+            name = f"{result['task']} d={result['level']:g} {result['algorithm']} s{int(result['seed'])}"
+            yield name, cfg, result, data, updater
+
+    return cells()
+
+
 def background_advantages(cfg: DictConfig, result: dict, data: dict, updater) -> torch.Tensor:
     """A finished cell's advantages ``r + γ v(s') − v(s)`` on its background rows, one value
     network pass each (under whatever autocast the caller holds), with the reward the
@@ -458,7 +480,7 @@ def record(cfg: DictConfig, spec, data: dict, row: dict, final: dict, run_dir: P
     if cfg.curves_csv:  # the run's evaluations during training, one line each; before its row,
         append_curve(Path(cfg.curves_csv), row, history)  # which makes a re-run skip the cell
     append_run(Path(cfg.runs_csv), row)
-    what, f = ("success rate ", ".2f") if is_success_task(cfg.task) else ("", ".1f")
+    what, f = "success rate " if is_success_task(cfg.task) else "", f".{return_decimals(cfg.task)}f"
     print(f"{spec.label} on {cfg.task} {row['data']}={row['level']} seed {row['seed']}: {what}"
           f"{final['return_mean']:{f}} ± {final['return_std']:{f}} (background {row['background_return']:{f}}, "
           f"improvement {row['improvement']:+{f}}) -> {cfg.runs_csv}")

@@ -35,7 +35,7 @@ from torchrl_vfo._hydra_fixes import expose_editable_plugins
 from torchrl_vfo.allocator import keep_freed_memory
 from torchrl_vfo.checkpoint import atomic_write
 from torchrl_vfo.data.generation import action_spec_for
-from torchrl_vfo.data.sibench import cell_datasets, default_demos_episodes, is_success_task
+from torchrl_vfo.data.sibench import cell_datasets, default_demos_episodes, return_decimals
 from torchrl_vfo.data.store import read_card
 from torchrl_vfo.envs import task_spec
 from torchrl_vfo.evaluation.plots import plot_self_improvement
@@ -179,7 +179,7 @@ def main(cfg: DictConfig) -> list[dict]:
         rows = [row for a, s in loops for row in run_loop(cfg, a, s)]
     table = IterationTable(cfg.table)
     figure = plot_self_improvement(table.rows(), cfg.figure, labels={k: v.label for k, v in ALGORITHMS.items()})
-    d = 2 if is_success_task(cfg.task) else 1  # a robosuite task's returns are success rates
+    d = return_decimals(cfg.task)  # a robosuite task's returns are success rates
     for row in rows:
         print(f"{cfg.task} {row['algorithm']} seed {int(row['seed'])} iteration {int(row['iteration'])}: "
               f"policy {row['policy_return_mean']:.{d}f} ± {row['policy_return_std']:.{d}f} "

@@ -45,7 +45,7 @@ from torchrl_vfo.checkpoint import (
     write_json,
 )
 from torchrl_vfo.data import evaluate_policy
-from torchrl_vfo.data.sibench import is_success_task
+from torchrl_vfo.data.sibench import is_success_task, return_decimals
 from torchrl_vfo.evaluation import plot_learning_curve
 from torchrl_vfo.threads import poll_threads
 from torchrl_vfo.trainers import (
@@ -213,7 +213,7 @@ def report(cfg: DictConfig, out_dir: Path, summary: dict, logger, data: dict) ->
         title=f"{summary['algorithm']} on {cfg.env.task} (background: BC on {cfg.data.bc_demos} demos)",
     )
     # a robosuite task's return is its success (0 or 1): its mean is the success rate
-    d, success = (2, " (success rate)") if is_success_task(cfg.env.task) else (1, "")
+    d, success = return_decimals(cfg.env.task), " (success rate)" if is_success_task(cfg.env.task) else ""
     print(
         f"\n{cfg.env.task} {summary['algorithm']} seed {summary['seed']} after {summary['steps']} steps "
         f"({summary['wall_time_s']:.0f} s){success}:\n"
@@ -334,7 +334,7 @@ def summarize_seeds(out_dir: Path, summaries: list[dict]) -> dict:
         keep_aside(path, out_dir / time.strftime("results.%Y%m%dT%H%M%SZ.json", time.gmtime()))
     write_json(path, group)
     stats = group["return_mean_over_seeds"]
-    d = 2 if is_success_task(summaries[0]["task"]) else 1  # a success rate: two decimals
+    d = return_decimals(summaries[0]["task"])
     print(f"\n{len(summaries)} seeds: policy return {stats['mean']:.{d}f} ± {stats['std']:.{d}f} over seeds, "
           f"improvement {group['improvement_over_seeds']['mean']:+.{d}f} -> {path}")
     return group

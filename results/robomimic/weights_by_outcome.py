@@ -13,7 +13,6 @@ the successful episodes' actions to weigh more than their share of the rows. Rea
 """
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -26,17 +25,13 @@ sys.path.insert(0, str(ROOT / "recipes"))
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("run_dirs", nargs="+")
-    args = parser.parse_args()
     import benchmark
 
-    torch.set_num_threads(1)
+    cells = benchmark.finished_cells_from_command_line(__doc__.splitlines()[0])
     print("| cell | successful episodes | their rows | their weight | mean weight: success / other | "
           "at the clip: success / other |")
     print("|---|---|---|---|---|---|")
-    for run_dir in args.run_dirs:
-        cfg, result, data, updater = benchmark.finished_cell(run_dir)
+    for name, cfg, result, data, updater in cells:
         weight, at_clip = advantage_weights(
             benchmark.background_advantages(cfg, result, data, updater), float(cfg.loss.temperature),
             cfg.loss.max_weight,
@@ -45,7 +40,6 @@ def main() -> None:
         reward = data["background"]["next", "reward"].reshape(-1).float()
         returns = torch.zeros(int(episode.max()) + 1).index_add_(0, episode, reward)
         success = returns[episode] > 0
-        name = f"{result['task']} d={result['level']:g} {result['algorithm']} s{int(result['seed'])}"
         if not bool(success.any()):
             print(f"| {name} | 0 of {len(returns)} | — | — | — / {weight.mean():.2f} | — / {at_clip.float().mean():.1%} |")
             continue

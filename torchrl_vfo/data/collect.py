@@ -46,7 +46,6 @@ from torchrl.envs import (
     Compose,
     DoubleToFloat,
     EnvBase,
-    GymEnv,
     ParallelEnv,
     RenameTransform,
     SerialEnv,
@@ -55,8 +54,7 @@ from torchrl.envs import (
 
 from torchrl_vfo.data.rollout import _exploration, rollout_episodes
 from torchrl_vfo.data.store import ShardedBuild, cached, return_stats, spec_bounds
-from torchrl_vfo.envs.gym import _check_task
-from torchrl_vfo.envs.robosuite import ROBOSUITE_TASKS
+from torchrl_vfo.envs.gym import _check_task, make_base_env
 from torchrl_vfo.transforms import ObservationRewardTransform
 
 _has_ray = importlib.util.find_spec("ray") is not None
@@ -124,14 +122,9 @@ def make_collection_env(
 
 def _single_env(task: str, reward_transform, gym_kwargs: dict) -> TransformedEnv:
     transform = ObservationRewardTransform() if reward_transform is None else reward_transform.clone()
-    if task in ROBOSUITE_TASKS:  # robosuite has no gymnasium id: the project's TorchRL env (float32 already)
-        from torchrl_vfo.envs.robosuite import RobosuiteEnv
-
-        base = RobosuiteEnv(task, **gym_kwargs)
-    else:
-        base = GymEnv(task, **gym_kwargs)
     return TransformedEnv(
-        base, Compose(DoubleToFloat(), RenameTransform(["reward"], [ENV_REWARD_KEY], create_copy=True), transform),
+        make_base_env(task, **gym_kwargs),  # GymEnv, or a robosuite task's RobosuiteEnv
+        Compose(DoubleToFloat(), RenameTransform(["reward"], [ENV_REWARD_KEY], create_copy=True), transform),
     )
 
 

@@ -92,6 +92,18 @@ def is_success_task(task: str) -> bool:
     return task in ROBOSUITE_TASKS
 
 
+def return_decimals(task: str) -> int:
+    """The decimals a printed return of ``task`` gets: 2 where it is a success rate
+    (:func:`is_success_task`), 1 for a locomotion return.
+
+    Examples:
+        >>> from torchrl_vfo.data.sibench import return_decimals
+        >>> return_decimals("Lift"), return_decimals("Hopper-v5")
+        (2, 1)
+    """
+    return 2 if is_success_task(task) else 1
+
+
 def default_demos_episodes(task: str) -> int:
     """The expert demonstrations a ladder is built from when ``demos.episodes`` is null: 100
     (locomotion, CPU scale) or 200 (robosuite, the size of robomimic's PH sets).

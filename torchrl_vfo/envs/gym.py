@@ -94,6 +94,25 @@ def make_gym_factory(task: str, **gym_kwargs) -> Callable[[], gym.Env]:
     return factory
 
 
+def make_base_env(task: str, *, device: str = "cpu", **gym_kwargs):
+    """The untransformed TorchRL env of a task: :class:`~torchrl.envs.GymEnv` for a locomotion
+    task, :class:`~torchrl_vfo.envs.robosuite.RobosuiteEnv` for a robosuite one (robosuite has
+    no gymnasium id), with ``gym_kwargs`` forwarded. :func:`make_env` and the self-improvement
+    collection env (:func:`~torchrl_vfo.data.collect.make_collection_env`) add their transforms.
+
+    Examples:
+        >>> from torchrl_vfo.envs.gym import make_base_env
+        >>> type(make_base_env("Hopper-v5")).__name__
+        'GymEnv'
+    """
+    _check_task(task)
+    if task in ROBOSUITE_TASKS:
+        from torchrl_vfo.envs.robosuite import RobosuiteEnv
+
+        return RobosuiteEnv(task, device=device, **gym_kwargs)
+    return GymEnv(task, device=device, **gym_kwargs)
+
+
 def make_env(task: str, *, seed: int | None = None, device: str = "cpu", **gym_kwargs):
     """Builds a TorchRL :class:`~torchrl.envs.GymEnv` for a locomotion task.
 
@@ -118,16 +137,9 @@ def make_env(task: str, *, seed: int | None = None, device: str = "cpu", **gym_k
         >>> env.rollout(3)["next", "observation"].dtype
         torch.float32
     """
-    _check_task(task)
-    if task in ROBOSUITE_TASKS:
-        from torchrl_vfo.envs.robosuite import RobosuiteEnv
-
-        env = TransformedEnv(RobosuiteEnv(task, device=device, **gym_kwargs), RewardSum())
-    else:
-        env = TransformedEnv(
-            GymEnv(task, device=device, **gym_kwargs),
-            Compose(DoubleToFloat(), RewardSum()),
-        )
+    base = make_base_env(task, device=device, **gym_kwargs)
+    # robosuite's env is float32 already; gymnasium MuJoCo's observations are float64
+    env = TransformedEnv(base, RewardSum() if task in ROBOSUITE_TASKS else Compose(DoubleToFloat(), RewardSum()))
     if seed is not None:
         env.set_seed(seed)
     return env

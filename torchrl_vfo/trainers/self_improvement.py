@@ -53,7 +53,7 @@ from torchrl_vfo.checkpoint import (
 from torchrl_vfo.data.collect import COLLECTORS, collect_dataset
 from torchrl_vfo.data.evaluate import evaluate_policy
 from torchrl_vfo.data.rollout import _EXPLORATION
-from torchrl_vfo.data.sibench import is_success_task
+from torchrl_vfo.data.sibench import is_success_task, return_decimals
 from torchrl_vfo.data.store import DatasetError, dataset_exists, load_dataset
 from torchrl_vfo.trainers.algorithms import algorithm_spec, make_sampler
 from torchrl_vfo.trainers.vfo import fit, pretrained_discriminator
@@ -485,7 +485,7 @@ class SelfImprovementLoop:
                "wall_time_s": round(time.time() - t0 + result["resumed_time_s"], 1)}
         self._write_carry(k)
         if self.table.append(row):
-            d = 2 if is_success_task(self.task) else 1  # a success rate: two decimals
+            d = return_decimals(self.task)
             torchrl_logger.info(f"{spec.label} {self.task} seed {self.seed} iteration {k}: policy "
                                 f"{row['policy_return_mean']:.{d}f} ± {row['policy_return_std']:.{d}f} "
                                 f"(data {row['dataset_return']:.{d}f})")
